@@ -1,0 +1,82 @@
+"""compvla: the umbrella command (topic monitor now; the whole stack and evaluation later)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from shared.logs import add_logging_arguments, setup_logging
+from shared.session import ConfigError, add_zenoh_arguments, session_scope, settings_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="compvla", description="CompVLA runtime: monitor topics, run the stack.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    topics = sub.add_parser("topics", help="look at live services and keys (like ros2 topic)")
+    tsub = topics.add_subparsers(dest="topics_command", required=True, metavar="SUBCOMMAND")
+    t_list = tsub.add_parser("list", help="live services (liveliness) and keys that carry data")
+    t_list.add_argument("--window", type=float, default=1.0, metavar="S", help="listen this long for data (s)")
+    t_list.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    t_echo = tsub.add_parser("echo", help="print decoded messages of a key (arrays summarised)")
+    t_echo.add_argument("key", help="key, relative to the prefix (robot/state) or whole; wildcards allowed")
+    t_echo.add_argument("--count", "-n", type=int, default=0, help="stop after N messages (default: run until Ctrl-C)")
+    t_echo.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after S seconds")
+    t_echo.add_argument("--raw", action="store_true", help="print the payload bytes as hex, undecoded")
+    t_echo.add_argument("--full", action="store_true", help="print arrays in full")
+    t_hz = tsub.add_parser("hz", help="rate, jitter and bandwidth of a key over a window")
+    t_hz.add_argument("key")
+    t_hz.add_argument("--window", type=float, default=5.0, metavar="S", help="statistics window (s)")
+    t_hz.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    t_hz.add_argument("--json", action="store_true", help="print one JSON object of the final window and exit")
+    for sp in (t_list, t_echo, t_hz):
+        add_zenoh_arguments(sp)
+        add_logging_arguments(sp)
+
+    up = sub.add_parser("up", help="launch the whole stack on this machine (issue 7: not available yet)")
+    up.add_argument("--task", default="erase")
+    ev = sub.add_parser("eval", help="evaluate a policy on a sim task (issue 7: not available yet)")
+    ev.add_argument("--task", default="erase")
+
+    demo = sub.add_parser("demo", help="the end-to-end path that works today (see the README)")
+    demo.add_argument("--seconds", type=float, default=3.0, help="how long to stream chunks")
+    add_zenoh_arguments(demo)
+    add_logging_arguments(demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command in ("up", "eval"):
+        print(f"compvla {args.command}: not available yet (tracked in issue 7); nothing was started.", file=sys.stderr)
+        return 2
+    setup_logging("compvla", args.log_level, args.log_format)
+    try:
+        settings = settings_from_args(args)
+        if args.command == "demo":
+            from services.cli.demo import run_demo
+
+            return run_demo(settings, args.seconds)
+        from services.cli import topics
+
+        stop = threading.Event()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+        with session_scope(settings) as session:
+            keys = settings.keys
+            if args.topics_command == "list":
+                return topics.cmd_list(session, keys, args.window, args.json)
+            key = keys.resolve(args.key)
+            if args.topics_command == "echo":
+                return topics.cmd_echo(session, key, args.count, args.timeout, args.raw, args.full, stop)
+            return topics.cmd_hz(session, key, args.window, args.duration, args.json, stop)
+    except (ConfigError, ValueError) as exc:
+        print(f"compvla: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

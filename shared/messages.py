@@ -1,0 +1,242 @@
+"""The messages services exchange (../ARCHITECTURE.md, "Messages").
+
+Each message is a pydantic model with a schema version. Arrays are numpy arrays with a
+declared dtype and shape; a shape may name a field (``"T"``) whose value fixes that
+dimension. Construction from Python casts lists and safely-castable arrays to the declared
+dtype; the codec (`shared.codec`) is strict and requires the declared dtype on the wire.
+
+Units SI, timestamps integer nanoseconds, 6-vectors rotation first, poses (x, y, z, qw, qx,
+qy, qz), frames as in the architecture page.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+# Upper bounds that keep a malformed-but-parseable message from exhausting memory downstream.
+MAX_STR = 4096
+MAX_HORIZON = 1000
+# A unit quaternion on the wire may have float32 round-off but no more.
+QUAT_NORM_TOL = 1e-3
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """Declared dtype and shape of an array field; a str dimension names an int field."""
+
+    dtype: np.dtype
+    shape: tuple[int | str, ...] | None  # None: any shape (checked by the model itself)
+
+    def resolve(self, values: dict[str, Any]) -> tuple[int, ...] | None:
+        if self.shape is None:
+            return None
+        return tuple(values[d] if isinstance(d, str) else d for d in self.shape)
+
+
+def _to_array(dtype: np.dtype):
+    def convert(value: Any) -> np.ndarray:
+        if isinstance(value, np.ndarray):
+            if value.dtype != dtype and not np.can_cast(value.dtype, dtype, "safe"):
+                raise ValueError(f"dtype {value.dtype} cannot be cast safely to {dtype}")
+            return value.astype(dtype, copy=False)
+        if isinstance(value, (bytes, bytearray, memoryview)) and dtype == np.uint8:
+            return np.frombuffer(value, dtype=np.uint8)
+        arr = np.asarray(value)
+        if arr.dtype == object:
+            raise ValueError("not a numeric array")
+        return arr.astype(dtype, copy=False) if arr.dtype != dtype else arr
+
+    return convert
+
+
+def Array(dtype: str | type, *shape: int | str, any_shape: bool = False) -> Any:
+    """Annotated numpy field with its `ArraySpec` attached for the model and the codec."""
+    dt = np.dtype(dtype)
+    spec = ArraySpec(dt, None if any_shape else tuple(shape))
+    return Annotated[np.ndarray, BeforeValidator(_to_array(dt)), spec]
+
+
+class Message(BaseModel):
+    """Base of every wire message: strict fields, finite floats, a schema version."""
+
+    model_config = ConfigDict(
+        arbitrary_types_allowed=True, extra="forbid", allow_inf_nan=False, validate_assignment=False
+    )
+    SCHEMA_VERSION: ClassVar[int] = 1
+    array_specs: ClassVar[dict[str, ArraySpec]] = {}
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        cls.array_specs = {
+            name: meta
+            for name, info in cls.model_fields.items()
+            for meta in info.metadata
+            if isinstance(meta, ArraySpec)
+        }
+
+    @model_validator(mode="after")
+    def _check_arrays(self) -> Message:
+        values = self.__dict__
+        for name, spec in self.array_specs.items():
+            arr = values[name]
+            expected = spec.resolve(values)
+            if expected is not None and arr.shape != expected:
+                raise ValueError(f"{name}: shape {arr.shape}, expected {expected}")
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                raise ValueError(f"{name}: contains NaN or infinity")
+        return self
+
+
+def _check_quaternions(name: str, poses: np.ndarray) -> None:
+    norms = np.linalg.norm(poses[..., 3:7], axis=-1)
+    if np.any(np.abs(norms - 1.0) > QUAT_NORM_TOL):
+        raise ValueError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norms {norms.min():.4g}")
+
+
+class MotionChunk(Message):
+    """A predicted motion chunk (paper Eq. 2-3), the contract between policy and controller.
+
+    Timing: knot 0 of the reference trajectory is `start_pose` at `obs_stamp_ns`; `twists[i]`
+    is the body twist held over step i, and `poses[i]` = poses[i-1] Exp(twists[i] dt) is the
+    pose at obs_stamp_ns + (i + 1) dt. `gripper[i]`, `stiffness[i]` and `displacement[i]`
+    apply at that same time. k is diagonal in the compliance frames, d is in the TCP frame.
+    """
+
+    seq: int = Field(ge=0)
+    stamp_ns: int = Field(ge=0)
+    obs_stamp_ns: int = Field(ge=0)
+    task_id: str = Field(default="", max_length=MAX_STR)
+    policy: str = Field(default="", max_length=MAX_STR)
+    dt: float = Field(default=0.1, gt=0.0, le=10.0)
+    T: int = Field(default=25, ge=1, le=MAX_HORIZON)
+    start_pose: Array("<f8", 7)
+    twists: Array("<f8", "T", 6)
+    poses: Array("<f8", "T", 7)
+    gripper: Array("<f8", "T")
+    stiffness: Array("<f8", "T", 6)
+    displacement: Array("<f8", "T", 6)
+
+    @model_validator(mode="after")
+    def _check_chunk(self) -> MotionChunk:
+        _check_quaternions("start_pose", self.start_pose)
+        _check_quaternions("poses", self.poses)
+        if np.any(self.stiffness < 0.0):
+            raise ValueError("stiffness: must be non-negative (N/m, Nm/rad)")
+        return self
+
+
+class RobotState(Message):
+    """Robot state at `stamp_ns`: joints, TCP pose/twist (base frame pose, body twist) and wrench."""
+
+    stamp_ns: int = Field(ge=0)
+    q: Array("<f8", 7)
+    dq: Array("<f8", 7)
+    tau_measured: Array("<f8", 7)
+    tcp_pose: Array("<f8", 7)
+    tcp_twist: Array("<f8", 6)
+    wrench_tcp: Array("<f8", 6)
+    gripper_width: float = 0.0
+    mode: str = Field(default="", max_length=MAX_STR)
+
+    @model_validator(mode="after")
+    def _check_pose(self) -> RobotState:
+        _check_quaternions("tcp_pose", self.tcp_pose)
+        return self
+
+
+class CameraFrame(Message):
+    """One camera image. rgb8: data is (height, width, 3) uint8; jpeg: data is the encoded bytes."""
+
+    stamp_ns: int = Field(ge=0)
+    name: str = Field(min_length=1, max_length=256)
+    width: int = Field(ge=1, le=16384)
+    height: int = Field(ge=1, le=16384)
+    encoding: Literal["rgb8", "jpeg"] = "rgb8"
+    data: Array("|u1", any_shape=True)
+
+    @model_validator(mode="after")
+    def _check_image(self) -> CameraFrame:
+        if self.encoding == "rgb8":
+            if self.data.shape != (self.height, self.width, 3):
+                raise ValueError(
+                    f"data: rgb8 shape {self.data.shape}, expected {(self.height, self.width, 3)}"
+                )
+        elif self.data.ndim != 1 or self.data.size == 0:
+            raise ValueError("data: jpeg data must be a non-empty 1-D byte array")
+        return self
+
+
+class ControllerStatus(Message):
+    """Controller health and timing, published at 10 Hz."""
+
+    stamp_ns: int = Field(ge=0)
+    mode: Literal["idle", "hold", "tracking", "fault", "stopped"]
+    backend: str = Field(default="", max_length=256)
+    chunk_seq: int = -1
+    chunk_age_ms: float = 0.0
+    tick_p50_us: float = 0.0
+    tick_p99_us: float = 0.0
+    period_p50_us: float = 0.0
+    period_p99_us: float = 0.0
+    jitter_us: float = 0.0
+    deadline_misses: int = Field(default=0, ge=0)
+    ticks: int = Field(default=0, ge=0)
+    clamps: dict[str, int] = Field(default_factory=dict)
+    faults: list[str] = Field(default_factory=list)
+    reason: str = Field(default="", max_length=MAX_STR)
+
+
+class TaskCommand(Message):
+    """Start an episode with an instruction, stop it, or reset the scene."""
+
+    stamp_ns: int = Field(ge=0)
+    command: Literal["start", "stop", "reset"]
+    task_id: str = Field(default="", max_length=256)
+    task: str = Field(default="", max_length=256)
+    instruction: str = Field(default="", max_length=MAX_STR)
+    seed: int | None = None
+
+
+class TaskStatus(Message):
+    """Lifecycle and outcome of a task episode, published on change and at 1 Hz."""
+
+    stamp_ns: int = Field(ge=0)
+    task_id: str = Field(default="", max_length=256)
+    task: str = Field(default="", max_length=256)
+    instruction: str = Field(default="", max_length=MAX_STR)
+    state: Literal["idle", "running", "succeeded", "failed", "stopped"]
+    metric: float = 0.0
+    reason: str = Field(default="", max_length=MAX_STR)
+    elapsed_s: float = Field(default=0.0, ge=0.0)
+    source: str = Field(default="", max_length=256)
+
+
+class ServiceHealth(Message):
+    """Answer of a service's health queryable (`…/health/<service>`)."""
+
+    stamp_ns: int = Field(ge=0)
+    service: str = Field(min_length=1, max_length=256)
+    state: Literal["starting", "ok", "degraded", "error", "stopping"]
+    detail: dict[str, str | int | float | bool] = Field(default_factory=dict)
+    pid: int = 0
+    host: str = Field(default="", max_length=256)
+    uptime_s: float = 0.0
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.__name__: cls
+    for cls in (
+        MotionChunk,
+        RobotState,
+        CameraFrame,
+        ControllerStatus,
+        TaskCommand,
+        TaskStatus,
+        ServiceHealth,
+    )
+}

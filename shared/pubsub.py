@@ -1,0 +1,178 @@
+"""Typed publishers and subscribers over a zenoh session.
+
+- `MessagePublisher` encodes messages and holds its first put until a subscriber matches
+  (a sample published before the route exists is lost).
+- `subscribe` decodes in zenoh's callback: for light topics; callbacks must stay tiny, a
+  slow one stalls every subscription of the session.
+- `WorkerSubscriber` takes heavy topics (images) through a `zenoh.handlers.RingChannel`
+  to a worker thread, keeping only the newest samples when the worker falls behind.
+
+Bad payloads never reach the handler and never raise into zenoh: they are counted and
+reported through `on_error` (default: a rate-limited log line).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+import zenoh
+
+from shared.codec import CodecError, decode, encode
+from shared.messages import Message
+
+M = TypeVar("M", bound=Message)
+log = logging.getLogger("compvla.pubsub")
+
+
+class _ErrorReporter:
+    """Logs the first bad payload on a key and then at most one line per `interval_s`."""
+
+    def __init__(self, key: str, interval_s: float = 5.0) -> None:
+        self.key, self.interval_s = key, interval_s
+        self.count = 0
+        self._last = -float("inf")
+
+    def __call__(self, exc: Exception) -> None:
+        self.count += 1
+        now = time.monotonic()
+        if now - self._last >= self.interval_s:
+            self._last = now
+            log.warning("dropped invalid message", extra={"key": self.key, "error": str(exc), "dropped": self.count})
+
+
+class MessagePublisher:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        first_put_wait_s: float = 2.0,
+        congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
+        priority: zenoh.Priority = zenoh.Priority.DATA,
+        express: bool = False,
+    ) -> None:
+        self.key = key
+        self._pub = session.declare_publisher(
+            key, congestion_control=congestion_control, priority=priority, express=express
+        )
+        self._first_put_wait_s = first_put_wait_s
+        self._waited = first_put_wait_s <= 0
+        self.published = 0
+
+    @property
+    def matched(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def wait_for_subscriber(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not self.matched:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    def put(self, msg: Message) -> None:
+        self.put_bytes(encode(msg))
+
+    def put_bytes(self, payload: bytes) -> None:
+        if not self._waited:
+            self._waited = True
+            if not self.wait_for_subscriber(self._first_put_wait_s):
+                log.info("no subscriber yet, publishing anyway", extra={"key": self.key})
+        self._pub.put(payload)
+        self.published += 1
+
+    def close(self) -> None:
+        try:
+            self._pub.undeclare()
+        except Exception:  # already undeclared, or the session is closed
+            pass
+
+
+def subscribe(
+    session: zenoh.Session,
+    key: str,
+    msg_type: type[M],
+    handler: Callable[[M, zenoh.Sample], None],
+    *,
+    on_error: Callable[[Exception], None] | None = None,
+) -> zenoh.Subscriber:
+    """Decode in zenoh's callback and hand valid messages to `handler` (keep it short)."""
+    report = on_error or _ErrorReporter(key)
+
+    def callback(sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), msg_type)
+        except CodecError as exc:
+            report(exc)
+            return
+        try:
+            handler(msg, sample)
+        except Exception as exc:  # a handler bug must not take zenoh's thread down
+            log.exception("handler failed", extra={"key": key})
+            report(exc)
+
+    return session.declare_subscriber(key, callback)
+
+
+class WorkerSubscriber(Generic[M]):
+    """Heavy samples go through a ring of `capacity` to a worker thread that decodes them."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        msg_type: type[M] | None,
+        handler: Callable[[M, zenoh.Sample], None],
+        *,
+        capacity: int = 2,
+        on_error: Callable[[Exception], None] | None = None,
+        name: str | None = None,
+    ) -> None:
+        self.key = key
+        self._msg_type = msg_type
+        self._handler = handler
+        self._report = on_error or _ErrorReporter(key)
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        # recv() on the handler, not the subscriber: undeclaring then closes the channel,
+        # which wakes the worker (the subscriber object itself is locked during a recv).
+        self._channel = self._sub.handler
+        self.received = 0
+        self._thread = threading.Thread(target=self._run, name=name or f"sub:{key}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            try:
+                sample = self._channel.recv()
+            except Exception:  # the channel closed: the subscriber was undeclared
+                return
+            self.received += 1
+            try:
+                payload = sample.payload.to_bytes()
+                msg = decode(payload, self._msg_type) if self._msg_type is not None else payload
+            except CodecError as exc:
+                self._report(exc)
+                continue
+            try:
+                self._handler(msg, sample)
+            except Exception as exc:
+                log.exception("handler failed", extra={"key": self.key})
+                self._report(exc)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+        self._thread.join(timeout_s)
+
+    def __enter__(self) -> WorkerSubscriber[M]:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
