@@ -11,6 +11,7 @@ limit. The message names the offending field as ``Type.field``.
 
 from __future__ import annotations
 
+import math
 from typing import Any, TypeVar
 
 import msgpack
@@ -69,11 +70,9 @@ def _unpack_array(obj: dict) -> Any:
     if not isinstance(data, bytes):
         raise CodecError("array data is not raw bytes")
     dt = np.dtype(dtype)
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)
     if count * dt.itemsize != len(data):
-        raise CodecError(
-            f"array of dtype {dtype} and shape {shape} needs {count * dt.itemsize} bytes, got {len(data)}"
-        )
+        raise CodecError(f"array of dtype {dtype} and shape {shape} needs {count * dt.itemsize} bytes, got {len(data)}")
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 
@@ -108,8 +107,9 @@ def _describe(exc: ValidationError, type_name: str) -> str:
     return "; ".join(parts)
 
 
-def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = None,
-           max_bytes: int = DEFAULT_MAX_BYTES) -> M:
+def decode(
+    payload: bytes | bytearray | memoryview, expected: type[M] | None = None, max_bytes: int = DEFAULT_MAX_BYTES
+) -> M:
     """Decode and validate a payload; with `expected`, the message must be of that type."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
@@ -125,7 +125,9 @@ def decode(payload: bytes | bytearray | memoryview, expected: type[M] | None = N
     if expected is not None and cls is not expected:
         raise CodecError(f"expected {expected.__name__}, got {type_name}")
     if version != cls.SCHEMA_VERSION:
-        raise CodecError(f"{type_name}: schema version {version!r} unsupported (this build speaks {cls.SCHEMA_VERSION})")
+        raise CodecError(
+            f"{type_name}: schema version {version!r} unsupported (this build speaks {cls.SCHEMA_VERSION})"
+        )
     if not isinstance(data, dict):
         raise CodecError(f"{type_name}: data is not a map")
     for name, spec in cls.array_specs.items():

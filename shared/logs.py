@@ -27,8 +27,14 @@ class JsonFormatter(logging.Formatter):
         self.service = service
 
     def format(self, record: logging.LogRecord) -> str:
-        out = {"ts": _stamp(record), "level": record.levelname.lower(), "service": self.service,
-               "logger": record.name, "msg": record.getMessage(), **_fields(record)}
+        out = {
+            "ts": _stamp(record),
+            "level": record.levelname.lower(),
+            "service": self.service,
+            "logger": record.name,
+            "msg": record.getMessage(),
+            **_fields(record),
+        }
         if record.exc_info:
             out["exc"] = self.formatException(record.exc_info)
         return json.dumps(out, default=str)
@@ -45,8 +51,13 @@ class LogfmtFormatter(logging.Formatter):
         return json.dumps(s) if (not s or any(c in s for c in ' ="\n')) else s
 
     def format(self, record: logging.LogRecord) -> str:
-        parts = {"ts": _stamp(record), "level": record.levelname.lower(), "service": self.service,
-                 "msg": record.getMessage(), **_fields(record)}
+        parts = {
+            "ts": _stamp(record),
+            "level": record.levelname.lower(),
+            "service": self.service,
+            "msg": record.getMessage(),
+            **_fields(record),
+        }
         line = " ".join(f"{k}={self._quote(v)}" for k, v in parts.items())
         if record.exc_info:
             line += "\n" + self.formatException(record.exc_info)

@@ -11,6 +11,7 @@ qy, qz), frames as in the architecture page.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -87,15 +88,17 @@ class Message(BaseModel):
             expected = spec.resolve(values)
             if expected is not None and arr.shape != expected:
                 raise ValueError(f"{name}: shape {arr.shape}, expected {expected}")
-            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            # A finite sum proves every element finite; only otherwise look closer (huge values).
+            if arr.dtype.kind == "f" and not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
                 raise ValueError(f"{name}: contains NaN or infinity")
         return self
 
 
 def _check_quaternions(name: str, poses: np.ndarray) -> None:
-    norms = np.linalg.norm(poses[..., 3:7], axis=-1)
-    if np.any(np.abs(norms - 1.0) > QUAT_NORM_TOL):
-        raise ValueError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norms {norms.min():.4g}")
+    q = poses[..., 3:7]
+    norms = np.sqrt((q * q).sum(axis=-1))
+    if np.abs(norms - 1.0).max() > QUAT_NORM_TOL:
+        raise ValueError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {norms.min():.4g}")
 
 
 class MotionChunk(Message):
@@ -163,9 +166,7 @@ class CameraFrame(Message):
     def _check_image(self) -> CameraFrame:
         if self.encoding == "rgb8":
             if self.data.shape != (self.height, self.width, 3):
-                raise ValueError(
-                    f"data: rgb8 shape {self.data.shape}, expected {(self.height, self.width, 3)}"
-                )
+                raise ValueError(f"data: rgb8 shape {self.data.shape}, expected {(self.height, self.width, 3)}")
         elif self.data.ndim != 1 or self.data.size == 0:
             raise ValueError("data: jpeg data must be a non-empty 1-D byte array")
         return self

@@ -54,8 +54,10 @@ class MessagePublisher:
         congestion_control: zenoh.CongestionControl = zenoh.CongestionControl.DROP,
         priority: zenoh.Priority = zenoh.Priority.DATA,
         express: bool = False,
+        stop_event: threading.Event | None = None,
     ) -> None:
         self.key = key
+        self._stop = stop_event or threading.Event()  # set: stop waiting for a subscriber
         self._pub = session.declare_publisher(
             key, congestion_control=congestion_control, priority=priority, express=express
         )
@@ -70,9 +72,8 @@ class MessagePublisher:
     def wait_for_subscriber(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while not self.matched:
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or self._stop.wait(0.005):
                 return False
-            time.sleep(0.005)
         return True
 
     def put(self, msg: Message) -> None:

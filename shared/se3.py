@@ -28,9 +28,7 @@ def hat(w: np.ndarray) -> np.ndarray:
 
 def vee(W: np.ndarray) -> np.ndarray:
     """Inverse of `hat` (takes the skew part, so it is exact on skew input)."""
-    return np.array(
-        [0.5 * (W[2, 1] - W[1, 2]), 0.5 * (W[0, 2] - W[2, 0]), 0.5 * (W[1, 0] - W[0, 1])]
-    )
+    return np.array([0.5 * (W[2, 1] - W[1, 2]), 0.5 * (W[0, 2] - W[2, 0]), 0.5 * (W[1, 0] - W[0, 1])])
 
 
 def hat_se3(xi: np.ndarray) -> np.ndarray:
@@ -48,9 +46,7 @@ def vee_se3(M: np.ndarray) -> np.ndarray:
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b for 3-vectors (np.cross is ~15 us a call at this size)."""
-    return np.array(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _so3_coefficients(theta: float) -> tuple[float, float]:

@@ -88,8 +88,10 @@ class ServiceRuntime:
         except BaseException:
             self._close()
             raise
-        self.log.info("started", extra={"zid": str(self.session.zid()), "prefix": self.keys.prefix,
-                                        "mode": self.settings.mode or "peer"})
+        self.log.info(
+            "started",
+            extra={"zid": str(self.session.zid()), "prefix": self.keys.prefix, "mode": self.settings.mode or "peer"},
+        )
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -118,8 +120,9 @@ def not_available(prog: str, description: str, issue: int, argv: list[str] | Non
     import argparse
     import sys
 
-    parser = argparse.ArgumentParser(prog=prog, description=description,
-                                     epilog=f"status: not available yet (tracked in issue {issue})")
+    parser = argparse.ArgumentParser(
+        prog=prog, description=description, epilog=f"status: not available yet (tracked in issue {issue})"
+    )
     parser.parse_known_args(argv)
     print(f"{prog}: not available yet (tracked in issue {issue}); nothing was started.", file=sys.stderr)
     return 2

@@ -125,7 +125,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh", "defaults come from COMPVLA_* environment variables")
     g.add_argument("--zenoh-config", metavar="FILE", help="zenoh json5 config file (deploy/zenoh/*.json5)")
     g.add_argument("--mode", choices=MODES, help="zenoh mode (default: peer on loopback)")
-    g.add_argument("--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/10.0.0.2:7447")
+    g.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="endpoint to connect to, e.g. tcp/10.0.0.2:7447"
+    )
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="endpoint to listen on")
     g.add_argument("--port", type=int, help=f"loopback rendezvous port (default {DEFAULT_PORT})")
     g.add_argument("--robot", help=f"robot name in the key prefix compvla/<robot> (default {DEFAULT_ROBOT})")

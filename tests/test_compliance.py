@@ -64,8 +64,10 @@ def test_first_stiffness_acts_along_the_displacement(d, k):
     assert np.allclose(K[3:, 3:] @ n, k[0] * n, rtol=1e-9, atol=1e-9)
 
 
-@given(st.builds(lambda w: se3.exp_so3(w), arrays(np.float64, 3, elements=st.floats(-3, 3))),
-       arrays(np.float64, 3, elements=st.floats(0.0, 100.0)))
+@given(
+    st.builds(lambda w: se3.exp_so3(w), arrays(np.float64, 3, elements=st.floats(-3, 3))),
+    arrays(np.float64, 3, elements=st.floats(0.0, 100.0)),
+)
 def test_in_frame_is_R_diag_RT(R, k):
     assert np.allclose(in_frame(R, k), R @ np.diag(k) @ R.T)
 

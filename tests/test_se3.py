@@ -22,7 +22,9 @@ def unit(v):
 
 # Rotation vectors with angle in [0, pi): including exactly tiny and nearly half-turn angles.
 angles = st.one_of(
-    st.floats(0.0, 1e-7), st.floats(1e-7, 1e-3), st.floats(1e-3, math.pi - 1e-3),
+    st.floats(0.0, 1e-7),
+    st.floats(1e-7, 1e-3),
+    st.floats(1e-3, math.pi - 1e-3),
     st.floats(math.pi - 1e-3, math.pi - 1e-9),
 )
 rotvec = st.builds(lambda axis, a: unit(axis) * a, vec3, angles)

@@ -36,15 +36,27 @@ def synthetic_chunk(seq: int, obs_stamp_ns: int) -> MotionChunk:
     poses = np.stack([se3.matrix_to_pose(T) for T in poses_T])
     k = np.tile([30.0, 30.0, 30.0, 200.0, 500.0, 500.0], (HORIZON, 1))
     d = np.tile([0.0, 0.0, 0.0, 0.0, 0.0, 0.05], (HORIZON, 1))  # 5 cm into the surface
-    return MotionChunk(seq=seq, stamp_ns=time.time_ns(), obs_stamp_ns=obs_stamp_ns, task_id="demo",
-                       policy="synthetic", dt=DT, T=HORIZON, start_pose=START_POSE, twists=twists,
-                       poses=poses, gripper=np.full(HORIZON, 0.04), stiffness=k, displacement=d)
+    return MotionChunk(
+        seq=seq,
+        stamp_ns=time.time_ns(),
+        obs_stamp_ns=obs_stamp_ns,
+        task_id="demo",
+        policy="synthetic",
+        dt=DT,
+        T=HORIZON,
+        start_pose=START_POSE,
+        twists=twists,
+        poses=poses,
+        gripper=np.full(HORIZON, 0.04),
+        stiffness=k,
+        displacement=d,
+    )
 
 
 def publisher_main(seconds: float) -> int:
     settings = settings_from_env()
     with ServiceRuntime("demo-policy", settings) as rt:
-        pub = MessagePublisher(rt.session, rt.keys.policy_chunk, first_put_wait_s=5.0)
+        pub = MessagePublisher(rt.session, rt.keys.policy_chunk, first_put_wait_s=5.0, stop_event=rt.stop_event)
         rt.set_health("ok", policy="synthetic")
         seq, next_t = 0, time.monotonic()
         end = next_t + seconds
@@ -89,11 +101,15 @@ def run_demo(settings: ZenohSettings, seconds: float) -> int:
     latencies_us = [(t - m.stamp_ns) / 1e3 for m, t in received]
     K, C = stiffness_and_damping(chunk.stiffness[0], chunk.displacement[0])
     end_pose = chunk.poses[-1]
-    print(f"received {len(received)} MotionChunks on {keys.policy_chunk} "
-          f"({len(received) / seconds:.1f} Hz), latency p50 {np.percentile(latencies_us, 50):.0f} us, "
-          f"max {max(latencies_us):.0f} us")
-    print(f"last chunk seq {chunk.seq}: T={chunk.T}, dt={chunk.dt}, reference ends at "
-          f"p={np.round(end_pose[:3], 4).tolist()} q={np.round(end_pose[3:], 4).tolist()}")
+    print(
+        f"received {len(received)} MotionChunks on {keys.policy_chunk} "
+        f"({len(received) / seconds:.1f} Hz), latency p50 {np.percentile(latencies_us, 50):.0f} us, "
+        f"max {max(latencies_us):.0f} us"
+    )
+    print(
+        f"last chunk seq {chunk.seq}: T={chunk.T}, dt={chunk.dt}, reference ends at "
+        f"p={np.round(end_pose[:3], 4).tolist()} q={np.round(end_pose[3:], 4).tolist()}"
+    )
     print("translational stiffness K_p in the TCP frame (soft along the pressing axis z):")
     print(np.array2string(K[3:, 3:], precision=1, suppress_small=True))
     print(f"expected contact force |k d| along z: {K[5, 5] * chunk.displacement[0, 5]:.1f} N")

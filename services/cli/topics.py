@@ -34,8 +34,13 @@ def live_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) ->
             except CodecError:
                 continue
             if h.service in services:
-                services[h.service] = {"state": h.state, "host": h.host, "pid": h.pid,
-                                       "uptime_s": round(h.uptime_s, 1), **h.detail}
+                services[h.service] = {
+                    "state": h.state,
+                    "host": h.host,
+                    "pid": h.pid,
+                    "uptime_s": round(h.uptime_s, 1),
+                    **h.detail,
+                }
     return services
 
 
@@ -66,8 +71,12 @@ def live_keys(session: zenoh.Session, keys: Keys, window_s: float) -> dict[str, 
             kind = decode_envelope(first).get("type", "?")
         except CodecError:
             kind = "(not a compvla message)"
-        out[key] = {"type": kind, "count": count, "rate_hz": round(count / window_s, 1),
-                    "bandwidth_Bps": round(nbytes / window_s)}
+        out[key] = {
+            "type": kind,
+            "count": count,
+            "rate_hz": round(count / window_s, 1),
+            "bandwidth_Bps": round(nbytes / window_s),
+        }
     return out
 
 
@@ -117,8 +126,9 @@ def format_message(payload: bytes, raw: bool, full: bool) -> str:
     return json.dumps(body, default=str, indent=None if full else 2)
 
 
-def cmd_echo(session: zenoh.Session, key: str, count: int, timeout_s: float | None, raw: bool, full: bool,
-             stop: threading.Event) -> int:
+def cmd_echo(
+    session: zenoh.Session, key: str, count: int, timeout_s: float | None, raw: bool, full: bool, stop: threading.Event
+) -> int:
     done = stop
     printed = [0]
 
@@ -178,8 +188,9 @@ class RateMeter:
         return out
 
 
-def cmd_hz(session: zenoh.Session, key: str, window_s: float, duration_s: float | None, as_json: bool,
-           stop: threading.Event) -> int:
+def cmd_hz(
+    session: zenoh.Session, key: str, window_s: float, duration_s: float | None, as_json: bool, stop: threading.Event
+) -> int:
     meter = RateMeter(window_s)
     sub = session.declare_subscriber(key, lambda s: meter.add(time.monotonic_ns(), len(s.payload)))
     start = time.monotonic()
@@ -188,9 +199,12 @@ def cmd_hz(session: zenoh.Session, key: str, window_s: float, duration_s: float 
             if not as_json:
                 s = meter.stats()
                 if "rate_hz" in s:
-                    print(f"{key}: {s['rate_hz']:.2f} Hz  period min {s['period_min_ms']:.2f} max "
-                          f"{s['period_max_ms']:.2f} ms  jitter {s['jitter_std_ms']:.3f} ms  "
-                          f"{s['bandwidth_Bps'] / 1e3:.1f} kB/s  (window {s['count']})", flush=True)
+                    print(
+                        f"{key}: {s['rate_hz']:.2f} Hz  period min {s['period_min_ms']:.2f} max "
+                        f"{s['period_max_ms']:.2f} ms  jitter {s['jitter_std_ms']:.3f} ms  "
+                        f"{s['bandwidth_Bps'] / 1e3:.1f} kB/s  (window {s['count']})",
+                        flush=True,
+                    )
                 else:
                     print(f"{key}: waiting for messages ({s['total']} so far)", flush=True)
             if duration_s is not None and time.monotonic() - start >= duration_s:
@@ -200,4 +214,3 @@ def cmd_hz(session: zenoh.Session, key: str, window_s: float, duration_s: float 
     if as_json:
         print(json.dumps({"key": key, **meter.stats()}))
     return 0
-

@@ -8,7 +8,9 @@ from shared.service import not_available
 
 
 def main(argv: list[str] | None = None) -> int:
-    return not_available("compvla-policy", "CompVLA policy: training and the streaming inference service.", issue=6, argv=argv)
+    return not_available(
+        "compvla-policy", "CompVLA policy: training and the streaming inference service.", issue=6, argv=argv
+    )
 
 
 if __name__ == "__main__":

@@ -17,7 +17,9 @@ def build_parser() -> argparse.ArgumentParser:
         "Clients connect to it with --mode client --connect tcp/HOST:7447.",
         epilog="example: compvla-router --config deploy/zenoh/router.json5",
     )
-    p.add_argument("--config", dest="zenoh_config", metavar="FILE", help="router json5 config (deploy/zenoh/router.json5)")
+    p.add_argument(
+        "--config", dest="zenoh_config", metavar="FILE", help="router json5 config (deploy/zenoh/router.json5)"
+    )
     add_zenoh_arguments(p)
     add_logging_arguments(p)
     p.set_defaults(mode="router")

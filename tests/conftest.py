@@ -1,0 +1,59 @@
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from compvla_test_support import ROOT, free_port
+
+
+@pytest.fixture
+def zenoh_env(monkeypatch):
+    """An isolated loopback zenoh 'network' for one test: its own rendezvous port."""
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPVLA_")}
+    env.update(COMPVLA_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
+    for k in [k for k in os.environ if k.startswith("COMPVLA_")]:
+        monkeypatch.delenv(k)
+    monkeypatch.setenv("COMPVLA_ZENOH_PORT", str(port))
+    return env
+
+
+class Procs:
+    def __init__(self, env):
+        self.env = env
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args, env=None) -> subprocess.Popen:
+        p = subprocess.Popen(
+            list(args),
+            env={**self.env, **(env or {})},
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.procs.append(p)
+        return p
+
+    def python(self, *args, env=None) -> subprocess.Popen:
+        return self.start(sys.executable, *args, env=env)
+
+    def stop_all(self):
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 10
+        for p in self.procs:
+            try:
+                p.communicate(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.communicate()
+
+
+@pytest.fixture
+def procs(zenoh_env):
+    ps = Procs(zenoh_env)
+    yield ps
+    ps.stop_all()

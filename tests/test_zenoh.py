@@ -1,0 +1,173 @@
+"""Zenoh plumbing between real processes on loopback: pub/sub, query, liveliness, shutdown, router."""
+
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from compvla_test_support import PUBLISHER, ROOT, free_port, script, wait_until
+
+from shared.codec import decode, encode
+from shared.keys import Keys
+from shared.messages import CameraFrame, RobotState, ServiceHealth
+from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
+from shared.session import ConfigError, ZenohSettings, session_scope, settings_from_env
+
+
+def test_pubsub_between_processes_drops_bad_payloads(procs):
+    got: list[RobotState] = []
+    errors: list[Exception] = []
+    with session_scope() as s:
+        sub = subscribe(s, Keys.for_robot().robot_state, RobotState, lambda m, _: got.append(m), on_error=errors.append)
+        p = procs.python(PUBLISHER, "--rate", "200", "--count", "40", "--bad-every", "10")
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 0, err
+        assert wait_until(lambda: len(got) + len(errors) >= 40, 5)
+        sub.undeclare()
+    # Every valid message arrived decoded and in order; every garbage one was reported, none raised.
+    assert len(got) == 36 and len(errors) == 4
+    assert [int(m.q[0]) for m in got] == [i for i in range(40) if i % 10 != 9]
+    assert all("malformed" in str(e) for e in errors)
+
+
+def test_query_liveliness_and_clean_sigterm(procs):
+    p = procs.python(PUBLISHER, "--rate", "10", "--seconds", "60", "--service", "svc1")
+    keys = Keys.for_robot()
+    with session_scope() as s:
+
+        def alive():
+            return [str(r.ok.key_expr) for r in s.liveliness().get(keys.key("alive", "*"), timeout=0.5) if r.ok]
+
+        assert wait_until(lambda: keys.alive("svc1") in alive(), 15)
+        replies = [r.ok for r in s.get(keys.health("svc1"), timeout=2.0) if r.ok]
+        health = decode(replies[0].payload.to_bytes(), ServiceHealth)
+        assert health.service == "svc1" and health.state == "ok" and health.pid == p.pid
+        t0 = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=10)
+        # A clean stop: exit code 0, promptly (no zenoh exit hang), token withdrawn.
+        assert p.returncode == 0, err
+        assert time.monotonic() - t0 < 5
+        assert "msg=stopped" in err
+        assert wait_until(lambda: keys.alive("svc1") not in alive(), 5)
+
+
+def test_worker_subscriber_keeps_the_newest_heavy_samples():
+    keys = Keys.for_robot()
+    seen: list[int] = []
+    release = threading.Event()
+
+    def slow(frame: CameraFrame, _sample):
+        release.wait(5)
+        seen.append(frame.stamp_ns)
+
+    with session_scope() as a, session_scope() as b:
+        worker = WorkerSubscriber(b, keys.camera("front"), CameraFrame, slow, capacity=2)
+        pub = MessagePublisher(
+            a, keys.camera("front"), first_put_wait_s=10, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        img = np.zeros((224, 224, 3), np.uint8)
+        for i in range(20):
+            pub.put(CameraFrame(stamp_ns=i, name="front", width=224, height=224, data=img))
+        time.sleep(0.5)
+        release.set()
+        assert wait_until(lambda: 19 in seen, 5)
+        worker.close()
+        pub.close()
+    # The worker was blocked on the first frame; the ring kept only the newest ones meanwhile.
+    assert len(seen) <= 4 and seen[-1] == 19
+    assert worker.received == len(seen)
+
+
+def test_publisher_waits_for_a_subscriber_before_its_first_put(procs):
+    # The subscriber process starts after the publisher declared: the first sample still arrives.
+    keys = Keys.for_robot()
+    with session_scope() as s:
+        pub = MessagePublisher(s, keys.task_status, first_put_wait_s=20)
+        p = procs.start(script("compvla"), "topics", "echo", "task/status", "-n", "1", "--timeout", "20")
+        from shared.messages import TaskStatus
+
+        pub.put(TaskStatus(stamp_ns=1, state="running", task="erase", source="test"))
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 0, err
+        assert '"state": "running"' in out
+
+
+def test_settings_from_env_and_errors(tmp_path):
+    s = settings_from_env(
+        {
+            "COMPVLA_ZENOH_MODE": "client",
+            "COMPVLA_ZENOH_CONNECT": "tcp/10.0.0.2:7447, tcp/10.0.0.3:7447",
+            "COMPVLA_ROBOT": "left",
+        }
+    )
+    assert s.mode == "client" and s.connect == ("tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447")
+    assert s.keys.robot_state == "compvla/left/robot/state"
+    with pytest.raises(ConfigError, match="mode"):
+        ZenohSettings(mode="bogus").to_config()
+    with pytest.raises(ConfigError, match="does not exist"):
+        ZenohSettings(config_file=str(tmp_path / "missing.json5")).to_config()
+    with pytest.raises(ConfigError, match="COMPVLA_ZENOH_PORT"):
+        settings_from_env({"COMPVLA_ZENOH_PORT": "x"})
+    with pytest.raises(ValueError, match="robot name"):
+        Keys.for_robot("a/b")
+    assert Keys.for_robot().resolve("robot/state") == "compvla/fr3/robot/state"
+    assert Keys.for_robot().resolve("compvla/fr3/robot/state") == "compvla/fr3/robot/state"
+
+
+def test_deploy_configs_parse():
+    for path in sorted((ROOT / "deploy" / "zenoh").glob("*.json5")):
+        zenoh.Config.from_file(str(path))
+
+
+def test_router_joins_two_clients(procs, tmp_path):
+    port = free_port()
+    router = procs.start(
+        script("compvla-router"),
+        "--config",
+        str(ROOT / "deploy/zenoh/router.json5"),
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+    )
+    client_env = {
+        "COMPVLA_ZENOH_MODE": "client",
+        "COMPVLA_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}",
+        "COMPVLA_ZENOH_PORT": str(free_port()),
+    }  # nobody at the loopback rendezvous
+    got = []
+    settings = settings_from_env(client_env)
+    with session_scope(settings) as s:
+        sub = subscribe(s, settings.keys.robot_state, RobotState, lambda m, _: got.append(m))
+        p = procs.python(PUBLISHER, "--rate", "50", "--count", "20", env=client_env)
+        out, err = p.communicate(timeout=40)
+        assert p.returncode == 0, err
+        assert wait_until(lambda: len(got) == 20, 5)
+        sub.undeclare()
+        keys = settings.keys
+        assert [r for r in s.liveliness().get(keys.alive("router"), timeout=2.0) if r.ok]
+    router.send_signal(signal.SIGINT)
+    _, err = router.communicate(timeout=10)
+    assert router.returncode == 0, err
+
+
+def test_encode_payload_over_session_is_bytes_exact():
+    # The payload zenoh hands over is exactly what was encoded (no re-framing).
+    with session_scope() as a, session_scope() as b:
+        got = []
+        sub = b.declare_subscriber("compvla/fr3/raw", lambda s: got.append(s.payload.to_bytes()))
+        msg = RobotState(
+            stamp_ns=1,
+            q=np.arange(7.0),
+            dq=np.zeros(7),
+            tau_measured=np.zeros(7),
+            tcp_pose=[0, 0, 0, 1, 0, 0, 0],
+            tcp_twist=np.zeros(6),
+            wrench_tcp=np.zeros(6),
+        )
+        pub = MessagePublisher(a, "compvla/fr3/raw", first_put_wait_s=10)
+        pub.put(msg)
+        assert wait_until(lambda: got, 5)
+        sub.undeclare()
+    assert got[0] == encode(msg)
