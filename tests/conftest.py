@@ -7,9 +7,9 @@ import pytest
 from compvla_test_support import ROOT, free_port
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def zenoh_env(monkeypatch):
-    """An isolated loopback zenoh 'network' for one test: its own rendezvous port."""
+    """Every test gets an isolated loopback zenoh 'network': its own rendezvous port."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("COMPVLA_")}
     env.update(COMPVLA_ZENOH_PORT=str(port), PYTHONUNBUFFERED="1")
