@@ -92,6 +92,27 @@ def pace(period_s: float, n: int):
         next_t += period_s
 
 
+# --- codec alone ----------------------------------------------------------------------------
+def bench_codec(cold_n: int) -> dict:
+    """Decode time of one chunk in a tight loop (warm caches) and after 100 ms asleep (cold),
+    the situation of every 10 Hz message: it shows how much of the paced latency is the
+    machine waking up rather than the transport."""
+    from shared.codec import decode
+
+    payload = encode(make_chunk())
+    t0 = time.perf_counter_ns()
+    for _ in range(2000):
+        decode(payload)
+    warm = (time.perf_counter_ns() - t0) / 2000 / 1e3
+    cold = []
+    for _ in range(cold_n):
+        time.sleep(0.1)
+        t0 = time.perf_counter_ns()
+        decode(payload)
+        cold.append((time.perf_counter_ns() - t0) / 1e3)
+    return {"warm_us": warm, "cold": percentiles(cold)}
+
+
 # --- zenoh ---------------------------------------------------------------------------------
 def zenoh_subscriber(expected: int, timeout_s: float) -> None:
     """Child: decode each chunk in the callback, record latency per phase, print JSON at the end."""
@@ -358,6 +379,8 @@ def main() -> int:
     for name in ("idle", "loaded"):
         show(name, g[name])
     print(f"  payload per chunk: zenoh {z['payload_bytes']} B, gRPC {g['payload_bytes']} B")
+    c = bench_codec(20 if args.quick else 50)
+    print(f"decode of one chunk: {c['warm_us']:.0f} us warm, {c['cold']['p50']:.0f} us (p50) after 100 ms asleep")
     r2 = lambda v: round(v, 1)  # noqa: E731
     result = {
         "paced_p50_us": r2(z["loaded"]["p50"]),
@@ -373,6 +396,8 @@ def main() -> int:
         "grpc_idle_paced_p50_us": r2(g["idle"]["p50"]),
         "grpc_idle_paced_p99_us": r2(g["idle"]["p99"]),
         "ratio_idle_p99_vs_grpc": round(z["idle"]["p99"] / g["idle"]["p99"], 3),
+        "decode_warm_us": r2(c["warm_us"]),
+        "decode_cold_p50_us": r2(c["cold"]["p50"]),
         "zenoh_payload_bytes": z["payload_bytes"],
         "grpc_payload_bytes": g["payload_bytes"],
         "quick": args.quick,
