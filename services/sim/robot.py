@@ -1,0 +1,169 @@
+"""The FR3-like robot interface of the sim: torque commands, gripper, F/T, safety reflex.
+
+Commands are joint torques without gravity (the model's gravcomp adds it), clipped to the FR3
+limits; a non-finite command is refused and the last valid one kept, with the fault
+reported. The F/T reading is compensated for the static load below the sensor (hand,
+fingers, a held tool: like the FR3's configured end-effector load) and expressed in the TCP
+frame as the wrench the robot exerts on its environment, rotation first (torque, force).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from services.sim.model import GRIPPER_MAX_WIDTH, TORQUE_LIMITS, Ids
+from shared import se3
+
+
+@dataclass(frozen=True)
+class SafetyThresholds:
+    """Reflex thresholds of the emulated FR3 safety stop (configurable; FR3-reflex-like defaults)."""
+
+    tcp_force: float = 60.0  # N, external force at the TCP
+    tcp_torque: float = 15.0  # Nm
+    joint_torque: tuple[float, ...] = (40.0, 40.0, 36.0, 36.0, 24.0, 20.0, 16.0)  # Nm, external, per joint
+
+
+@dataclass
+class CommandLog:
+    rejected: int = 0
+    clipped: int = 0
+    faults: list[str] = field(default_factory=list)
+
+
+class RobotInterface:
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, safety: SafetyThresholds) -> None:
+        self.model, self.data, self.ids = model, data, Ids.of(model)
+        self.safety = safety
+        self.tau = np.zeros(7)
+        self.gripper_width = GRIPPER_MAX_WIDTH
+        self.log = CommandLog()
+        self.reflex: str | None = None
+        hand = self.ids.hand_body
+        # Bodies below the sensor: the hand and everything attached to it (fingers, tool).
+        self._load_bodies = np.array([b for b in range(model.nbody) if self._is_below(b, hand)], dtype=int)
+        self._joint_limits = np.array(TORQUE_LIMITS)
+
+    def _is_below(self, body: int, ancestor: int) -> bool:
+        while body > 0:
+            if body == ancestor:
+                return True
+            body = self.model.body_parentid[body]
+        return False
+
+    # --- commands ---------------------------------------------------------------------
+    def command(self, torque: np.ndarray, gripper: float | None = None) -> None:
+        torque = np.asarray(torque, dtype=float)
+        if torque.shape != (7,) or not np.isfinite(torque).all():
+            self.log.rejected += 1
+            reason = "torque_shape" if torque.shape != (7,) else "non_finite_torque"
+            if reason not in self.log.faults:
+                self.log.faults.append(reason)
+        else:
+            clipped = np.clip(torque, -self._joint_limits, self._joint_limits)
+            if np.any(clipped != torque):
+                self.log.clipped += 1
+            self.tau = clipped
+        if gripper is not None and np.isfinite(gripper):
+            self.gripper_width = float(np.clip(gripper, 0.0, GRIPPER_MAX_WIDTH))
+        self.apply()
+
+    def apply(self) -> None:
+        """Write the held command into the model controls (zero-order hold between commands)."""
+        d = self.data
+        d.ctrl[self.ids.arm_act] = 0.0 if self.reflex else self.tau
+        d.ctrl[self.ids.hand_act] = self.gripper_width / GRIPPER_MAX_WIDTH * 255.0
+
+    # --- measurements -----------------------------------------------------------------
+    def tcp_pose(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.data.site_xmat[self.ids.tcp_site].reshape(3, 3)
+        T[:3, 3] = self.data.site_xpos[self.ids.tcp_site]
+        return T
+
+    def tcp_twist(self) -> np.ndarray:
+        """Body twist (omega, v) of the TCP, in the TCP frame."""
+        v = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.ids.tcp_site, v, 1)
+        return v  # MuJoCo's object velocity is (rot, lin): our order already
+
+    def wrench_tcp(self) -> np.ndarray:
+        """Compensated wrench the robot exerts on the environment, at the TCP, in the TCP frame."""
+        m, d, ids = self.model, self.data, self.ids
+        f_s = d.sensordata[ids.ft_force_adr : ids.ft_force_adr + 3]
+        t_s = d.sensordata[ids.ft_torque_adr : ids.ft_torque_adr + 3]
+        R_s = d.site_xmat[ids.ft_site].reshape(3, 3)
+        p_s = d.site_xpos[ids.ft_site]
+        # The sensor reads what the flange applies to the load; the load's weight (and the
+        # moment of its weight about the sensor) must be added back: F_robot = f_s + W.
+        masses = m.body_mass[self._load_bodies]
+        total = float(masses.sum())
+        com = (d.xipos[self._load_bodies] * masses[:, None]).sum(axis=0) / total
+        weight_s = R_s.T @ (total * m.opt.gravity)
+        r_s = R_s.T @ (com - p_s)
+        wrench_s = np.concatenate([t_s + se3.cross(r_s, weight_s), f_s + weight_s])
+        T_s_tcp = se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose()
+        return se3.adjoint(T_s_tcp).T @ wrench_s
+
+    def external_joint_torque(self) -> np.ndarray:
+        """Joint torques caused by contacts and limits (what the FR3's collision detection sees)."""
+        return self.data.qfrc_constraint[self.ids.arm_dof].copy()
+
+    def measured_torque(self) -> np.ndarray:
+        """Link-side joint torque as the FR3 reports it: command + gravity."""
+        d = self.data
+        return d.actuator_force[self.ids.arm_act] + d.qfrc_gravcomp[self.ids.arm_dof]
+
+    def measured_gripper_width(self) -> float:
+        return float(self.data.qpos[self.ids.finger_qpos].sum())
+
+    def check_reflex(self) -> str | None:
+        """The emulated safety stop: latches, and from then on the arm gets no torque."""
+        if self.reflex:
+            return self.reflex
+        if self.data.nefc == 0:  # no contact and no limit active: nothing external acts on the arm
+            return None
+        w = self.wrench_tcp()
+        if np.linalg.norm(w[3:]) > self.safety.tcp_force:
+            self.reflex = f"tcp force {np.linalg.norm(w[3:]):.1f} N > {self.safety.tcp_force:g} N"
+        elif np.linalg.norm(w[:3]) > self.safety.tcp_torque:
+            self.reflex = f"tcp torque {np.linalg.norm(w[:3]):.1f} Nm > {self.safety.tcp_torque:g} Nm"
+        else:
+            ext = np.abs(self.external_joint_torque())
+            over = np.nonzero(ext > np.asarray(self.safety.joint_torque))[0]
+            if len(over):
+                j = int(over[0])
+                self.reflex = f"joint {j + 1} external torque {ext[j]:.1f} Nm > {self.safety.joint_torque[j]:g} Nm"
+        return self.reflex
+
+    # --- reset helpers ----------------------------------------------------------------
+    def solve_ik(self, target: np.ndarray, seed: np.ndarray, iters: int = 200) -> np.ndarray:
+        """Damped least-squares IK of the TCP (reset only: placing the arm, not controlling it)."""
+        m, d, ids = self.model, self.data, self.ids
+        q = seed.copy()
+        jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        lo = m.jnt_range[[m.joint(f"fr3_joint{i}").id for i in range(1, 8)], 0]
+        hi = m.jnt_range[[m.joint(f"fr3_joint{i}").id for i in range(1, 8)], 1]
+        for _ in range(iters):
+            d.qpos[ids.arm_qpos] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            T = self.tcp_pose()
+            err = np.concatenate([T[:3, :3] @ se3.log_so3(T[:3, :3].T @ target[:3, :3]), target[:3, 3] - T[:3, 3]])
+            if np.linalg.norm(err) < 1e-6:
+                break
+            mujoco.mj_jacSite(m, d, jacp, jacr, ids.tcp_site)
+            J = np.vstack([jacr[:, ids.arm_dof], jacp[:, ids.arm_dof]])
+            dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+            q = np.clip(q + dq, lo + 1e-3, hi - 1e-3)
+        return q
+
+
+def _pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = p
+    return T

@@ -1,0 +1,13 @@
+"""The paper's tasks (Section 5.1). Each one builds its objects, places the arm, scores the episode."""
+
+from services.sim.tasks.base import Task
+from services.sim.tasks.erase import EraseTask
+
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (EraseTask,)}
+
+
+def task_class(name: str) -> type[Task]:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(sorted(TASKS))}") from None

@@ -1,0 +1,144 @@
+"""The MuJoCo sim in process: torque interface, gravity compensation, F/T, safety stop, erase task."""
+
+import os
+
+import numpy as np
+import pytest
+from sim_scripts import ScriptedArm
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from services.sim.env import SimEnv  # noqa: E402
+from services.sim.model import TORQUE_LIMITS  # noqa: E402
+
+DOWN = np.array([0.0, 0.0, -1.0])
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = SimEnv("erase", seed=3)
+    yield e
+    e.close()
+
+
+def test_zero_torque_holds_the_arm_within_1mm_for_2s(env):
+    env.reset("erase", seed=5)
+    p0 = env.robot.tcp_pose()[:3, 3].copy()
+    for _ in range(2000):
+        env.step(np.zeros(7))
+    assert np.linalg.norm(env.robot.tcp_pose()[:3, 3] - p0) < 1e-3
+    assert env.time_s == pytest.approx(2.0)
+
+
+def test_ft_reads_zero_in_free_space_and_the_pressing_force_in_contact(env):
+    env.reset("erase", seed=3)
+    arm, task = ScriptedArm(env), env.task
+    T0 = env.robot.tcp_pose()
+    R, p = T0[:3, :3], T0[:3, 3].copy()
+    arm.hold(p, R, 0.3)
+    assert np.linalg.norm(env.state().wrench_tcp) < 0.2  # compensated: the hand and eraser weigh ~8 N
+    contact_z = task.board_top + 0.01
+    arm.move(p, [p[0], p[1], contact_z + 0.005], R, 1.0)
+    for i in range(1500):  # pure force along z (no z spring), ramped in: 10 N onto the board
+        z = env.robot.tcp_pose()[2, 3]
+        env.step(arm.torque([p[0], p[1], z], R, DOWN * 10.0 * min(1.0, (i + 1) / 500)))
+    w = env.state().wrench_tcp
+    # The TCP z axis points down: the robot pushes along +z of the TCP frame.
+    assert w[5] == pytest.approx(10.0, rel=0.1)
+    assert np.linalg.norm(w[3:5]) < 1.0
+    assert task.contact_force == pytest.approx(10.0, rel=0.1)
+
+
+def press_and_sweep(env, force, height=0.0, seconds=5.0):
+    arm, task = ScriptedArm(env), env.task
+    T0 = env.robot.tcp_pose()
+    R, p = T0[:3, :3], T0[:3, 3].copy()
+    z = task.board_top + 0.01 + height
+    arm.move(p, [p[0], p[1], z + 0.01], R, 1.0)
+    arm.move([p[0], p[1], z + 0.01], [p[0], p[1], z], R, 1.0)
+    for i in range(500):
+        env.step(arm.torque([p[0], p[1], z], R, DOWN * force * (i + 1) / 500))
+        if env.status().state != "running":
+            return
+    arm.move([p[0], p[1], z], [task.cells[:, 0].max() + 0.04, p[1], z], R, seconds, force=DOWN * force)
+
+
+def test_erase_succeeds_with_a_firm_wipe(env):
+    env.reset("erase", seed=4)
+    press_and_sweep(env, force=10.0)
+    st = env.status()
+    assert st.state == "succeeded" and st.metric == 1.0 and st.task == "erase"
+    assert st.instruction == "erase the whiteboard"
+
+
+def test_erase_hovering_erases_nothing_and_times_out(env):
+    env.reset("erase", seed=4)
+    env.task.time_limit_s = 6.0
+    press_and_sweep(env, force=0.0, height=0.005)
+    for _ in range(2000):
+        env.step()
+        if env.status().state != "running":
+            break
+    st = env.status()
+    assert st.state == "failed" and st.reason == "timeout" and st.metric == 0.0
+    assert not env.task.wiped.any()
+
+
+def test_erase_pressing_too_hard_trips_the_safety_stop(env):
+    env.reset("erase", seed=4)
+    press_and_sweep(env, force=80.0)
+    st = env.status()
+    assert st.state == "failed" and st.reason.startswith("safety_stop")
+    assert env.state().mode == "safety_stop"
+    assert np.all(env.data.ctrl[env.robot.ids.arm_act] == 0.0)  # no torque after the stop
+
+
+def test_lockstep_is_deterministic():
+    rng = np.random.default_rng(0)
+    torques = rng.normal(scale=2.0, size=(300, 7))
+    runs = []
+    for _ in range(2):
+        e = SimEnv("erase", seed=11)
+        for tau in torques:
+            e.step(tau, 0.04)
+        runs.append((e.data.qpos.copy(), e.data.qvel.copy(), e.state().wrench_tcp))
+        e.close()
+    for a, b in zip(runs[0], runs[1], strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_bad_torque_commands_keep_the_last_valid_one(env):
+    env.reset("erase", seed=1)
+    env.step(np.full(7, 1.0))
+    env.step(np.array([np.nan] * 7))
+    assert np.array_equal(env.robot.tau, np.full(7, 1.0))
+    assert "non_finite_torque" in env.robot.log.faults and env.robot.log.rejected == 1
+    env.step(np.ones(3))
+    assert "torque_shape" in env.robot.log.faults
+    env.step(np.full(7, 500.0))
+    assert np.array_equal(env.robot.tau, TORQUE_LIMITS) and env.robot.log.clipped == 1
+
+
+def test_gripper_width_is_clipped_and_followed(env):
+    env.reset("erase", seed=1)
+    env.step(None, 0.2)
+    assert env.robot.gripper_width == 0.08
+
+
+def test_unknown_task_names_the_valid_ones():
+    with pytest.raises(ValueError, match="unknown task 'wipe'; valid tasks: erase"):
+        SimEnv("wipe")
+    with pytest.raises(ValueError, match="unknown camera"):
+        SimEnv("erase", cameras=("top",))
+
+
+def test_cameras_render_at_their_rate(env):
+    env.reset("erase", seed=2)
+    frames = []
+    for _ in range(1000):
+        env.step()
+        frames += env.frames_due()
+    names = [f.name for f in frames]
+    assert {n: names.count(n) for n in set(names)} == {"front": 10, "side": 10, "wrist": 10}
+    f = frames[0]
+    assert f.data.shape == (224, 224, 3) and f.data.dtype == np.uint8 and f.data.std() > 5  # not blank
