@@ -217,6 +217,18 @@ class TaskStatus(Message):
     source: str = Field(default="", max_length=256)
 
 
+class JointTorqueCommand(Message):
+    """Joint torques without gravity (Nm, FR3 joints 1..7) and a gripper width (m), for the sim
+    (`…/sim/command`, and the request of the lockstep exchange `…/sim/step`).
+    `steps` physics steps of 1 ms are taken per command in lockstep (ignored in realtime)."""
+
+    stamp_ns: int = Field(ge=0)
+    seq: int = Field(default=0, ge=0)
+    tau: Array("<f8", 7)
+    gripper: float | None = Field(default=None, ge=0.0, le=0.2)
+    steps: int = Field(default=1, ge=1, le=1000)
+
+
 class ServiceHealth(Message):
     """Answer of a service's health queryable (`…/health/<service>`)."""
 
@@ -238,6 +250,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         ControllerStatus,
         TaskCommand,
         TaskStatus,
+        JointTorqueCommand,
         ServiceHealth,
     )
 }

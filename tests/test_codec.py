@@ -11,6 +11,7 @@ from shared.messages import (
     MESSAGE_TYPES,
     CameraFrame,
     ControllerStatus,
+    JointTorqueCommand,
     MotionChunk,
     RobotState,
     ServiceHealth,
@@ -71,6 +72,7 @@ def examples():
         TaskCommand(stamp_ns=1, command="start", task="erase", instruction="erase the whiteboard", seed=3),
         TaskStatus(stamp_ns=2, task="erase", state="running", metric=0.25, source="sim"),
         ServiceHealth(stamp_ns=3, service="sim", state="ok", detail={"task": "erase", "rate": 1.5}),
+        JointTorqueCommand(stamp_ns=4, seq=2, tau=np.arange(7.0), gripper=0.04, steps=5),
     ]
 
 

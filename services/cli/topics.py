@@ -18,6 +18,17 @@ from shared.messages import ServiceHealth
 from shared.pubsub import WorkerSubscriber
 
 
+def wait_connected(session: zenoh.Session, timeout_s: float = 2.0) -> bool:
+    """Wait until the session has a peer or router: a query sent before that reaches nobody."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        info = session.info
+        if list(info.peers_zid()) or list(info.routers_zid()):
+            return True
+        time.sleep(0.02)
+    return False
+
+
 # --- list ----------------------------------------------------------------------------------
 def live_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> dict[str, dict]:
     """Services with a liveliness token under the prefix, with their health answer if any."""
@@ -81,6 +92,7 @@ def live_keys(session: zenoh.Session, keys: Keys, window_s: float) -> dict[str, 
 
 
 def cmd_list(session: zenoh.Session, keys: Keys, window_s: float, as_json: bool) -> int:
+    wait_connected(session)
     services = live_services(session, keys)
     topics = live_keys(session, keys, window_s)
     if as_json:

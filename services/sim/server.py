@@ -1,0 +1,217 @@
+"""The sim as a zenoh service.
+
+Published: RobotState on `…/robot/state` (default 100 Hz of sim time), CameraFrame on
+`…/camera/<name>` (default 10 Hz), TaskStatus on `…/task/status` (on change and at 1 Hz).
+Subscribed: JointTorqueCommand on `…/sim/command`. Queries: `…/sim/step` (lockstep exchange:
+a JointTorqueCommand in, the RobotState after its steps out), `…/sim/reset` (a TaskCommand
+with task and seed in, TaskStatus out), `…/sim/status`.
+
+Clocks: `lockstep` advances physics only per command (deterministic, as fast as the caller);
+`realtime` steps at 1 kHz paced to wall time, holding the last torque command (zero-order
+hold), like a real robot; its camera frames render in their own thread from a snapshot so
+that rendering never stalls the physics.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import queue
+import threading
+import time
+
+import mujoco
+import numpy as np
+import zenoh
+
+from services.sim.env import SimEnv
+from shared.codec import CodecError, decode, encode
+from shared.messages import JointTorqueCommand, TaskCommand
+from shared.pubsub import MessagePublisher, subscribe
+from shared.service import ServiceRuntime
+
+log = logging.getLogger("compvla.sim")
+MAX_CATCH_UP_STEPS = 20  # realtime: beyond this the sim drops time instead of racing to catch up
+
+
+class SimServer:
+    def __init__(self, env: SimEnv, rt: ServiceRuntime, clock: str = "lockstep", state_hz: float = 100.0) -> None:
+        if clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be lockstep or realtime, got {clock!r}")
+        self.env, self.rt, self.clock = env, rt, clock
+        self.keys = rt.keys
+        self.work: queue.Queue = queue.Queue()
+        s = rt.session
+        self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True)
+        self.status_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
+        self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in env.cameras}
+        self.state_every = max(1, int(round(1.0 / (state_hz * env.model.opt.timestep))))
+        self._pending: tuple[np.ndarray, float | None] | None = None
+        self._last_status: tuple | None = None
+        self._next_status_wall = 0.0
+        self.overruns = 0
+        self.commands = 0
+        self._sub = subscribe(s, self.keys.sim("command"), JointTorqueCommand, self._on_command)
+        self._queryables = [
+            s.declare_queryable(self.keys.sim("step"), self._on_step_query),
+            s.declare_queryable(self.keys.sim("reset"), self._on_reset_query),
+            s.declare_queryable(self.keys.sim("status"), self._on_status_query),
+        ]
+        self._frame_request = threading.Event()
+        self._snapshot: mujoco.MjData | None = None
+        self._render_env: SimEnv | None = None
+
+    # --- inputs: zenoh callbacks stay tiny and hand work to the physics thread -------------
+    # (one thread owns the env: MuJoCo's GL contexts are bound to the thread that made them)
+    def _on_command(self, cmd: JointTorqueCommand, _sample: zenoh.Sample) -> None:
+        self.commands += 1
+        if self.clock == "realtime":
+            self._pending = (cmd.tau, cmd.gripper)  # picked up by the next 1 ms step
+        else:
+            self.work.put(("command", cmd, None))
+
+    def _on_step_query(self, query: zenoh.Query) -> None:
+        if self.clock != "lockstep":
+            return query.reply_err(b"sim/step needs --clock lockstep")
+        try:
+            cmd = decode(query.payload.to_bytes() if query.payload else b"", JointTorqueCommand)
+        except CodecError as exc:
+            return query.reply_err(str(exc).encode())
+        self.work.put(("step", cmd, query))
+
+    def _on_reset_query(self, query: zenoh.Query) -> None:
+        try:
+            cmd = decode(query.payload.to_bytes(), TaskCommand) if query.payload else None
+        except CodecError as exc:
+            return query.reply_err(str(exc).encode())
+        self.work.put(("reset", cmd, query))
+
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        self.work.put(("status", None, query))
+
+    def _do(self, kind: str, cmd, query: zenoh.Query | None) -> None:
+        """Runs on the physics thread."""
+        if kind == "command":
+            self._advance(cmd)
+        elif kind == "step":
+            self._advance(cmd)
+            query.reply(query.key_expr, encode(self.env.state()))
+        elif kind == "status":
+            query.reply(query.key_expr, encode(self.env.status()))
+        elif kind == "reset":
+            try:
+                self.env.reset(
+                    (cmd.task or None) if cmd else None, cmd.seed if cmd else None, task_id=cmd.task_id if cmd else ""
+                )
+            except ValueError as exc:
+                query.reply_err(str(exc).encode())
+                return
+            status = self.env.status()
+            log.info("reset", extra={"task": status.task, "seed": self.env.seed})
+            self.rt.set_health("ok", task=status.task, seed=self.env.seed)
+            query.reply(query.key_expr, encode(status))
+            self._publish_status(force=True)
+
+    def _drain(self, timeout_s: float | None) -> None:
+        try:
+            item = self.work.get(timeout=timeout_s) if timeout_s else self.work.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            try:
+                self._do(*item)
+            except Exception:  # a bad request must not stop the sim
+                log.exception("request failed", extra={"kind": item[0]})
+            try:
+                item = self.work.get_nowait()
+            except queue.Empty:
+                return
+
+    # --- stepping -------------------------------------------------------------------------
+    def _advance(self, cmd: JointTorqueCommand) -> None:
+        for i in range(cmd.steps):
+            self.env.step(cmd.tau if i == 0 else None, cmd.gripper if i == 0 else None)
+            self._after_step(render_inline=True)
+
+    def _after_step(self, render_inline: bool) -> None:
+        env = self.env
+        if env.steps % self.state_every == 0:
+            self.state_pub.put(env.state())
+        if render_inline:
+            for frame in env.frames_due():
+                self.camera_pubs[frame.name].put(frame)
+        elif env.steps >= env._next_frame_step:
+            env._next_frame_step = env.steps + max(1, int(round(1.0 / (env.camera_hz * env.model.opt.timestep))))
+            self._snapshot = copy.copy(env.data)  # MjData copies deeply; the render thread owns it
+            self._frame_request.set()
+        self._publish_status()
+
+    def _publish_status(self, force: bool = False) -> None:
+        status = self.env.status()
+        key = (status.task_id, status.state, round(status.metric, 4), status.reason)
+        now = time.monotonic()
+        if force or key != self._last_status or now >= self._next_status_wall:
+            self._last_status = key
+            self._next_status_wall = now + 1.0
+            self.status_pub.put(status)
+
+    def _render_loop(self) -> None:
+        while not self.rt.stop_event.is_set():
+            if not self._frame_request.wait(0.1):
+                continue
+            self._frame_request.clear()
+            data = self._snapshot
+            if data is None:
+                continue
+            if self._render_env is None or self._render_env.model is not self.env.model:
+                if self._render_env is not None:
+                    self._render_env.close()
+                self._render_env = copy.copy(self.env)  # shares the model; its own renderer, in this thread
+                self._render_env._renderer = None
+            renderer_env = self._render_env
+            renderer_env.data = data
+            for cam in self.env.cameras:
+                self.camera_pubs[cam].put(renderer_env.render(cam))
+        if self._render_env is not None:
+            self._render_env.close()  # GL contexts belong to the thread that made them
+
+    def run(self) -> None:
+        """Serve until the runtime is asked to stop."""
+        log.info("serving", extra={"clock": self.clock, "task": self.env.task.name, "seed": self.env.seed})
+        self.rt.set_health("ok", task=self.env.task.name, clock=self.clock)
+        self._publish_status(force=True)
+        self.state_pub.put(self.env.state())
+        if self.clock == "lockstep":
+            while not self.rt.stop_event.is_set():
+                self._drain(timeout_s=0.2)
+                self._publish_status()
+            return
+        renderer = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
+        renderer.start()
+        dt = self.env.model.opt.timestep
+        next_t = time.monotonic()
+        while not self.rt.stop_event.is_set():
+            now = time.monotonic()
+            if now < next_t:
+                time.sleep(next_t - now)
+                continue
+            behind = int((now - next_t) / dt)
+            if behind > MAX_CATCH_UP_STEPS:
+                self.overruns += behind
+                next_t = now  # drop the lost time rather than run faster than real time
+            if not self.work.empty():
+                self._drain(timeout_s=None)
+            pending, self._pending = self._pending, None
+            if pending is not None:
+                self.env.step(*pending)
+            else:
+                self.env.step()
+            self._after_step(render_inline=False)
+            next_t += dt
+        renderer.join(1.0)
+
+    def close(self) -> None:
+        for q in self._queryables:
+            q.undeclare()
+        self._sub.undeclare()
+        self.env.close()
