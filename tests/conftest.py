@@ -1,10 +1,14 @@
 import os
-import subprocess
-import sys
-import time
 
-import pytest
-from compvla_test_support import ROOT, free_port
+# MuJoCo picks its GL backend when first imported: headless EGL for every test.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import pytest  # noqa: E402
+from compvla_test_support import ROOT, free_port  # noqa: E402
 
 
 @pytest.fixture(autouse=True)

@@ -1,15 +1,11 @@
 """The MuJoCo sim in process: torque interface, gravity compensation, F/T, safety stop, erase task."""
 
-import os
-
 import numpy as np
 import pytest
 from sim_scripts import ScriptedArm
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from services.sim.env import SimEnv  # noqa: E402
-from services.sim.model import TORQUE_LIMITS  # noqa: E402
+from services.sim.env import SimEnv
+from services.sim.model import TORQUE_LIMITS
 
 DOWN = np.array([0.0, 0.0, -1.0])
 
@@ -126,7 +122,7 @@ def test_gripper_width_is_clipped_and_followed(env):
 
 
 def test_unknown_task_names_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown task 'wipe'; valid tasks: erase"):
+    with pytest.raises(ValueError, match="unknown task 'wipe'; valid tasks: erase, pivot"):
         SimEnv("wipe")
     with pytest.raises(ValueError, match="unknown camera"):
         SimEnv("erase", cameras=("top",))

@@ -2,8 +2,9 @@
 
 from services.sim.tasks.base import Task
 from services.sim.tasks.erase import EraseTask
+from services.sim.tasks.pivot import PivotTask
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (EraseTask,)}
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (EraseTask, PivotTask)}
 
 
 def task_class(name: str) -> type[Task]:
