@@ -145,6 +145,28 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return Ad
 
 
+# Ad applied to a twist without forming the 6x6 matrix: at 1 kHz building Ad_T costs more than
+# the action itself, Ad_(R, p) V = (R w, p x R w + R v) for V = (w, v).
+def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Ad_T V for T = (R, p): a body twist at T's child frame, expressed in its parent frame."""
+    RwRv = R @ V.reshape(2, 3).T  # columns R w, R v
+    out = np.empty(6)
+    out[:3] = RwRv[:, 0]
+    out[3:] = RwRv[:, 1] + cross(p, RwRv[:, 0])
+    return out
+
+
+def adjoint_inv_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Ad_{T^-1} V for T = (R, p): (R^T w, R^T (v - p x w)), with no inverse formed."""
+    w = V[:3]
+    M = np.empty((3, 2))
+    M[:, 0] = w
+    M[:, 1] = V[3:] - cross(p, w)
+    out = np.empty(6)
+    out.reshape(2, 3).T[:] = R.T @ M
+    return out
+
+
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) -> rotation matrix. The input is normalised first."""
     w, x, y, z = (float(c) for c in q[:4])

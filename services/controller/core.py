@@ -1,0 +1,67 @@
+"""One controller tick, backend-independent: kinematics -> scheduler -> safety -> GIC -> safety.
+
+Backends own the clock and the I/O; they call `offer_chunk` when a chunk arrives and `step`
+once per tick with the measured joint state, and send the returned torque and gripper width.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.messages import MotionChunk
+
+from .gic import GICController, GICGains
+from .kinematics import FR3Kinematics
+from .safety import SafetyLayer, SafetyLimits, validate_chunk
+from .scheduler import DEFAULT_BLEND_S, ChunkScheduler, Reference
+
+
+@dataclass(slots=True)
+class TickOutput:
+    tau: np.ndarray  # (7,) joint torque to command, Nm (gravity excluded)
+    gripper: float  # commanded gripper width, m
+    mode: str  # "hold" | "tracking" | "fault"
+    reference: Reference | None  # what the law tracked (None when faulted)
+    wrench: np.ndarray  # (6,) law's TCP-frame wrench (torque, force) before the torque limits
+
+
+class EdgeController:
+    """The control core the backends share. Not thread-safe: call it from the loop's thread."""
+
+    def __init__(
+        self,
+        kinematics: FR3Kinematics | None = None,
+        gains: GICGains | None = None,
+        limits: SafetyLimits | None = None,
+        blend_s: float = DEFAULT_BLEND_S,
+    ):
+        self.kinematics = kinematics or FR3Kinematics()
+        self.law = GICController(gains)
+        self.safety = SafetyLayer(limits)
+        self.scheduler = ChunkScheduler(blend_s)
+        self.last_reference: Reference | None = None
+        self.last_rejection = ""
+
+    def offer_chunk(self, chunk: MotionChunk, now_ns: int) -> str | None:
+        """Validate and schedule a chunk; None when accepted, else the reason (also in last_rejection)."""
+        reason = validate_chunk(chunk, now_ns, self.safety.limits)
+        if reason is None:
+            reason = self.scheduler.offer(chunk, now_ns, current=self.last_reference)
+        if reason is not None:
+            self.last_rejection = reason
+        return reason
+
+    def step(self, q, dq, t_ns: int) -> TickOutput:
+        kin = self.kinematics.update(q, dq)
+        ref = self.scheduler.sample(t_ns)
+        ref = self.safety.reference(ref, kin.q, kin.dq, kin.T, t_ns)
+        if ref is None:
+            tau, wrench = None, np.zeros(6)
+        else:
+            tau, wrench, _ = self.law.compute_torque(kin, ref)
+        self.last_reference = ref
+        tau = self.safety.command(tau, kin.dq, t_ns)
+        gripper = ref.gripper if ref is not None else self.safety.hold_gripper
+        return TickOutput(tau, gripper, self.safety.mode, ref, wrench)

@@ -1,0 +1,21 @@
+"""FR3 constants the controller needs without loading a model (safety limits, default posture).
+
+Values are those of franky-sim's `fr3.urdf` (a test checks them against the URDF pinocchio loads).
+Note the MuJoCo model (fr3.xml) and Franka's FR3 datasheet use tighter joint ranges on joints
+1, 2, 4, 6 and 7; `safety.SafetyLimits` takes these URDF values by default.
+"""
+
+from __future__ import annotations
+
+import math
+
+JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
+Q_MIN = (-2.9007, -1.8361, -2.9007, -3.077, -2.8763, 0.4398, -3.0508)  # rad
+Q_MAX = (2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508)  # rad
+DQ_MAX = (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26)  # rad/s
+TAU_MAX = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Nm
+# Reflected rotor inertia per joint (kg m^2), as franky-sim's fr3.xml models it. The URDF has
+# none, which leaves joint 7 with about 1e-3 kg m^2 and a badly scaled M^-1.
+ARMATURE = (0.195, 0.195, 0.195, 0.195, 0.074, 0.074, 0.074)
+# A well-conditioned configuration: TCP pointing down, about 0.31 m in front of and 0.49 m above the base.
+HOME_Q = (0.0, -math.pi / 4, 0.0, -3.0 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)

@@ -1,0 +1,300 @@
+"""Per-tick safety layer: chunk validation, reference bounds, hold, faults, torque limits.
+
+It wraps the law on both sides. Before: the reference's k and d are clamped and smoothed and
+the implied force |k d| is bounded; with no valid reference it holds the current pose. After:
+the torque is saturated and rate-limited to what the FCI accepts (1000 Nm/s, 1 Nm per 1 ms
+tick), so no path through here (switch, hold, fault, bad input) can make the command jump.
+
+Faults (non-finite state, joint-limit proximity, joint speed, tracking error, an error the
+backend reports) latch until `reset`. A faulted controller stops commanding motion: it ramps,
+at the rate limit, to pure joint damping -D dq, which brings a moving arm to rest and is zero
+torque at rest (the robot compensates gravity). It does not hold a Cartesian pose, because a
+fault means the state or the reference is not to be trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared import se3
+from shared.messages import QUAT_NORM_TOL, MotionChunk
+
+from .fr3_spec import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
+from .scheduler import Reference
+
+
+def _vec(*values: float) -> np.ndarray:
+    return np.array(values, dtype=float)
+
+
+@dataclass
+class SafetyLimits:
+    """Bounds for the FR3 (SI units; 6-vectors rotation first)."""
+
+    k_min: np.ndarray = field(default_factory=lambda: _vec(1, 1, 1, 10, 10, 10))  # Nm/rad, N/m
+    k_max: np.ndarray = field(default_factory=lambda: _vec(300, 300, 300, 3000, 3000, 3000))
+    d_rot_max: float = 0.5  # rad, |d_R|
+    d_pos_max: float = 0.1  # m, |d_p|
+    moment_max: float = 10.0  # Nm, |K_R d_R|
+    force_max: float = 40.0  # N, |K_p d_p|
+    gripper_min: float = 0.0  # m
+    gripper_max: float = 0.08  # m
+    tau_max: np.ndarray = field(default_factory=lambda: np.array(TAU_MAX))  # Nm per joint
+    tau_rate: float = 1000.0  # Nm/s per joint (FCI limit)
+    dt_nominal: float = 1e-3  # s, first tick
+    dt_max: float = 5e-3  # s: a late tick may step at most this much worth of torque rate
+    stiffness_tau_s: float = 0.02  # s, first-order filter on k and d
+    hold_stiffness: np.ndarray = field(default_factory=lambda: _vec(30, 30, 30, 500, 500, 500))
+    hold_ramp_s: float = 0.2  # s, blend from the last command into the hold law
+    tracking_pos_max: float = 0.15  # m, |p - p_d| before a fault
+    tracking_rot_max: float = 0.8  # rad, |Log(R_d^T R)| before a fault
+    q_min: np.ndarray = field(default_factory=lambda: np.array(Q_MIN))
+    q_max: np.ndarray = field(default_factory=lambda: np.array(Q_MAX))
+    q_margin: float = 0.03  # rad: closer than this to a joint limit is a fault
+    dq_max: np.ndarray = field(default_factory=lambda: np.array(DQ_MAX))  # rad/s
+    fault_damping: np.ndarray = field(default_factory=lambda: _vec(5, 5, 5, 5, 2, 2, 2))  # Nm s/rad
+    chunk_future_max_s: float = 0.5  # s: obs_stamp further ahead than this is a clock problem
+
+
+def validate_chunk(chunk: object, now_ns: int, limits: SafetyLimits | None = None) -> str | None:
+    """None when the chunk may be scheduled, else the reason to reject it.
+
+    The codec already rejects malformed messages; this guards chunks built in-process too (a
+    pydantic `model_construct` skips validation) and adds the checks that need the clock.
+    """
+    limits = limits or SafetyLimits()
+    if not isinstance(chunk, MotionChunk):
+        return f"not a MotionChunk: {type(chunk).__name__}"
+    T = chunk.T
+    if not (isinstance(T, int) and T >= 1):
+        return f"invalid horizon T={T!r}"
+    if not (isinstance(chunk.dt, float | int) and math.isfinite(chunk.dt) and chunk.dt > 0.0):
+        return f"invalid dt={chunk.dt!r}"
+    shapes = {
+        "start_pose": (7,),
+        "twists": (T, 6),
+        "poses": (T, 7),
+        "gripper": (T,),
+        "stiffness": (T, 6),
+        "displacement": (T, 6),
+    }
+    for name, shape in shapes.items():
+        arr = getattr(chunk, name)
+        if not isinstance(arr, np.ndarray) or arr.shape != shape:
+            return f"{name}: shape {getattr(arr, 'shape', None)}, expected {shape}"
+        if arr.dtype.kind != "f" or not np.isfinite(arr).all():
+            return f"{name}: not finite"
+    for name, q in (("start_pose", chunk.start_pose[None, 3:7]), ("poses", chunk.poses[:, 3:7])):
+        if np.abs(np.sqrt((q * q).sum(axis=1)) - 1.0).max() > QUAT_NORM_TOL:
+            return f"{name}: quaternion not unit"
+    if (chunk.stiffness < 0.0).any():
+        return "stiffness: negative"
+    end_ns = chunk.obs_stamp_ns + T * chunk.dt * 1e9
+    if now_ns > end_ns:
+        return f"stale: horizon ended {(now_ns - end_ns) / 1e6:.1f} ms ago"
+    if chunk.obs_stamp_ns - now_ns > limits.chunk_future_max_s * 1e9:
+        return f"obs_stamp {(chunk.obs_stamp_ns - now_ns) / 1e6:.1f} ms in the future (clock skew?)"
+    return None
+
+
+def _norm3(v: np.ndarray) -> float:
+    return math.sqrt(float(v[0]) ** 2 + float(v[1]) ** 2 + float(v[2]) ** 2)
+
+
+class SafetyLayer:
+    """Stateful per-tick guard. Per tick: `reference` before the law, `command` after it.
+
+    `mode` is "idle" before the first tick, then "hold", "tracking" or "fault"; `clamps` counts
+    ticks on which each kind of clamp acted; `faults` lists the latched fault reasons. The limits
+    are read at construction (some are folded into precomputed thresholds).
+    """
+
+    def __init__(self, limits: SafetyLimits | None = None):
+        self.limits = L = limits or SafetyLimits()
+        # Joint-limit check as one comparison: |q - mid| > half, with the margin folded in.
+        self._q_mid = 0.5 * (L.q_max + L.q_min)
+        self._q_half = 0.5 * (L.q_max - L.q_min) - L.q_margin
+        self._inv_tau_max = 1.0 / L.tau_max
+        self._cos_rot_max = math.cos(L.tracking_rot_max)
+        self.mode = "idle"
+        self.clamps: Counter[str] = Counter()
+        self.faults: list[str] = []
+        self.tau = np.zeros(7)  # last commanded torque
+        self.hold_reference: Reference | None = None
+        self._k: np.ndarray | None = None  # filtered stiffness
+        self._d: np.ndarray | None = None  # filtered displacement
+        self._gripper = 0.0
+        self._t_ns: int | None = None
+        self._dt = self.limits.dt_nominal
+        self._ramp_start_ns = 0
+        self._ramp_from = np.zeros(7)
+
+    @property
+    def faulted(self) -> bool:
+        return bool(self.faults)
+
+    @property
+    def hold_gripper(self) -> float:
+        """The last commanded gripper width (kept while holding or faulted)."""
+        return self._gripper
+
+    def fault(self, reason: str) -> None:
+        """Latch a fault (also for errors the backend reports, e.g. a robot reflex)."""
+        if reason not in self.faults:
+            self.faults.append(reason)
+        self.mode = "fault"
+
+    def reset(self) -> None:
+        """Clear latched faults; the next tick with no chunk re-enters hold from the last command."""
+        self.faults.clear()
+        self.mode = "idle"
+        self.hold_reference = None
+
+    # -- before the law --------------------------------------------------------------------
+
+    def reference(
+        self, ref: Reference | None, q: np.ndarray, dq: np.ndarray, T: np.ndarray, t_ns: int
+    ) -> Reference | None:
+        """The reference the law should track this tick, or None when faulted.
+
+        `ref` is the scheduler's sample (None: no valid chunk -> hold the current pose T).
+        """
+        L = self.limits
+        self._dt = L.dt_nominal if self._t_ns is None else min(max((t_ns - self._t_ns) * 1e-9, 0.0), L.dt_max)
+        self._t_ns = t_ns
+        self._check_state(q, dq)
+        if self.faults:
+            self.mode = "fault"
+            return None
+        if ref is not None and not self._finite(ref):
+            self.clamps["nonfinite_reference"] += 1
+            ref = None
+        if ref is None:
+            if self.mode != "hold":
+                self._enter_hold(T, t_ns)
+            ref = self.hold_reference
+        else:
+            self.mode = "tracking"
+            self.hold_reference = None
+        self._check_tracking(ref, T)
+        if self.faults:
+            self.mode = "fault"
+            return None
+        return self._bounded(ref)
+
+    def _enter_hold(self, T: np.ndarray, t_ns: int) -> None:
+        L = self.limits
+        self.mode = "hold"
+        self.hold_reference = Reference(T.copy(), np.zeros(6), L.hold_stiffness.copy(), np.zeros(6), self._gripper)
+        self._ramp_start_ns = t_ns
+        self._ramp_from = self.tau.copy()
+
+    @staticmethod
+    def _finite(ref: Reference) -> bool:
+        """k, d and gripper are finite (NaN would slip through the clamps' comparisons).
+
+        Pose and twist come from validated chunks; were one not finite, the torque would not be
+        either, and `command` faults on that.
+        """
+        return math.isfinite(float(ref.stiffness.sum() + ref.displacement.sum()) + ref.gripper)
+
+    def _check_state(self, q: np.ndarray, dq: np.ndarray) -> None:
+        # Written as "all within" so that NaN, which fails every comparison, takes the slow path.
+        L = self.limits
+        if (np.abs(q - self._q_mid) <= self._q_half).all() and (np.abs(dq) <= L.dq_max).all():
+            return
+        if not math.isfinite(float(q.sum() + dq.sum())):
+            self.fault("non-finite joint state")
+            return
+        near = np.abs(q - self._q_mid) > self._q_half
+        if near.any():
+            i = int(np.argmax(near))
+            self.fault(f"joint {i + 1} at {q[i]:.3f} rad is within {L.q_margin} rad of its limit")
+        fast = np.abs(dq) > L.dq_max
+        if fast.any():
+            i = int(np.argmax(fast))
+            self.fault(f"joint {i + 1} speed {dq[i]:.2f} rad/s exceeds {L.dq_max[i]} rad/s")
+
+    def _check_tracking(self, ref: Reference, T: np.ndarray) -> None:
+        """Fault when the TCP is too far from the reference (not the virtual target: |d| is bounded)."""
+        L = self.limits
+        P = ref.pose
+        e_pos = math.sqrt((T[0, 3] - P[0, 3]) ** 2 + (T[1, 3] - P[1, 3]) ** 2 + (T[2, 3] - P[2, 3]) ** 2)
+        if e_pos > L.tracking_pos_max:
+            self.fault(f"tracking error {e_pos:.3f} m exceeds {L.tracking_pos_max} m")
+            return
+        # The angle of R_d^T R from its trace, tr = sum(R_d * R) = 1 + 2 cos(angle).
+        if 0.5 * (float((P[:3, :3] * T[:3, :3]).sum()) - 1.0) < self._cos_rot_max:
+            e_rot = _norm3(se3.log_so3(P[:3, :3].T @ T[:3, :3]))
+            self.fault(f"tracking error {e_rot:.3f} rad exceeds {L.tracking_rot_max} rad")
+
+    def _bounded(self, ref: Reference) -> Reference:
+        """Copy of ref with k in bounds, |d| bounded, both smoothed, and |k d| bounded."""
+        L = self.limits
+        k = ref.stiffness
+        if (k < L.k_min).any():
+            self.clamps["k_min"] += 1
+            k = np.maximum(k, L.k_min)
+        if (k > L.k_max).any():
+            self.clamps["k_max"] += 1
+            k = np.minimum(k, L.k_max)
+        d = ref.displacement.copy()
+        self._scale(d, 0, L.d_rot_max, 1.0, "d_rot")
+        self._scale(d, 3, L.d_pos_max, 1.0, "d_pos")
+        if self._k is None:
+            self._k, self._d = k.copy(), d
+        else:
+            a = self._dt / (L.stiffness_tau_s + self._dt) if L.stiffness_tau_s > 0.0 else 1.0
+            self._k = self._k + a * (k - self._k)
+            self._d = self._d + a * (d - self._d)
+        # The compliance frame's first axis is along d, so K d = k_1 |d| d/|d|: bound k_1 |d|.
+        d = self._d.copy()
+        self._scale(d, 0, L.moment_max, float(self._k[0]), "moment")
+        self._scale(d, 3, L.force_max, float(self._k[3]), "force")
+        g = ref.gripper
+        if not (L.gripper_min <= g <= L.gripper_max):
+            self.clamps["gripper"] += 1
+            g = min(max(g, L.gripper_min), L.gripper_max)
+        self._gripper = g
+        return Reference(ref.pose, ref.twist, self._k.copy(), d, g, ref.seq, ref.step, ref.blend)
+
+    def _scale(self, d: np.ndarray, i: int, bound: float, gain: float, kind: str) -> None:
+        """Shrink d[i:i+3] in place so that gain |d[i:i+3]| <= bound."""
+        n = gain * _norm3(d[i : i + 3])
+        if n > bound:
+            self.clamps[kind] += 1
+            d[i : i + 3] *= bound / n
+
+    # -- after the law ---------------------------------------------------------------------
+
+    def command(self, tau: np.ndarray | None, dq: np.ndarray, t_ns: int) -> np.ndarray:
+        """The torque to send: `tau` from the law (None when faulted) saturated and rate-limited."""
+        L = self.limits
+        if tau is not None and not math.isfinite(float(tau.sum())):
+            self.fault("non-finite torque from the control law")
+        if self.faults or tau is None:
+            self.mode = "fault" if self.faults else self.mode
+            target = -L.fault_damping * dq if math.isfinite(float(dq.sum())) else np.zeros(7)
+        else:
+            target = tau
+            if self.mode == "hold":
+                b = (t_ns - self._ramp_start_ns) * 1e-9 / L.hold_ramp_s if L.hold_ramp_s > 0.0 else 1.0
+                if b < 1.0:
+                    target = self._ramp_from + max(b, 0.0) * (target - self._ramp_from)
+        # Saturate by a common factor, so the saturated torque still points the way the law asked.
+        ratio = float((np.abs(target) * self._inv_tau_max).max())
+        if ratio > 1.0:
+            self.clamps["tau_limit"] += 1
+            target = target * (1.0 / ratio)
+        step = L.tau_rate * self._dt
+        delta = target - self.tau
+        if float(np.abs(delta).max()) > step:
+            self.clamps["tau_rate"] += 1
+            delta = np.minimum(np.maximum(delta, -step), step)
+        # Within the limits already (a step toward a saturated target); the clip guards round-off.
+        self.tau = np.minimum(np.maximum(self.tau + delta, -L.tau_max), L.tau_max)
+        return self.tau.copy()

@@ -1,0 +1,184 @@
+"""Chunk scheduler: turns ~10 Hz motion chunks into a 1 kHz reference (paper Sec. 4.3).
+
+Timing follows the MotionChunk contract: knot 0 is `start_pose` at `obs_stamp_ns`, knot i + 1 is
+`poses[i]` at obs_stamp_ns + (i + 1) dt, reached by holding `twists[i]` over step i; stiffness,
+displacement and gripper of step i belong to knot i + 1, and knot 0 takes step 0's values.
+Indexing by the observation time (not by arrival) skips the steps that inference latency has
+already consumed, so a late chunk starts mid-way instead of lagging the motion.
+
+Switching to a newer chunk blends over `blend_s`: the previous reference is carried as a
+body-frame offset E = Exp(w xi) on the new chunk's reference, with xi = Log(X_new^-1 X_old) taken
+at the switch and w falling linearly from 1 to 0; k, d and gripper offsets fall the same way.
+This is the geodesic interpolation from the old reference to the new one, but it starts from the
+reference actually commanded last, so a switch during a blend, out of a stale chunk or out of
+hold is as continuous as a plain one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared import se3
+from shared.messages import MotionChunk
+
+DEFAULT_BLEND_S = 0.1
+
+
+@dataclass(slots=True)
+class Reference:
+    """The reference for one tick: TCP pose X_d (4x4, base), body twist V_d, k, d, gripper width.
+
+    Its arrays may be read-only views into the chunk: replace them, never modify them in place.
+    """
+
+    pose: np.ndarray
+    twist: np.ndarray
+    stiffness: np.ndarray
+    displacement: np.ndarray
+    gripper: float
+    seq: int = -1  # chunk it came from; -1 when not from a chunk (hold)
+    step: float = 0.0  # fractional step index into that chunk
+    blend: float = 1.0  # weight of the current chunk; < 1 while a switch is blending in
+
+
+class _Plan:
+    """One accepted chunk with its knots unpacked for per-tick sampling."""
+
+    def __init__(self, chunk: MotionChunk):
+        self.seq = chunk.seq
+        self.obs_ns = chunk.obs_stamp_ns
+        self.T = chunk.T
+        self.dt_ns = chunk.dt * 1e9
+        self.end_ns = self.obs_ns + chunk.T * self.dt_ns
+        self.knots = [se3.pose_to_matrix(chunk.start_pose)] + [se3.pose_to_matrix(p) for p in chunk.poses]
+        self.twists = np.array(chunk.twists, dtype=float)
+        # Per knot (k, d, gripper) in one row, knot 0 repeating step 0, so one interpolation does all.
+        values = np.hstack([chunk.stiffness, chunk.displacement, chunk.gripper[:, None]]).astype(float)
+        self.values = np.vstack([values[:1], values])
+        self.slopes = np.diff(self.values, axis=0)
+        for arr in (self.twists, self.values, self.slopes, *self.knots):
+            arr.flags.writeable = False  # references hand out views of these
+        self._segment = -1
+        self._xi = np.zeros(6)
+
+    def key(self) -> tuple[int, int]:
+        return self.obs_ns, self.seq
+
+    def sample(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        """(pose, twist, values, step) at t_ns, or None past the horizon; before obs it rests at knot 0.
+
+        `values` is the row (k, d, gripper) of 13, interpolated linearly between knots.
+        """
+        if t_ns > self.end_ns:
+            return None
+        x = (t_ns - self.obs_ns) / self.dt_ns
+        if x <= 0.0:
+            return self.knots[0], np.zeros(6), self.values[0], 0.0
+        i = min(int(x), self.T - 1)
+        s = x - i
+        if i != self._segment:
+            # se3.interpolate_pose(K_i, K_i+1, s) = K_i Exp(s Log(K_i^-1 K_i+1)), with the Log of
+            # the segment computed once instead of every tick.
+            self._xi = se3.log_se3(se3.inverse(self.knots[i]) @ self.knots[i + 1])
+            self._segment = i
+        return self.knots[i] @ se3.exp_se3(s * self._xi), self.twists[i], self.values[i] + s * self.slopes[i], x
+
+
+def _values(ref: Reference) -> np.ndarray:
+    return np.concatenate([ref.stiffness, ref.displacement, [ref.gripper]])
+
+
+class _Blend:
+    """Offsets of the previous reference relative to the new chunk, decaying to zero."""
+
+    def __init__(self, start_ns: int, duration_ns: float, src: Reference, new_pose: np.ndarray, new_values):
+        self.start_ns = start_ns
+        self.duration_ns = duration_ns
+        self.xi = se3.log_se3(se3.inverse(new_pose) @ src.pose)
+        self.xi_rate = self.xi / (duration_ns * 1e-9)
+        self.dv = _values(src) - new_values
+
+    def weight(self, t_ns: int) -> float:
+        """Weight of the old reference: 1 at the switch, falling linearly to 0."""
+        return 1.0 - max(0.0, (t_ns - self.start_ns) / self.duration_ns)
+
+    def apply(self, pose, twist, values, w: float):
+        E = se3.exp_se3(w * self.xi)
+        # Body twist of X_new(t) Exp(w(t) xi): Ad_{E^-1} V_new + (dw/dt) xi, with dw/dt = -1/duration.
+        twist = se3.adjoint_inv_apply(E[:3, :3], E[:3, 3], twist) - self.xi_rate
+        return pose @ E, twist, values + w * self.dv
+
+
+class ChunkScheduler:
+    """Holds the newest valid chunk and samples the reference from it at the current time.
+
+    `offer` takes a chunk (already validated by the safety layer) or says why not; `sample`
+    returns the reference at a time, or None when there is no chunk or it has run past its
+    horizon (`reason` says which): the caller then holds.
+    """
+
+    def __init__(self, blend_s: float = DEFAULT_BLEND_S):
+        if not (blend_s >= 0.0 and math.isfinite(blend_s)):
+            raise ValueError(f"blend_s must be finite and >= 0, got {blend_s}")
+        self.blend_ns = blend_s * 1e9
+        self._plan: _Plan | None = None
+        self._blend: _Blend | None = None
+        self._last: Reference | None = None
+        self.reason = "no chunk"
+
+    @property
+    def seq(self) -> int:
+        """Sequence number of the current chunk, -1 before the first."""
+        return self._plan.seq if self._plan is not None else -1
+
+    @property
+    def obs_stamp_ns(self) -> int:
+        return self._plan.obs_ns if self._plan is not None else -1
+
+    def offer(self, chunk: MotionChunk, now_ns: int, current: Reference | None = None) -> str | None:
+        """Switch to `chunk` at now_ns; returns None when accepted, else the reason for rejection.
+
+        A chunk is newer when its (obs_stamp_ns, seq) is greater: a later observation wins, and
+        for the same observation the higher seq. `current` is the reference commanded last (the
+        hold reference when holding); without it the scheduler blends from its own last output.
+        """
+        plan = _Plan(chunk)
+        if self._plan is not None and plan.key() <= self._plan.key():
+            return (
+                f"chunk seq {plan.seq} obs {plan.obs_ns} is not newer than the current "
+                f"seq {self._plan.seq} obs {self._plan.obs_ns}"
+            )
+        new = plan.sample(now_ns)
+        if new is None:
+            return f"chunk seq {plan.seq} is stale: its horizon ended {(now_ns - plan.end_ns) / 1e6:.1f} ms ago"
+        src = current if current is not None else self._last
+        blend = src is not None and self.blend_ns > 0
+        self._blend = _Blend(now_ns, self.blend_ns, src, new[0], new[2]) if blend else None
+        self._plan = plan
+        self.reason = ""
+        return None
+
+    def sample(self, t_ns: int) -> Reference | None:
+        """The reference at t_ns, or None (see `reason`)."""
+        if self._plan is None:
+            return None
+        sample = self._plan.sample(t_ns)
+        if sample is None:
+            self.reason = f"chunk seq {self._plan.seq} is stale (past its horizon)"
+            self._blend = None
+            return None
+        pose, twist, v, step = sample
+        blend = 1.0
+        if self._blend is not None:
+            w = self._blend.weight(t_ns)
+            if w > 0.0:
+                pose, twist, v = self._blend.apply(pose, twist, v, w)
+                blend = 1.0 - w
+            else:
+                self._blend = None
+        ref = Reference(pose, twist, v[:6], v[6:12], float(v[12]), self._plan.seq, step, blend)
+        self._last = ref
+        return ref
