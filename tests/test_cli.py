@@ -16,7 +16,6 @@ SCRIPTS = [
     "compvla-router",
 ]
 NOT_BUILT = {
-    "compvla-sim": 3,
     "compvla-controller": 4,
     "compvla-policy": 6,
     "compvla-recorder": 5,

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = setup_logging("sim", args.log_level, args.log_format)
     if args.task not in TASKS:
-        print(f"compvla-sim: unknown task {args.task!r}; valid tasks: {', '.join(sorted(TASKS))}", file=sys.stderr)
+        print(f"compvla-sim: unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}", file=sys.stderr)
         return 2
     # Heavy imports after argument checks: --help and bad arguments answer at once.
     from services.sim.env import SimEnv

@@ -9,6 +9,10 @@ What changes against franky-sim's fr3.xml, and why:
   compensates joint friction inside its torque interface, and the MJCF's friction (1.14 Nm
   on joints 1-4) would show stiction at low stiffness that the real robot does not. Joint
   damping and rotor armature stay as in the MJCF.
+- The finger joints get no frictionloss: in the MJCF they inherit the arm's 1.14 Nm default
+  (1.14 N on a slide joint), more than the hand's servo pushes near closure (~1 N per finger
+  on a 4 cm object), so the fingers crept shut over seconds and squeezed with almost no force.
+  The Franka hand's own controller hides its gear friction, like the FR3 does for the arm.
 - Physics at 1 kHz (the FR3 control rate) instead of the file's 500 Hz.
 - Added: a TCP site (hand + 0.1034 m along its z axis, the Franka hand's TCP), a 6-axis F/T
   sensor at the flange/hand interface, the cameras `front`, `side` (fixed) and `wrist` (on
@@ -90,6 +94,8 @@ def fr3_spec(options: SceneOptions = SceneOptions()) -> mujoco.MjSpec:
     for joint in spec.joints:
         if joint.name in ARM_JOINTS:
             joint.frictionloss = joint.frictionloss * options.friction_residual
+        elif joint.name in ("finger_joint1", "finger_joint2"):
+            joint.frictionloss = 0.0
 
     hand = spec.body("hand")
     hand.add_site(name="ft_site", pos=[0.0, 0.0, 0.0])
