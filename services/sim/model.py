@@ -36,6 +36,7 @@ FRICTION_RESIDUAL = 0.0
 TIMESTEP = 0.001
 GRIPPER_MAX_WIDTH = 0.08
 DEFAULT_GRASP_FORCE = 70.0  # N, the Franka hand's continuous grasp force
+GRIPPER_SERVO_SCALE = 10.0
 CAMERAS = ("front", "side", "wrist")
 TABLE_HEIGHT = 0.0  # the table top is the robot base plane; objects stand on it
 # A configuration with the TCP pointing straight down in front of the robot (IK seed).
@@ -84,6 +85,12 @@ def fr3_spec(options: SceneOptions = SceneOptions()) -> mujoco.MjSpec:
         m.ctrlrange = [-limit, limit]
         m.gainprm[0] = 1.0
     hand_act = spec.actuator("hand")
+    # The MJCF's width servo (100 N/m on the mean finger travel) squeezes a held object with a
+    # few newtons at most; the Franka hand grasps with up to 70 N. A stiffer servo lets the
+    # force limit, not the servo, bound the grasp, as on the real hand.
+    hand_act.gainprm[0] *= GRIPPER_SERVO_SCALE
+    hand_act.biasprm[1] *= GRIPPER_SERVO_SCALE
+    hand_act.biasprm[2] *= GRIPPER_SERVO_SCALE
     hand_act.forcerange = [-options.grasp_force, options.grasp_force]
     for key in spec.keys:
         key.ctrl = [0.0] * 7 + [255.0]
