@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default=",".join(CAMERAS), help="comma list of cameras to publish")
     p.add_argument("--width", type=int, default=224)
     p.add_argument("--height", type=int, default=224)
+    p.add_argument("--grasp-force", type=float, default=SceneOptions.grasp_force, help="gripper force limit (N)")
     p.add_argument(
         "--max-tcp-force", type=float, default=SafetyThresholds.tcp_force, help="safety stop: external TCP force (N)"
     )
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         env = SimEnv(
             args.task,
             args.seed,
-            options=SceneOptions(width=args.width, height=args.height),
+            options=SceneOptions(width=args.width, height=args.height, grasp_force=args.grasp_force),
             safety=SafetyThresholds(tcp_force=args.max_tcp_force, tcp_torque=args.max_tcp_torque),
             camera_hz=args.camera_hz,
             cameras=cameras,
