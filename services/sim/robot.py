@@ -16,6 +16,7 @@ import numpy as np
 
 from services.sim.model import GRIPPER_MAX_WIDTH, TORQUE_LIMITS, Ids
 from shared import se3
+from shared.wrench import contact_wrench_from_reading, transform_wrench
 
 
 @dataclass(frozen=True)
@@ -93,20 +94,20 @@ class RobotInterface:
     def wrench_tcp(self) -> np.ndarray:
         """Compensated wrench the robot exerts on the environment, at the TCP, in the TCP frame."""
         m, d, ids = self.model, self.data, self.ids
-        f_s = d.sensordata[ids.ft_force_adr : ids.ft_force_adr + 3]
-        t_s = d.sensordata[ids.ft_torque_adr : ids.ft_torque_adr + 3]
+        reading = np.concatenate(
+            [
+                d.sensordata[ids.ft_torque_adr : ids.ft_torque_adr + 3],
+                d.sensordata[ids.ft_force_adr : ids.ft_force_adr + 3],
+            ]
+        )
         R_s = d.site_xmat[ids.ft_site].reshape(3, 3)
         p_s = d.site_xpos[ids.ft_site]
-        # The sensor reads what the flange applies to the load; the load's weight (and the
-        # moment of its weight about the sensor) must be added back: F_robot = f_s + W.
+        # Static compensation of the load below the sensor (hand, fingers, a mounted tool).
         masses = m.body_mass[self._load_bodies]
         total = float(masses.sum())
-        com = (d.xipos[self._load_bodies] * masses[:, None]).sum(axis=0) / total
-        weight_s = R_s.T @ (total * m.opt.gravity)
-        r_s = R_s.T @ (com - p_s)
-        wrench_s = np.concatenate([t_s + se3.cross(r_s, weight_s), f_s + weight_s])
-        T_s_tcp = se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose()
-        return se3.adjoint(T_s_tcp).T @ wrench_s
+        com_w = (d.xipos[self._load_bodies] * masses[:, None]).sum(axis=0) / total
+        wrench_s = contact_wrench_from_reading(reading, R_s, total, R_s.T @ (com_w - p_s))
+        return transform_wrench(wrench_s, se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose())
 
     def external_joint_torque(self) -> np.ndarray:
         """Joint torques caused by contacts and limits (what the FR3's collision detection sees)."""
