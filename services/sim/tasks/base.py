@@ -8,6 +8,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+# The FR3 hand's home orientation: TCP z pointing down, hand x along the base y axis.
+TCP_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
 
 @dataclass
 class Outcome:

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT
-from services.sim.tasks.base import Task
+from services.sim.tasks.base import TCP_DOWN, Task
 
 HOUSING_HALF = (0.05, 0.05, 0.05)  # m: the dispenser body, a 10 cm cube on the table
 BUTTON_RADIUS = 0.02  # m
@@ -119,7 +119,7 @@ class CupDispenseTask(Task):
 
     def start_tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, :3] = TCP_DOWN
         T[:3, 3] = [
             self.center[0] + self.rng.uniform(-0.005, 0.005),
             self.center[1] + self.rng.uniform(-0.005, 0.005),

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT, TCP_OFFSET
-from services.sim.tasks.base import Task
+from services.sim.tasks.base import TCP_DOWN, Task
 
 # 3 x 5 bitmaps, row 0 at the top.
 FONT = {
@@ -97,7 +97,7 @@ class EraseTask(Task):
     def start_tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
         # TCP z down, hand x along base y (the home orientation of the FR3 hand).
-        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, :3] = TCP_DOWN
         start = self.cells[:, 0].min() - 0.03 + self.rng.uniform(-0.01, 0.01)
         T[:3, 3] = [start, self.board_center[1] + self.rng.uniform(-0.01, 0.01), self.board_top + FACE_BELOW_TCP + 0.05]
         return T

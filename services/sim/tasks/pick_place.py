@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT
-from services.sim.tasks.base import Task
+from services.sim.tasks.base import TCP_DOWN, Task
 
 CUBE_HALF = 0.02  # m: a 4 cm cube, a comfortable fit for the hand's 8 cm stroke
 CUBE_MASS = 0.08  # kg
@@ -83,7 +83,7 @@ class PickPlaceTask(Task):
 
     def start_tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, :3] = TCP_DOWN
         T[:3, 3] = [
             self.cube_xy0[0] + self.rng.uniform(-0.01, 0.01),
             self.cube_xy0[1] + self.rng.uniform(-0.01, 0.01),

@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT
-from services.sim.tasks.base import Task
+from services.sim.tasks.base import TCP_DOWN, Task
 
 BOX_HALF = (0.05, 0.04, 0.025)  # m: length along base x, width, height
 BOX_MASS = 0.15  # kg
@@ -71,7 +71,7 @@ class PivotTask(Task):
 
     def start_tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
-        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, :3] = TCP_DOWN
         T[:3, 3] = [
             self.lip_x + 2 * BOX_HALF[0] + 0.04 + self.rng.uniform(-0.005, 0.005),
             self.box_y,
