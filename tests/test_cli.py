@@ -18,7 +18,6 @@ SCRIPTS = [
 NOT_BUILT = {
     "compvla-controller": 4,
     "compvla-policy": 6,
-    "compvla-recorder": 5,
     "compvla-gateway": 7,
 }
 

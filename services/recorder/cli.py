@@ -1,19 +1,102 @@
-"""compvla-recorder: Teleoperated demonstrations to MCAP and LeRobot datasets with compliance labels."""
+"""compvla-recorder: capture episodes from zenoh to MCAP; list and repair them.
+
+`demos` (scripted teleoperation) and `convert` (MCAP -> LeRobot dataset) are tracked in issue 5.
+"""
 
 from __future__ import annotations
 
+import argparse
 import sys
+from pathlib import Path
 
-from shared.service import not_available
+from shared.logs import add_logging_arguments, setup_logging
+from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="compvla-recorder", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    rec = sub.add_parser(
+        "record",
+        help="capture every stream under the prefix into one MCAP file per episode",
+        description="Episodes start on a TaskCommand 'start' and end on 'stop' (or with --episode, "
+        "at once and at Ctrl-C). Partial files left by a killed recorder are repaired at start.",
+    )
+    rec.add_argument("--out", required=True, type=Path, help="directory for the episodes")
+    rec.add_argument("--episode", help="start recording this episode now (ends at SIGINT/SIGTERM)")
+    rec.add_argument("--flush-s", type=float, default=0.5, help="fsync interval: at most this much is lost on a crash")
+    add_zenoh_arguments(rec)
+    add_logging_arguments(rec)
+    ls = sub.add_parser("list", help="episodes in a directory, with their metadata")
+    ls.add_argument("dir", type=Path)
+    rp = sub.add_parser("repair", help="repair or discard partial episodes left by a killed recorder")
+    rp.add_argument("dir", type=Path)
+    for name in ("demos", "convert"):
+        sub.add_parser(name, help="(issue 5: not available yet)")
+    return p
+
+
+def cmd_list(directory: Path) -> int:
+    from mcap.reader import make_reader
+
+    if not directory.is_dir():
+        print(f"compvla-recorder: {directory} is not a directory", file=sys.stderr)
+        return 2
+    for path in sorted(directory.glob("*.mcap")):
+        with open(path, "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}.get("episode", {})
+        print(
+            f"{path.name}  outcome={meta.get('outcome', '?')} messages={meta.get('messages', '?')} "
+            f"duration_s={meta.get('duration_s', '?')} task={meta.get('task', '')}"
+        )
+    for path in sorted(directory.glob("*.mcap.partial")):
+        print(f"{path.name}  PARTIAL (run: compvla-recorder repair {directory})")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    return not_available(
-        "compvla-recorder",
-        "Teleoperated demonstrations to MCAP and LeRobot datasets with compliance labels.",
-        issue=5,
-        argv=argv,
-    )
+    args = build_parser().parse_args(argv)
+    if args.command in ("demos", "convert"):
+        print(f"compvla-recorder {args.command}: not available yet (tracked in issue 5)", file=sys.stderr)
+        return 2
+    if args.command == "list":
+        return cmd_list(args.dir)
+    from services.recorder.capture import Recorder, repair
+
+    if args.command == "repair":
+        if not args.dir.is_dir():
+            print(f"compvla-recorder: {args.dir} is not a directory", file=sys.stderr)
+            return 2
+        for r in repair(args.dir):
+            print(f"{r.action}: {r.path} ({r.messages} messages){' - ' + r.detail if r.detail else ''}")
+        return 0
+
+    log = setup_logging("recorder", args.log_level, args.log_format)
+    from shared.service import ServiceRuntime
+
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        for r in repair(args.out):
+            log.warning(f"{r.action} partial episode", extra={"path": str(r.path), "messages": r.messages})
+        with ServiceRuntime("recorder", settings_from_args(args)) as rt:
+            rec = Recorder(rt.session, rt.keys, args.out, flush_s=args.flush_s)
+            rec.start()
+            if args.episode:
+                rec.begin(args.episode, {"source": "cli"})
+            rt.set_health("ok", out=str(args.out))
+            while not rt.stop_event.wait(1.0):
+                rt.set_health(
+                    "ok",
+                    recording=rec.recording,
+                    received=rec.stats.received,
+                    written=rec.stats.written,
+                    dropped=rec.stats.dropped,
+                )
+            rec.close()
+    except (ConfigError, OSError) as exc:
+        print(f"compvla-recorder: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
