@@ -14,6 +14,24 @@ import numpy as np
 DIRECTION_EPS = 1e-9
 
 
+def _frame_rows(x: float, y: float, z: float, eps: float = DIRECTION_EPS) -> list[list[float]]:
+    """`compliance_frame` of the direction (x, y, z), as rows of floats."""
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < eps:
+        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    x, y, z = x / n, y / n, z / n
+    s2 = y * y + z * z  # = (1 - x)(1 + x), accurate where 1 + x is not
+    if x < 0.0 and s2 < 1e-24:
+        return [[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]]
+    # a = e1 x n = (0, -z, y); hat(a)^2 / (1 + c) written out.
+    f = 1.0 / (1.0 + x) if x > 0.0 else (1.0 - x) / s2
+    return [
+        [x, -y, -z],
+        [y, 1.0 - y * y * f, -y * z * f],
+        [z, -y * z * f, 1.0 - z * z * f],
+    ]
+
+
 def compliance_frame(direction: np.ndarray, eps: float = DIRECTION_EPS) -> np.ndarray:
     """Rotation R~ (compliance frame in the TCP frame) whose first axis is along `direction`.
 
@@ -24,28 +42,25 @@ def compliance_frame(direction: np.ndarray, eps: float = DIRECTION_EPS) -> np.nd
     to e1 is equally close; the one about the TCP z axis is taken. A (near) zero direction
     gives the identity.
     """
-    x, y, z = float(direction[0]), float(direction[1]), float(direction[2])
-    n = math.sqrt(x * x + y * y + z * z)
-    if n < eps:
-        return np.eye(3)
-    x, y, z = x / n, y / n, z / n
-    s2 = y * y + z * z  # = (1 - x)(1 + x), accurate where 1 + x is not
-    if x < 0.0 and s2 < 1e-24:
-        return np.diag([-1.0, -1.0, 1.0])
-    # a = e1 x n = (0, -z, y); hat(a)^2 / (1 + c) written out.
-    f = 1.0 / (1.0 + x) if x > 0.0 else (1.0 - x) / s2
-    return np.array(
-        [
-            [x, -y, -z],
-            [y, 1.0 - y * y * f, -y * z * f],
-            [z, -y * z * f, 1.0 - z * z * f],
-        ]
-    )
+    return np.array(_frame_rows(float(direction[0]), float(direction[1]), float(direction[2]), eps))
 
 
 def in_frame(R: np.ndarray, diagonal: np.ndarray) -> np.ndarray:
     """R diag(diagonal) R^T: a diagonal gain given in frame R, expressed in the parent frame."""
     return (R * np.asarray(diagonal, dtype=float)) @ R.T
+
+
+def _in_frame_rows(R: list[list[float]], a: float, b: float, c: float) -> tuple[tuple[float, ...], ...]:
+    """R diag(a, b, c) R^T on rows of floats: entry (i, j) = a R_i0 R_j0 + b R_i1 R_j1 + c R_i2 R_j2."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    m01 = a * r00 * r10 + b * r01 * r11 + c * r02 * r12
+    m02 = a * r00 * r20 + b * r01 * r21 + c * r02 * r22
+    m12 = a * r10 * r20 + b * r11 * r21 + c * r12 * r22
+    return (
+        (a * r00 * r00 + b * r01 * r01 + c * r02 * r02, m01, m02),
+        (m01, a * r10 * r10 + b * r11 * r11 + c * r12 * r12, m12),
+        (m02, m12, a * r20 * r20 + b * r21 * r21 + c * r22 * r22),
+    )
 
 
 def stiffness_and_damping(k: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,14 +69,17 @@ def stiffness_and_damping(k: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.
     The rotational and translational compliance frames are aligned with d_R and d_p. Damping
     follows the paper, c_i = 2 sqrt(k_i), in the same frames.
     """
-    k = np.asarray(k, dtype=float)
-    if np.any(k < 0.0):
-        raise ValueError(f"stiffness must be non-negative, got {k.tolist()}")
-    c = 2.0 * np.sqrt(k)
-    K = np.zeros((6, 6))
-    C = np.zeros((6, 6))
-    for block in (slice(0, 3), slice(3, 6)):
-        R = compliance_frame(d[block])
-        K[block, block] = in_frame(R, k[block])
-        C[block, block] = in_frame(R, c[block])
-    return K, C
+    k = np.asarray(k, dtype=float).tolist()
+    if any(v < 0.0 for v in k):
+        raise ValueError(f"stiffness must be non-negative, got {k}")
+    c = [2.0 * math.sqrt(v) for v in k]  # NaN stays NaN, as np.sqrt would give
+    d = np.asarray(d, dtype=float).tolist()
+    R_rot, R_pos = _frame_rows(*d[0:3]), _frame_rows(*d[3:6])
+    flat = []  # K's 36 entries, then C's, row by row: one array built at the end
+    for g in (k, c):
+        (a0, a1, a2), (a3, a4, a5), (a6, a7, a8) = _in_frame_rows(R_rot, *g[0:3])
+        (b0, b1, b2), (b3, b4, b5), (b6, b7, b8) = _in_frame_rows(R_pos, *g[3:6])
+        flat += (a0, a1, a2, 0.0, 0.0, 0.0, a3, a4, a5, 0.0, 0.0, 0.0, a6, a7, a8, 0.0, 0.0, 0.0)
+        flat += (0.0, 0.0, 0.0, b0, b1, b2, 0.0, 0.0, 0.0, b3, b4, b5, 0.0, 0.0, 0.0, b6, b7, b8)
+    KC = np.array(flat).reshape(2, 6, 6)
+    return KC[0], KC[1]

@@ -46,7 +46,16 @@ def vee_se3(M: np.ndarray) -> np.ndarray:
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b for 3-vectors (np.cross is ~15 us a call at this size)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    ax, ay, az = _vals(a)[:3]
+    bx, by, bz = _vals(b)[:3]
+    return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
+
+
+def _vals(a) -> list:
+    """The entries of a short vector as Python floats (ndarray.tolist is the cheapest way out)."""
+    if isinstance(a, np.ndarray):
+        return a.reshape(-1).tolist()
+    return [float(v) for v in a]
 
 
 def _so3_coefficients(theta: float) -> tuple[float, float]:
@@ -57,82 +66,169 @@ def _so3_coefficients(theta: float) -> tuple[float, float]:
     return math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
 
 
+def _exp_coefficients(theta: float) -> tuple[float, float, float]:
+    """A = sin(t)/t, B = (1 - cos t)/t^2, C = (t - sin t)/t^3 (Exp and its left Jacobian), Taylor near 0."""
+    if theta < _SMALL_ANGLE:
+        t2 = theta * theta
+        return 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
+    s = math.sin(theta)
+    return s / theta, (1.0 - math.cos(theta)) / (theta * theta), (theta - s) / (theta**3)
+
+
+def _rows(x: float, y: float, z: float, a: float, b: float) -> list[list[float]]:
+    """I + a hat(w) + b hat(w)^2 for w = (x, y, z), with hat(w)^2 = w w^T - |w|^2 I written out."""
+    bx, by, bz = b * x, b * y, b * z
+    bxy, bxz, byz = bx * y, bx * z, by * z
+    ax, ay, az = a * x, a * y, a * z
+    return [
+        [1.0 - by * y - bz * z, bxy - az, bxz + ay],
+        [bxy + az, 1.0 - bx * x - bz * z, byz - ax],
+        [bxz - ay, byz + ax, 1.0 - bx * x - by * y],
+    ]
+
+
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Exp: R^3 -> SO(3), Rodrigues' formula."""
-    theta = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
-    A, B = _so3_coefficients(theta)
-    W = hat(w)
-    return np.eye(3) + A * W + B * (W @ W)
+    x, y, z = _vals(w)[:3]
+    A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
+    return np.array(_rows(x, y, z, A, B))
+
+
+def _log_so3_vals(R) -> tuple[float, float, float]:
+    """Log of a rotation given as rows (nested lists), as three floats; see `log_so3`."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
+    cos_theta = 0.5 * (r00 + r11 + r22 - 1.0)
+    cos_theta = min(1.0, max(-1.0, cos_theta))
+    sx, sy, sz = r21 - r12, r02 - r20, r10 - r01
+    # atan2 of (sin, cos) keeps full precision at both ends, where acos(cos) loses half the digits.
+    sin_theta = 0.5 * math.sqrt(sx * sx + sy * sy + sz * sz)
+    theta = math.atan2(sin_theta, cos_theta)
+    if theta < _SMALL_ANGLE:
+        # R ~ I + hat(w): w = vee(R - R^T) / 2 to first order, (1 + t^2/6) corrects the rest.
+        f = 0.5 * (1.0 + theta * theta / 6.0)
+        return f * sx, f * sy, f * sz
+    if math.pi - theta > _NEAR_PI:
+        f = 0.5 * theta / sin_theta
+        return f * sx, f * sy, f * sz
+    # Near pi sin(theta) -> 0: the axis comes from R + R^T = 2 cos(t) I + 2 (1 - cos(t)) n n^T.
+    # Take the column of n n^T with the largest diagonal, then fix its sign with the skew part.
+    M = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
+    B = (M + M.T - 2.0 * cos_theta * np.eye(3)) / (2.0 * (1.0 - cos_theta))
+    i = int(np.argmax(np.diag(B)))
+    n = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
+    if float(n[0] * sx + n[1] * sy + n[2] * sz) < 0.0:
+        n = -n
+    return theta * float(n[0]), theta * float(n[1]), theta * float(n[2])
+
+
+def _matrix_rows(M) -> list:
+    return M.tolist() if isinstance(M, np.ndarray) else [list(map(float, row)) for row in M]
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Log: SO(3) -> R^3 with |w| <= pi. Stable near the identity and near a half turn."""
-    cos_theta = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
-    cos_theta = min(1.0, max(-1.0, cos_theta))
-    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    # atan2 of (sin, cos) keeps full precision at both ends, where acos(cos) loses half the digits.
-    sin_theta = 0.5 * math.sqrt(float(skew @ skew))
-    theta = math.atan2(sin_theta, cos_theta)
-    if theta < _SMALL_ANGLE:
-        # R ~ I + hat(w): w = vee(R - R^T) / 2 to first order, (1 + t^2/6) corrects the rest.
-        return 0.5 * (1.0 + theta * theta / 6.0) * skew
-    if math.pi - theta > _NEAR_PI:
-        return (0.5 * theta / sin_theta) * skew
-    # Near pi sin(theta) -> 0: the axis comes from R + R^T = 2 cos(t) I + 2 (1 - cos(t)) n n^T.
-    # Take the column of n n^T with the largest diagonal, then fix its sign with the skew part.
-    B = (R + R.T - 2.0 * cos_theta * np.eye(3)) / (2.0 * (1.0 - cos_theta))
-    i = int(np.argmax(np.diag(B)))
-    n = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
-    if float(n @ skew) < 0.0:
-        n = -n
-    return theta * n
+    return np.array(_log_so3_vals(_matrix_rows(R)))
 
 
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     """J_l(w) = I + B hat(w) + C hat(w)^2, the V matrix of Exp on SE(3)."""
-    theta = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
-    W = hat(w)
+    x, y, z = _vals(w)[:3]
+    _, B, C = _exp_coefficients(math.sqrt(x * x + y * y + z * z))
+    return np.array(_rows(x, y, z, B, C))
+
+
+def _jinv_coefficient(theta: float) -> float:
+    """D = 1/t^2 - (1 + cos t) / (2 t sin t) of J_l^-1, Taylor near 0."""
     if theta < _SMALL_ANGLE:
-        B, C = 0.5 - theta * theta / 24.0, 1.0 / 6.0 - theta * theta / 120.0
-    else:
-        B = (1.0 - math.cos(theta)) / (theta * theta)
-        C = (theta - math.sin(theta)) / (theta**3)
-    return np.eye(3) + B * W + C * (W @ W)
+        return 1.0 / 12.0 + theta * theta / 720.0
+    return 1.0 / (theta * theta) - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
 
 
 def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
     """J_l(w)^-1 = I - hat(w)/2 + D hat(w)^2, with D = 1/t^2 - (1 + cos t) / (2 t sin t)."""
-    theta = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
-    W = hat(w)
-    if theta < _SMALL_ANGLE:
-        D = 1.0 / 12.0 + theta * theta / 720.0
-    else:
-        D = 1.0 / (theta * theta) - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))
-    return np.eye(3) - 0.5 * W + D * (W @ W)
+    x, y, z = _vals(w)[:3]
+    return np.array(_rows(x, y, z, -0.5, _jinv_coefficient(math.sqrt(x * x + y * y + z * z))))
+
+
+def _exp_se3_rows(wx, wy, wz, vx, vy, vz) -> list[list[float]]:
+    """Exp of the twist (w, v) as 4 rows: R = I + A W + B W^2, t = J_l v = v + B w x v + C w x (w x v)."""
+    t2 = wx * wx + wy * wy + wz * wz
+    A, B, C = _exp_coefficients(math.sqrt(t2))
+    r0, r1, r2 = _rows(wx, wy, wz, A, B)
+    cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx  # w x v
+    wv = wx * vx + wy * vy + wz * vz  # w x (w x v) = w (w.v) - v |w|^2
+    r0.append(vx + B * cx + C * (wx * wv - vx * t2))
+    r1.append(vy + B * cy + C * (wy * wv - vy * t2))
+    r2.append(vz + B * cz + C * (wz * wv - vz * t2))
+    return [r0, r1, r2, [0.0, 0.0, 0.0, 1.0]]
 
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """Exp: R^6 -> SE(3) for a twist (omega, v)."""
-    T = np.eye(4)
-    T[:3, :3] = exp_so3(xi[:3])
-    T[:3, 3] = left_jacobian_so3(xi[:3]) @ np.asarray(xi[3:6], dtype=float)
-    return T
+    return np.array(_exp_se3_rows(*_vals(xi)[:6]))
+
+
+def _log_se3_vals(M) -> list[float]:
+    """Log of a transform given as rows (nested lists): the twist (w, v) as 6 floats."""
+    wx, wy, wz = _log_so3_vals(M)
+    px, py, pz = M[0][3], M[1][3], M[2][3]
+    D = _jinv_coefficient(math.sqrt(wx * wx + wy * wy + wz * wz))
+    cx, cy, cz = wy * pz - wz * py, wz * px - wx * pz, wx * py - wy * px  # w x p
+    wp = wx * px + wy * py + wz * pz
+    t2 = wx * wx + wy * wy + wz * wz
+    return [
+        wx,
+        wy,
+        wz,
+        px - 0.5 * cx + D * (wx * wp - px * t2),
+        py - 0.5 * cy + D * (wy * wp - py * t2),
+        pz - 0.5 * cz + D * (wz * wp - pz * t2),
+    ]
 
 
 def log_se3(T: np.ndarray) -> np.ndarray:
     """Log: SE(3) -> R^6, the twist (omega, v) with Exp(twist) == T and |omega| <= pi."""
-    w = log_so3(T[:3, :3])
-    v = left_jacobian_inv_so3(w) @ T[:3, 3]
-    return np.concatenate([w, v])
+    return np.array(_log_se3_vals(_matrix_rows(T)))
+
+
+def _relative_rows(A, B) -> list[list[float]]:
+    """A^-1 B for transforms given as rows: (R_a^T R_b, R_a^T (p_b - p_a)), 3 rows of 4."""
+    (a00, a01, a02, ax), (a10, a11, a12, ay), (a20, a21, a22, az) = A[0][:4], A[1][:4], A[2][:4]
+    (b00, b01, b02, bx), (b10, b11, b12, by), (b20, b21, b22, bz) = B[0][:4], B[1][:4], B[2][:4]
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    return [
+        [
+            a00 * b00 + a10 * b10 + a20 * b20,
+            a00 * b01 + a10 * b11 + a20 * b21,
+            a00 * b02 + a10 * b12 + a20 * b22,
+            a00 * dx + a10 * dy + a20 * dz,
+        ],
+        [
+            a01 * b00 + a11 * b10 + a21 * b20,
+            a01 * b01 + a11 * b11 + a21 * b21,
+            a01 * b02 + a11 * b12 + a21 * b22,
+            a01 * dx + a11 * dy + a21 * dz,
+        ],
+        [
+            a02 * b00 + a12 * b10 + a22 * b20,
+            a02 * b01 + a12 * b11 + a22 * b21,
+            a02 * b02 + a12 * b12 + a22 * b22,
+            a02 * dx + a12 * dy + a22 * dz,
+        ],
+    ]
 
 
 def inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a homogeneous transform without a general matrix inverse."""
-    Ti = np.eye(4)
-    Rt = T[:3, :3].T
-    Ti[:3, :3] = Rt
-    Ti[:3, 3] = -Rt @ T[:3, 3]
-    return Ti
+    (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = _matrix_rows(T)[:3]
+    return np.array(
+        [
+            [r00, r10, r20, -(r00 * px + r10 * py + r20 * pz)],
+            [r01, r11, r21, -(r01 * px + r11 * py + r21 * pz)],
+            [r02, r12, r22, -(r02 * px + r12 * py + r22 * pz)],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def adjoint(T: np.ndarray) -> np.ndarray:
@@ -149,22 +245,38 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 # the action itself, Ad_(R, p) V = (R w, p x R w + R v) for V = (w, v).
 def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_T V for T = (R, p): a body twist at T's child frame, expressed in its parent frame."""
-    RwRv = R @ V.reshape(2, 3).T  # columns R w, R v
-    out = np.empty(6)
-    out[:3] = RwRv[:, 0]
-    out[3:] = RwRv[:, 1] + cross(p, RwRv[:, 0])
-    return out
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _matrix_rows(R)[:3]
+    px, py, pz = _vals(p)[:3]
+    wx, wy, wz, vx, vy, vz = _vals(V)[:6]
+    ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
+    return np.array(
+        [
+            ax,
+            ay,
+            az,
+            r00 * vx + r01 * vy + r02 * vz + py * az - pz * ay,
+            r10 * vx + r11 * vy + r12 * vz + pz * ax - px * az,
+            r20 * vx + r21 * vy + r22 * vz + px * ay - py * ax,
+        ]
+    )
 
 
 def adjoint_inv_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_{T^-1} V for T = (R, p): (R^T w, R^T (v - p x w)), with no inverse formed."""
-    w = V[:3]
-    M = np.empty((3, 2))
-    M[:, 0] = w
-    M[:, 1] = V[3:] - cross(p, w)
-    out = np.empty(6)
-    out.reshape(2, 3).T[:] = R.T @ M
-    return out
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _matrix_rows(R)[:3]
+    px, py, pz = _vals(p)[:3]
+    wx, wy, wz, vx, vy, vz = _vals(V)[:6]
+    ux, uy, uz = vx - (py * wz - pz * wy), vy - (pz * wx - px * wz), vz - (px * wy - py * wx)
+    return np.array(
+        [
+            r00 * wx + r10 * wy + r20 * wz,
+            r01 * wx + r11 * wy + r21 * wz,
+            r02 * wx + r12 * wy + r22 * wz,
+            r00 * ux + r10 * uy + r20 * uz,
+            r01 * ux + r11 * uy + r21 * uz,
+            r02 * ux + r12 * uy + r22 * uz,
+        ]
+    )
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -243,4 +355,6 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
     This is the path a constant body twist traces between two knots of an integrated
     trajectory, so interpolating the knots reproduces the integrated motion exactly.
     """
-    return T0 @ exp_se3(s * log_se3(inverse(T0) @ T1))
+    xi = _log_se3_vals(_relative_rows(_matrix_rows(T0), _matrix_rows(T1)))
+    s = float(s)
+    return np.asarray(T0, dtype=float) @ np.array(_exp_se3_rows(*(s * x for x in xi)))

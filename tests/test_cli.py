@@ -16,7 +16,6 @@ SCRIPTS = [
     "compvla-router",
 ]
 NOT_BUILT = {
-    "compvla-controller": 4,
     "compvla-policy": 6,
     "compvla-gateway": 7,
 }

@@ -208,7 +208,7 @@ def test_compute_torque_maps_the_wrench_through_the_body_jacobian(kin):
     q = np.array(HOME_Q) + 0.1
     kin.update(q, np.full(7, 0.05))
     T_d = kin.T @ pose([0.02, 0.0, -0.03], [0.01, -0.02, 0.005])
-    law = gic.GICController()
+    law = gic.GICController(gic.GICGains(posture=np.array(HOME_Q)))
     tau, F, diag = law.compute_torque(kin, ref(T_d, np.zeros(6), d=(0, 0, 0.1, 0, 0, 0.02)))
     assert np.allclose(diag.tau_task, kin.J.T @ F)
     assert np.allclose(tau, diag.tau_task + diag.tau_null)
@@ -216,3 +216,14 @@ def test_compute_torque_maps_the_wrench_through_the_body_jacobian(kin):
     kin.update(np.array(HOME_Q), np.zeros(7))
     _, _, diag = law.compute_torque(kin, ref(kin.T))
     assert np.allclose(diag.tau_null, 0.0, atol=1e-12)
+
+
+def test_default_posture_is_where_the_first_tick_found_the_arm(kin):
+    q0 = np.array(HOME_Q) + 0.2
+    law = gic.GICController()
+    kin.update(q0, np.zeros(7))
+    _, _, diag = law.compute_torque(kin, ref(kin.T))
+    assert np.allclose(diag.tau_null, 0.0, atol=1e-12) and np.allclose(law.posture, q0)
+    kin.update(q0 + 0.1, np.zeros(7))
+    _, _, diag = law.compute_torque(kin, ref(kin.T))
+    assert np.abs(diag.tau_null).max() > 1e-3  # pulled back toward q0, not toward the new q

@@ -9,15 +9,13 @@ one definition of the compliance frames.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from shared import se3
 from shared.compliance import stiffness_and_damping
-
-from .fr3_spec import HOME_Q
 
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
@@ -110,10 +108,12 @@ def nullspace_torque(J: np.ndarray, Minv: np.ndarray, tau0: np.ndarray, damping:
 class GICGains:
     """Gains the paper fixes outside the learned k: the nullspace posture spring and damper.
 
-    Small on purpose: the posture term only keeps the redundant elbow from drifting.
+    Small on purpose: the posture term only keeps the redundant elbow from drifting. `posture`
+    None (the default) holds the elbow where the first tick found it: a fixed home posture far
+    from a task's start would swing the elbow at start-up and disturb the TCP.
     """
 
-    posture: np.ndarray = field(default_factory=lambda: np.array(HOME_Q))
+    posture: np.ndarray | None = None
     posture_stiffness: float = 5.0  # Nm/rad
     posture_damping: float = 1.0  # Nm s/rad
     singular_damping: float = 1e-3  # added to Lambda^-1's diagonal
@@ -135,6 +135,7 @@ class GICController:
 
     def __init__(self, gains: GICGains | None = None):
         self.gains = gains or GICGains()
+        self.posture = None if self.gains.posture is None else np.array(self.gains.posture, dtype=float)
         self._kc_key: bytes = b""
         self._KC: tuple[np.ndarray, np.ndarray] = (np.zeros((6, 6)), np.zeros((6, 6)))
 
@@ -162,6 +163,8 @@ class GICController:
         F = task_wrench(X_e, V_e, K, C)
         tau_task = state.J.T @ F
         g = self.gains
-        tau0 = g.posture_stiffness * (g.posture - state.q) - g.posture_damping * state.dq
+        if self.posture is None:
+            self.posture = np.array(state.q, dtype=float)
+        tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
         tau_null = nullspace_torque(state.J, state.Minv, tau0, g.singular_damping)
         return tau_task + tau_null, F, GICDiagnostics(X_e, V_e, T_v, tau_task, tau_null)

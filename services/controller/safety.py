@@ -120,13 +120,15 @@ class SafetyLayer:
         self._q_half = 0.5 * (L.q_max - L.q_min) - L.q_margin
         self._inv_tau_max = 1.0 / L.tau_max
         self._cos_rot_max = math.cos(L.tracking_rot_max)
+        self._k_min = np.asarray(L.k_min, dtype=float).tolist()
+        self._k_max = np.asarray(L.k_max, dtype=float).tolist()
         self.mode = "idle"
         self.clamps: Counter[str] = Counter()
         self.faults: list[str] = []
         self.tau = np.zeros(7)  # last commanded torque
         self.hold_reference: Reference | None = None
-        self._k: np.ndarray | None = None  # filtered stiffness
-        self._d: np.ndarray | None = None  # filtered displacement
+        self._k: list[float] | None = None  # filtered stiffness
+        self._d: list[float] | None = None  # filtered displacement
         self._gripper = 0.0
         self._t_ns: int | None = None
         self._dt = self.limits.dt_nominal
@@ -233,41 +235,46 @@ class SafetyLayer:
             self.fault(f"tracking error {e_rot:.3f} rad exceeds {L.tracking_rot_max} rad")
 
     def _bounded(self, ref: Reference) -> Reference:
-        """Copy of ref with k in bounds, |d| bounded, both smoothed, and |k d| bounded."""
+        """Copy of ref with k in bounds, |d| bounded, both smoothed, and |k d| bounded.
+
+        On Python floats: at 6 entries a numpy call costs more than the arithmetic it does.
+        """
         L = self.limits
-        k = ref.stiffness
-        if (k < L.k_min).any():
+        k = ref.stiffness.tolist()
+        if any(v < lo for v, lo in zip(k, self._k_min, strict=True)):
             self.clamps["k_min"] += 1
-            k = np.maximum(k, L.k_min)
-        if (k > L.k_max).any():
+            k = [max(v, lo) for v, lo in zip(k, self._k_min, strict=True)]
+        if any(v > hi for v, hi in zip(k, self._k_max, strict=True)):
             self.clamps["k_max"] += 1
-            k = np.minimum(k, L.k_max)
-        d = ref.displacement.copy()
+            k = [min(v, hi) for v, hi in zip(k, self._k_max, strict=True)]
+        d = ref.displacement.tolist()
         self._scale(d, 0, L.d_rot_max, 1.0, "d_rot")
         self._scale(d, 3, L.d_pos_max, 1.0, "d_pos")
         if self._k is None:
-            self._k, self._d = k.copy(), d
+            self._k, self._d = k, d
         else:
             a = self._dt / (L.stiffness_tau_s + self._dt) if L.stiffness_tau_s > 0.0 else 1.0
-            self._k = self._k + a * (k - self._k)
-            self._d = self._d + a * (d - self._d)
+            self._k = [x + a * (v - x) for x, v in zip(self._k, k, strict=True)]
+            self._d = [x + a * (v - x) for x, v in zip(self._d, d, strict=True)]
         # The compliance frame's first axis is along d, so K d = k_1 |d| d/|d|: bound k_1 |d|.
-        d = self._d.copy()
-        self._scale(d, 0, L.moment_max, float(self._k[0]), "moment")
-        self._scale(d, 3, L.force_max, float(self._k[3]), "force")
+        d = list(self._d)
+        self._scale(d, 0, L.moment_max, self._k[0], "moment")
+        self._scale(d, 3, L.force_max, self._k[3], "force")
         g = ref.gripper
         if not (L.gripper_min <= g <= L.gripper_max):
             self.clamps["gripper"] += 1
             g = min(max(g, L.gripper_min), L.gripper_max)
         self._gripper = g
-        return Reference(ref.pose, ref.twist, self._k.copy(), d, g, ref.seq, ref.step, ref.blend)
+        return Reference(ref.pose, ref.twist, np.array(self._k), np.array(d), g, ref.seq, ref.step, ref.blend)
 
-    def _scale(self, d: np.ndarray, i: int, bound: float, gain: float, kind: str) -> None:
+    def _scale(self, d: list[float], i: int, bound: float, gain: float, kind: str) -> None:
         """Shrink d[i:i+3] in place so that gain |d[i:i+3]| <= bound."""
-        n = gain * _norm3(d[i : i + 3])
+        x, y, z = d[i], d[i + 1], d[i + 2]
+        n = gain * math.sqrt(x * x + y * y + z * z)
         if n > bound:
             self.clamps[kind] += 1
-            d[i : i + 3] *= bound / n
+            f = bound / n
+            d[i], d[i + 1], d[i + 2] = x * f, y * f, z * f
 
     # -- after the law ---------------------------------------------------------------------
 

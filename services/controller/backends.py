@@ -1,0 +1,114 @@
+"""Robot backends of the edge controller: where q, dq (and a wrench) come from and where torque goes.
+
+A backend owns the robot's clock and I/O; `loop.ControlLoop` drives it once per 1 ms tick:
+`read()` the joint state, run `EdgeController.step`, `write()` the torque and gripper width.
+Torques are without gravity: the FR3 (and the sim, as the FR3 does) compensates gravity itself.
+
+- `SimInprocBackend` (`--backend sim-inproc`): the MuJoCo sim's Python API in this process, for
+  fast and deterministic evaluation. It is the one place a service imports another service's
+  code (../ARCHITECTURE.md "Dependency rules"), and it imports it lazily, so the controller
+  package imports without mujoco.
+- `sim` (the sim service over zenoh) and `fr3` (pylibfranka) are not built yet (issue 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+BACKENDS = ("sim-inproc", "sim", "fr3")
+
+
+@dataclass(slots=True)
+class JointReading:
+    """One read of the robot: joint state at `t_ns` (the backend's clock, integer ns)."""
+
+    t_ns: int
+    q: np.ndarray  # (7,) rad
+    dq: np.ndarray  # (7,) rad/s
+    wrench: np.ndarray | None = None  # (6,) compensated F/T wrench in the TCP frame, when a sensor exists
+
+
+class Backend(Protocol):
+    """What the control loop needs from a robot."""
+
+    name: str
+    lockstep_capable: bool  # True when time advances only per `write` (a sim), so lockstep can run
+
+    def read(self) -> JointReading:
+        """The current joint state (cheap: called every tick)."""
+
+    def write(self, tau: np.ndarray, gripper: float) -> None:
+        """Command joint torque (Nm, no gravity) and gripper width (m) for the next tick."""
+
+    def now_ns(self) -> int:
+        """The backend's clock: robot/sim time as integer ns (the stamps chunks are aligned to)."""
+
+    def wrench(self) -> np.ndarray | None:
+        """Compensated TCP wrench (torque, force) in the TCP frame, or None without a sensor."""
+
+    def tau_measured(self) -> np.ndarray | None:
+        """Link-side joint torque as the robot reports it, or None."""
+
+    def gripper_width(self) -> float:
+        """Measured gripper width, m."""
+
+    def error(self) -> str | None:
+        """An error the robot reports (reflex, safety stop), latched; None when all is well."""
+
+    def close(self) -> None: ...
+
+
+class SimInprocBackend:
+    """The MuJoCo sim (services.sim.env.SimEnv) stepped in this process: one `write` = one 1 ms step.
+
+    Time is the sim's (`SimEnv.stamp_ns`: the reset's wall time plus elapsed sim time), so in
+    lockstep the loop runs as fast as it computes and stays deterministic; in realtime the loop
+    paces the same steps to wall time.
+    """
+
+    name = "sim-inproc"
+    lockstep_capable = True
+
+    def __init__(self, task: str = "erase", seed: int = 0, env=None, **env_options):
+        if env is None:
+            from services.sim.env import SimEnv  # lazily: the controller imports without mujoco
+
+            env = SimEnv(task, seed, **env_options)
+        self.env = env
+
+    def read(self) -> JointReading:
+        q, dq = self.env.joint_state()
+        return JointReading(self.env.stamp_ns, q, dq)
+
+    def write(self, tau: np.ndarray, gripper: float) -> None:
+        self.env.step(tau, gripper)
+
+    def now_ns(self) -> int:
+        return self.env.stamp_ns
+
+    def wrench(self) -> np.ndarray | None:
+        return self.env.robot.wrench_tcp()
+
+    def tau_measured(self) -> np.ndarray | None:
+        return self.env.robot.measured_torque()
+
+    def gripper_width(self) -> float:
+        return self.env.robot.measured_gripper_width()
+
+    def error(self) -> str | None:
+        return self.env.robot.reflex
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_backend(name: str, **kwargs) -> Backend:
+    """The backend called `name` (see BACKENDS); raises NotImplementedError for the unbuilt ones."""
+    if name == "sim-inproc":
+        return SimInprocBackend(**kwargs)
+    if name in ("sim", "fr3"):
+        raise NotImplementedError(f"backend {name!r} is not available yet (issue 4)")
+    raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(BACKENDS)}")

@@ -1,0 +1,158 @@
+"""The controller as a zenoh service around `loop.ControlLoop` (backend `sim-inproc` for now).
+
+Subscribed: MotionChunk on `…/policy/chunk` (decoded in zenoh's callback, which only queues the
+chunk for the loop; undecodable payloads are dropped and counted). Published from the loop's
+thread, which is cheap at these rates: RobotState at 100 Hz (TCP pose and twist from the
+controller's FK, the sim's compensated F/T wrench), ControllerStatus at 10 Hz, TaskStatus of the
+in-process sim at 1 Hz and on change. Camera frames of the in-process sim render in their own
+thread from a copy of MjData (as services/sim/server.py does), outside the 1 kHz path.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import threading
+import time
+
+from shared import se3
+from shared.messages import ControllerStatus, MotionChunk, RobotState
+from shared.pubsub import MessagePublisher, subscribe
+from shared.service import ServiceRuntime
+
+from .backends import JointReading, SimInprocBackend
+from .core import TickOutput
+from .loop import ControlLoop
+
+log = logging.getLogger("compvla.controller")
+STATE_EVERY = 10  # ticks: 100 Hz at 1 kHz
+STATUS_EVERY = 100  # ticks: 10 Hz
+
+
+class ControllerService:
+    def __init__(self, backend: SimInprocBackend, rt: ServiceRuntime, clock: str = "realtime") -> None:
+        self.backend, self.rt = backend, rt
+        self.keys = rt.keys
+        s = rt.session
+        self.loop = ControlLoop(backend, clock=clock, on_tick=self._on_tick)
+        self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True)
+        self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
+        self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
+        env = backend.env
+        self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in env.cameras}
+        self.dropped = 0  # undecodable or invalid chunk payloads
+        self._last_task: tuple | None = None
+        self._next_task_wall = 0.0
+        self._frame_request = threading.Event()
+        self._snapshot = None
+        self._sub = subscribe(s, self.keys.policy_chunk, MotionChunk, self._on_chunk, on_error=self._on_bad_chunk)
+
+    # -- zenoh callbacks: tiny ---------------------------------------------------------------
+    def _on_chunk(self, chunk: MotionChunk, _sample) -> None:
+        self.loop.offer_chunk(chunk)
+
+    def _on_bad_chunk(self, exc: Exception) -> None:
+        self.dropped += 1
+        if self.dropped == 1 or self.dropped % 100 == 0:
+            log.warning("dropped invalid chunk payload", extra={"error": str(exc), "dropped": self.dropped})
+
+    # -- telemetry, on the loop's thread -----------------------------------------------------
+    def _on_tick(self, loop: ControlLoop, reading: JointReading, out: TickOutput) -> None:
+        n = loop.ticks
+        if n % STATE_EVERY == 0:
+            self.state_pub.put(self.robot_state(reading, out))
+        if n % STATUS_EVERY == 0:
+            self.status_pub.put(self.status())
+            self._publish_task()
+        env = self.backend.env
+        if env.steps >= env._next_frame_step and self.camera_pubs:
+            env._next_frame_step = env.steps + max(1, int(round(1.0 / (env.camera_hz * env.model.opt.timestep))))
+            self._snapshot = copy.copy(env.data)  # the render thread owns the copy
+            self._frame_request.set()
+
+    def robot_state(self, reading: JointReading, out: TickOutput) -> RobotState:
+        kin = self.loop.controller.kinematics
+        b = self.backend
+        mode = self.loop.controller.safety.mode
+        return RobotState(
+            stamp_ns=reading.t_ns,
+            q=reading.q,
+            dq=reading.dq,
+            tau_measured=b.tau_measured(),
+            tcp_pose=se3.matrix_to_pose(kin.T),
+            tcp_twist=kin.V,
+            wrench_tcp=b.wrench(),
+            gripper_width=b.gripper_width(),
+            mode="safety_stop" if b.error() else mode,
+        )
+
+    def status(self) -> ControllerStatus:
+        loop, ctrl = self.loop, self.loop.controller
+        st = loop.stats()
+        now = self.backend.now_ns()
+        obs = ctrl.scheduler.obs_stamp_ns
+        mode = ctrl.safety.mode
+        return ControllerStatus(
+            stamp_ns=now,
+            mode=mode if mode in ("idle", "hold", "tracking", "fault") else "idle",
+            backend=self.backend.name,
+            chunk_seq=ctrl.scheduler.seq,
+            chunk_age_ms=(now - obs) / 1e6 if obs >= 0 else 0.0,
+            tick_p50_us=st.tick_p50_us,
+            tick_p99_us=st.tick_p99_us,
+            period_p50_us=st.period_p50_us,
+            period_p99_us=st.period_p99_us,
+            jitter_us=st.jitter_us,
+            deadline_misses=st.deadline_misses,
+            ticks=st.ticks,
+            clamps={**ctrl.safety.clamps, "chunks_rejected": st.chunks_rejected, "payloads_dropped": self.dropped},
+            faults=list(ctrl.safety.faults),
+            reason=(ctrl.last_rejection or ctrl.scheduler.reason)[:1000],
+        )
+
+    def _publish_task(self, force: bool = False) -> None:
+        status = self.backend.env.status()
+        key = (status.task_id, status.state, round(status.metric, 4), status.reason)
+        now = time.monotonic()
+        if force or key != self._last_task or now >= self._next_task_wall:
+            self._last_task = key
+            self._next_task_wall = now + 1.0
+            self.task_pub.put(status)
+
+    def _render_loop(self) -> None:
+        env = self.backend.env
+        render_env = copy.copy(env)  # shares the model; its own renderer, made in this thread
+        render_env._renderer = None
+        try:
+            while not self.rt.stop_event.is_set():
+                if not self._frame_request.wait(0.1):
+                    continue
+                self._frame_request.clear()
+                data = self._snapshot
+                if data is None:
+                    continue
+                render_env.data = data
+                for cam in env.cameras:
+                    self.camera_pubs[cam].put(render_env.render(cam))
+        finally:
+            render_env.close()  # GL contexts belong to the thread that made them
+
+    def run(self) -> None:
+        log.info("serving", extra={"backend": self.backend.name, "clock": self.loop.clock})
+        self.rt.set_health("ok", backend=self.backend.name, clock=self.loop.clock)
+        self._publish_task(force=True)
+        renderer = threading.Thread(target=self._render_loop, name="controller-render", daemon=True)
+        if self.camera_pubs:
+            renderer.start()
+        try:
+            self.loop.run(stop=self.rt.stop_event)
+        finally:
+            self.rt.stop_event.set()
+            if renderer.is_alive():
+                renderer.join(2.0)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        for pub in (self.state_pub, self.status_pub, self.task_pub, *self.camera_pubs.values()):
+            pub.close()
+        self.backend.close()
