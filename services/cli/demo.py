@@ -18,6 +18,7 @@ import numpy as np
 
 from shared import se3
 from shared.compliance import stiffness_and_damping
+from shared.discovery import live_services
 from shared.messages import MotionChunk
 from shared.pubsub import MessagePublisher, subscribe
 from shared.service import ServiceRuntime
@@ -81,8 +82,6 @@ def run_demo(settings: ZenohSettings, seconds: float) -> int:
         sub = subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _s: received.append((m, time.time_ns())))
         child = subprocess.Popen([sys.executable, "-m", "services.cli.demo", "--publish", str(seconds)], env=env)
         try:
-            from services.cli.topics import live_services
-
             deadline = time.monotonic() + 10.0
             services = {}
             while "demo-policy" not in services and time.monotonic() < deadline:
