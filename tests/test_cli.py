@@ -17,7 +17,6 @@ SCRIPTS = [
 ]
 NOT_BUILT = {
     "compvla-policy": 6,
-    "compvla-gateway": 7,
 }
 
 
