@@ -1,10 +1,12 @@
-"""`compvla demo`: the end-to-end path that exists today, until the episode demo lands (issue 7).
+"""`compvla demo`: one erase episode end to end, on the embedded default (one machine, loopback).
 
-A second process plays the policy: it integrates a smooth twist sequence into a reference
-trajectory with the SE(3) toolkit, attaches a contact-style compliance profile (soft and
-pressing along the TCP z axis) and streams MotionChunks at 10 Hz over zenoh. This process
-finds it by liveliness, echoes a chunk, measures the rate and latency, and rebuilds the
-stiffness matrix K the controller will use from the received (k, d).
+A child process runs `compvla-controller --backend sim-inproc --task erase`: the MuJoCo FR3
+with the eraser in hand, the GIC controller at 1 kHz and its safety layer. This process plays
+the policy over zenoh, until the learned policy service exists (issue 6): from the observed
+TCP pose only (no hidden sim state) it streams MotionChunks at 10 Hz that lower the eraser
+onto the board and wipe along it, soft along the TCP z axis (k_p = 200 N/m) with a virtual
+displacement of 4 cm into the board, i.e. about 8 N of pressing force: the paper's
+directional compliance and force modulation. It stops when the task reports an outcome.
 """
 
 from __future__ import annotations
@@ -17,109 +19,145 @@ import time
 import numpy as np
 
 from shared import se3
-from shared.compliance import stiffness_and_damping
 from shared.discovery import live_services
-from shared.messages import MotionChunk
+from shared.messages import ControllerStatus, MotionChunk, RobotState, TaskStatus
 from shared.pubsub import MessagePublisher, subscribe
-from shared.service import ServiceRuntime
-from shared.session import ZenohSettings, session_scope, settings_from_env
+from shared.session import ZenohSettings, session_scope
 
 HORIZON, DT = 25, 0.1
-START_POSE = np.array([0.45, 0.0, 0.35, 0.0, 1.0, 0.0, 0.0])  # TCP pointing down, as at the FR3 home
+DESCENT_M, DESCENT_S = 0.05, 2.0  # the task starts the eraser 5 cm above the board
+PRESS_S = 0.6  # then the virtual displacement grows: the pressing force ramps in
+SWEEP_M, SWEEP_S = 0.24, 7.0  # along base +x, over the letters
+K = np.array([30.0, 30.0, 30.0, 200.0, 500.0, 500.0])  # soft along d (the contact axis)
+D = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.04])  # 4 cm into the board, along TCP z (down)
 
 
-def synthetic_chunk(seq: int, obs_stamp_ns: int) -> MotionChunk:
-    """A wiping motion: sideways sweep in the TCP frame, soft and pressing along TCP z."""
-    t = (seq * DT + DT * np.arange(HORIZON))[:, None]
-    twists = np.zeros((HORIZON, 6))
-    twists[:, 4:5] = 0.05 * np.cos(2 * np.pi * 0.25 * t)  # v_y, m/s
-    poses_T = se3.integrate_body_twists(se3.pose_to_matrix(START_POSE), twists, DT)
-    poses = np.stack([se3.matrix_to_pose(T) for T in poses_T])
-    k = np.tile([30.0, 30.0, 30.0, 200.0, 500.0, 500.0], (HORIZON, 1))
-    d = np.tile([0.0, 0.0, 0.0, 0.0, 0.0, 0.05], (HORIZON, 1))  # 5 cm into the surface
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=time.time_ns(),
-        obs_stamp_ns=obs_stamp_ns,
-        task_id="demo",
-        policy="synthetic",
-        dt=DT,
-        T=HORIZON,
-        start_pose=START_POSE,
-        twists=twists,
-        poses=poses,
-        gripper=np.full(HORIZON, 0.04),
-        stiffness=k,
-        displacement=d,
-    )
+def smooth(s: float) -> float:
+    s = min(1.0, max(0.0, s))
+    return s * s * (3.0 - 2.0 * s)
 
 
-def publisher_main(seconds: float) -> int:
-    settings = settings_from_env()
-    with ServiceRuntime("demo-policy", settings) as rt:
-        pub = MessagePublisher(rt.session, rt.keys.policy_chunk, first_put_wait_s=5.0, stop_event=rt.stop_event)
-        rt.set_health("ok", policy="synthetic")
-        seq, next_t = 0, time.monotonic()
-        end = next_t + seconds
-        while not rt.stop_event.is_set() and time.monotonic() < end:
-            pub.put(synthetic_chunk(seq, time.time_ns()))
-            seq += 1
-            next_t += DT
-            rt.stop_event.wait(max(0.0, next_t - time.monotonic()))
-        pub.close()
-    return 0
+class WipePlan:
+    """The reference TCP pose as a function of time since the start, from the first observed pose."""
+
+    def __init__(self, T0: np.ndarray, t0_ns: int) -> None:
+        self.T0, self.t0_ns = T0, t0_ns
+
+    def pose(self, t_ns: int) -> np.ndarray:
+        t = (t_ns - self.t0_ns) / 1e9
+        T = self.T0.copy()
+        T[2, 3] -= DESCENT_M * smooth(t / DESCENT_S)
+        T[0, 3] += SWEEP_M * smooth((t - DESCENT_S - PRESS_S) / SWEEP_S)
+        return T
+
+    def displacement(self, t_ns: int) -> np.ndarray:
+        """Zero while the eraser comes down onto the board (touch without impact), then pressing."""
+        t = (t_ns - self.t0_ns) / 1e9
+        return D * smooth((t - DESCENT_S) / PRESS_S)
+
+    def chunk(self, seq: int, obs_ns: int) -> MotionChunk:
+        knots = [self.pose(obs_ns + int(i * DT * 1e9)) for i in range(HORIZON + 1)]
+        twists = np.stack([se3.body_twist_between(knots[i], knots[i + 1], DT) for i in range(HORIZON)])
+        return MotionChunk(
+            seq=seq,
+            stamp_ns=time.time_ns(),
+            obs_stamp_ns=obs_ns,
+            task_id="demo",
+            policy="scripted-wipe",
+            dt=DT,
+            T=HORIZON,
+            start_pose=se3.matrix_to_pose(knots[0]),
+            twists=twists,
+            poses=np.stack([se3.matrix_to_pose(T) for T in knots[1:]]),
+            gripper=np.full(HORIZON, 0.04),
+            stiffness=np.tile(K, (HORIZON, 1)),
+            displacement=np.stack([self.displacement(obs_ns + int(i * DT * 1e9)) for i in range(1, HORIZON + 1)]),
+        )
 
 
 def run_demo(settings: ZenohSettings, seconds: float) -> int:
-    env = dict(os.environ)
+    env = dict(os.environ, COMPVLA_ROBOT=settings.robot, COMPVLA_ZENOH_PORT=str(settings.port))
     if settings.prefix:
         env["COMPVLA_PREFIX"] = settings.prefix
-    env["COMPVLA_ROBOT"] = settings.robot
-    env["COMPVLA_ZENOH_PORT"] = str(settings.port)
     keys = settings.keys
-    received: list[tuple[MotionChunk, int]] = []
-    with session_scope(settings) as session:
-        sub = subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _s: received.append((m, time.time_ns())))
-        child = subprocess.Popen([sys.executable, "-m", "services.cli.demo", "--publish", str(seconds)], env=env)
+    latest: dict[str, object] = {}
+    controller = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.controller.cli",
+            "--backend",
+            "sim-inproc",
+            "--task",
+            "erase",
+            "--seed",
+            "0",
+            "--clock",
+            "realtime",
+            "--cameras",
+            "",
+        ],
+        env=env,
+    )
+    try:
+        with session_scope(settings) as session:
+            subs = [
+                subscribe(session, keys.robot_state, RobotState, lambda m, _: latest.__setitem__("state", m)),
+                subscribe(session, keys.task_status, TaskStatus, lambda m, _: latest.__setitem__("task", m)),
+                subscribe(
+                    session, keys.controller_status, ControllerStatus, lambda m, _: latest.__setitem__("ctrl", m)
+                ),
+            ]
+            pub = MessagePublisher(session, keys.policy_chunk, first_put_wait_s=10.0)
+            deadline = time.monotonic() + 60.0
+            while "state" not in latest:
+                if controller.poll() is not None or time.monotonic() > deadline:
+                    print("demo: the controller did not come up", file=sys.stderr)
+                    return 1
+                time.sleep(0.05)
+            print(f"live services: {sorted(live_services(session, keys))}")
+            state: RobotState = latest["state"]
+            plan = WipePlan(se3.pose_to_matrix(state.tcp_pose), state.stamp_ns)
+            print("streaming MotionChunks: lower the eraser onto the board, then wipe (k_p z = 200 N/m, d = 4 cm)")
+            seq, next_t, end = 0, time.monotonic(), time.monotonic() + seconds
+            outcome: TaskStatus | None = None
+            while time.monotonic() < end:
+                st: RobotState = latest["state"]
+                pub.put(plan.chunk(seq, st.stamp_ns))
+                seq += 1
+                if seq % 10 == 0:
+                    task: TaskStatus | None = latest.get("task")
+                    print(
+                        f"  t={(st.stamp_ns - plan.t0_ns) / 1e9:4.1f} s  tcp z={st.tcp_pose[2]:.3f} m  "
+                        f"force {st.wrench_tcp[5]:5.1f} N  erased {task.metric if task else 0:.0%}"
+                    )
+                task = latest.get("task")
+                if task is not None and task.state != "running":
+                    outcome = task
+                    break
+                next_t += DT
+                time.sleep(max(0.0, next_t - time.monotonic()))
+            ctrl: ControllerStatus | None = latest.get("ctrl")
+            for sub in subs:
+                sub.undeclare()
+            pub.close()
+    finally:
+        controller.terminate()
         try:
-            deadline = time.monotonic() + 10.0
-            services = {}
-            while "demo-policy" not in services and time.monotonic() < deadline:
-                services = live_services(session, keys, timeout_s=0.5)
-            print(f"live services under {keys.prefix}: {services}")
-            child.wait(timeout=seconds + 15.0)
-        finally:
-            if child.poll() is None:
-                child.terminate()
-                child.wait(5)
-            sub.undeclare()
-    if not received:
-        print("demo: no motion chunk arrived", file=sys.stderr)
+            controller.wait(15)
+        except subprocess.TimeoutExpired:
+            controller.kill()
+    task = outcome or latest.get("task")
+    if ctrl is not None:
+        print(
+            f"controller: mode {ctrl.mode}, tick p50 {ctrl.tick_p50_us:.0f} us / p99 {ctrl.tick_p99_us:.0f} us, "
+            f"period p99 {ctrl.period_p99_us:.0f} us, deadline misses {ctrl.deadline_misses}"
+        )
+    if task is None:
+        print("demo: no task status arrived", file=sys.stderr)
         return 1
-    chunk = received[-1][0]
-    latencies_us = [(t - m.stamp_ns) / 1e3 for m, t in received]
-    K, C = stiffness_and_damping(chunk.stiffness[0], chunk.displacement[0])
-    end_pose = chunk.poses[-1]
     print(
-        f"received {len(received)} MotionChunks on {keys.policy_chunk} "
-        f"({len(received) / seconds:.1f} Hz), latency p50 {np.percentile(latencies_us, 50):.0f} us, "
-        f"max {max(latencies_us):.0f} us"
+        f"episode: {task.task} -> {task.state} ({task.reason or 'no reason'}), letters erased {task.metric:.0%}, "
+        f"{task.elapsed_s:.1f} s"
     )
-    print(
-        f"last chunk seq {chunk.seq}: T={chunk.T}, dt={chunk.dt}, reference ends at "
-        f"p={np.round(end_pose[:3], 4).tolist()} q={np.round(end_pose[3:], 4).tolist()}"
-    )
-    print("translational stiffness K_p in the TCP frame (soft along the pressing axis z):")
-    print(np.array2string(K[3:, 3:], precision=1, suppress_small=True))
-    print(f"expected contact force |k d| along z: {K[5, 5] * chunk.displacement[0, 5]:.1f} N")
-    return 0
-
-
-if __name__ == "__main__":
-    if len(sys.argv) == 3 and sys.argv[1] == "--publish":
-        from shared.logs import setup_logging
-
-        setup_logging("demo-policy")
-        sys.exit(publisher_main(float(sys.argv[2])))
-    print("run it as: compvla demo", file=sys.stderr)
-    sys.exit(2)
+    return 0 if task.state == "succeeded" else 1

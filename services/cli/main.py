@@ -40,8 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a policy on a sim task (issue 7: not available yet)")
     ev.add_argument("--task", default="erase")
 
-    demo = sub.add_parser("demo", help="the end-to-end path that works today (see the README)")
-    demo.add_argument("--seconds", type=float, default=3.0, help="how long to stream chunks")
+    demo = sub.add_parser("demo", help="one erase episode end to end: sim + controller + a scripted policy")
+    demo.add_argument("--seconds", type=float, default=20.0, help="give up after this long")
     add_zenoh_arguments(demo)
     add_logging_arguments(demo)
     return p
