@@ -75,6 +75,9 @@ def fr3_spec(options: SceneOptions = SceneOptions()) -> mujoco.MjSpec:
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC  # better contact friction for wiping and pivoting
     spec.visual.global_.offwidth = max(options.width, 640)
     spec.visual.global_.offheight = max(options.height, 480)
+    # No multisampling: at 224x224 it barely changes the image and more than doubles the CPU
+    # (Mesa) render time, 42 -> 18 ms a frame here.
+    spec.visual.quality.offsamples = 0
 
     for act in list(spec.actuators):
         if act.name in ARM_JOINTS:
