@@ -71,9 +71,11 @@ def test_sim_inproc_service_tracks_chunks_reports_status_and_survives_garbage(pr
     assert ctl.returncode == 0, err
 
 
-def test_unbuilt_backends_say_so():
-    for backend in ("sim", "fr3"):
-        r = subprocess.run(
-            [script("compvla-controller"), "--backend", backend], capture_output=True, text=True, timeout=60
-        )
-        assert r.returncode == 2 and "not available yet (issue 4)" in r.stderr
+def test_backends_without_a_robot_say_so():
+    cases = [
+        (["--backend", "fr3"], "needs --robot-ip"),
+        (["--backend", "fr3", "--robot-ip", "127.0.0.1"], "cannot connect to 127.0.0.1"),
+    ]
+    for args, message in cases:
+        r = subprocess.run([script("compvla-controller"), *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and message in r.stderr, r.stderr

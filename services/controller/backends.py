@@ -8,7 +8,10 @@ Torques are without gravity: the FR3 (and the sim, as the FR3 does) compensates 
   fast and deterministic evaluation. It is the one place a service imports another service's
   code (../ARCHITECTURE.md "Dependency rules"), and it imports it lazily, so the controller
   package imports without mujoco.
-- `sim` (the sim service over zenoh) and `fr3` (pylibfranka) are not built yet (issue 4).
+- `SimZenohBackend` (`--backend sim`, simzenoh.py): the sim service over zenoh, lockstep through
+  the `…/sim/step` query or realtime on `…/sim/command` + `…/sim/state`.
+- `Fr3Backend` (`--backend fr3`, fr3.py): pylibfranka torque control. Its bindings hold the GIL,
+  so it only runs inside the dedicated loop process (`fr3.Fr3LoopProcess`).
 """
 
 from __future__ import annotations
@@ -106,9 +109,19 @@ class SimInprocBackend:
 
 
 def make_backend(name: str, **kwargs) -> Backend:
-    """The backend called `name` (see BACKENDS); raises NotImplementedError for the unbuilt ones."""
+    """The backend called `name` (see BACKENDS).
+
+    sim: kwargs session, keys, clock (simzenoh.SimZenohBackend). fr3: kwargs robot_ip (fr3.Fr3Backend;
+    call it only inside the loop process, see fr3.Fr3LoopProcess).
+    """
     if name == "sim-inproc":
         return SimInprocBackend(**kwargs)
-    if name in ("sim", "fr3"):
-        raise NotImplementedError(f"backend {name!r} is not available yet (issue 4)")
+    if name == "sim":
+        from .simzenoh import SimZenohBackend
+
+        return SimZenohBackend(**kwargs)
+    if name == "fr3":
+        from .fr3 import Fr3Backend
+
+        return Fr3Backend(**kwargs)
     raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(BACKENDS)}")

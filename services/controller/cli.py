@@ -17,8 +17,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="compvla-controller",
         description="Edge controller: chunk scheduling, geometric impedance control and safety at 1 kHz. "
         "Takes MotionChunks on …/policy/chunk, publishes RobotState (100 Hz), ControllerStatus (10 Hz) "
-        "and, with the in-process sim, its task status and camera frames.",
-        epilog="Example: compvla-controller --backend sim-inproc --task erase --clock realtime",
+        "and, with the in-process sim, its task status and camera frames. Backends: sim-inproc (the MuJoCo sim "
+        "in this process), sim (compvla-sim over zenoh: run it with the same --clock; in realtime the controller "
+        "reads the sim's 1 kHz …/sim/state), fr3 (a Franka FR3 or franky-sim's server through pylibfranka; the "
+        "1 kHz loop runs in its own process, paced by the robot).",
+        epilog="Examples: compvla-controller --backend sim-inproc --task erase --clock realtime | "
+        "compvla-sim --clock lockstep & compvla-controller --backend sim --clock lockstep | "
+        "compvla-controller --backend fr3 --robot-ip 172.16.0.2",
     )
     p.add_argument("--backend", choices=BACKENDS, default="sim-inproc", help="robot backend")
     p.add_argument("--task", default="erase", help="sim-inproc: task scene")
@@ -27,11 +32,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--clock",
         choices=CLOCKS,
         default="realtime",
-        help="realtime: 1 kHz paced to wall time; lockstep: sim-inproc only, as fast as it computes",
+        help="realtime: 1 kHz paced to wall time (fr3: paced by the robot); lockstep: sim-inproc and sim "
+        "(with compvla-sim --clock lockstep), as fast as it computes",
     )
     p.add_argument("--cameras", default="front,side,wrist", help="sim-inproc: comma list of cameras ('' for none)")
     p.add_argument("--camera-hz", type=float, default=10.0, help="sim-inproc: camera rate (sim time)")
-    p.add_argument("--robot-ip", default="", help="fr3: the robot's address (not available yet)")
+    p.add_argument("--robot-ip", default="", help="fr3: the robot's (or franky-sim's) address")
+    p.add_argument(
+        "--enforce-realtime",
+        action="store_true",
+        help="fr3: libfranka RealtimeConfig.kEnforce (needs a realtime kernel); default kIgnore",
+    )
+    p.add_argument(
+        "--sim-deadline-ms",
+        type=float,
+        default=None,
+        help="sim: longest a tick waits on the network (default 20 lockstep, 3 realtime); later degrades to hold",
+    )
     add_zenoh_arguments(p)
     add_logging_arguments(p)
     return p
@@ -40,25 +57,45 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = setup_logging("controller", args.log_level, args.log_format)
-    if args.backend != "sim-inproc":
-        print(f"compvla-controller: backend {args.backend!r} is not available yet (issue 4)", file=sys.stderr)
+    if args.backend == "fr3" and not args.robot_ip:
+        print("compvla-controller: --backend fr3 needs --robot-ip", file=sys.stderr)
+        return 2
+    if args.backend == "fr3" and args.clock != "realtime":
+        print("compvla-controller: --backend fr3 runs in realtime only (the robot is the clock)", file=sys.stderr)
         return 2
     from shared.service import ServiceRuntime
 
-    from .backends import SimInprocBackend
     from .service import ControllerService
 
     try:
-        cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
-        backend = SimInprocBackend(args.task, args.seed, camera_hz=args.camera_hz, cameras=cameras)
         settings = settings_from_args(args)
+        if args.backend == "fr3":
+            from .fr3 import Fr3LoopConfig, Fr3Service
+
+            with ServiceRuntime("controller", settings) as rt:
+                service = Fr3Service(Fr3LoopConfig(args.robot_ip, enforce_realtime=args.enforce_realtime), rt)
+                try:
+                    service.run()
+                finally:
+                    service.close()
+            return 0
         with ServiceRuntime("controller", settings) as rt:
+            if args.backend == "sim":
+                from .simzenoh import SimZenohBackend
+
+                deadline = args.sim_deadline_ms * 1e-3 if args.sim_deadline_ms else None
+                backend = SimZenohBackend(rt.session, rt.keys, clock=args.clock, deadline_s=deadline)
+            else:
+                from .backends import SimInprocBackend
+
+                cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
+                backend = SimInprocBackend(args.task, args.seed, camera_hz=args.camera_hz, cameras=cameras)
             service = ControllerService(backend, rt, clock=args.clock)
             try:
                 service.run()
             finally:
                 service.close()
-    except (ConfigError, ValueError) as exc:
+    except (ConfigError, ValueError, RuntimeError) as exc:
         log.error("cannot start", extra={"error": str(exc)})
         print(f"compvla-controller: {exc}", file=sys.stderr)
         return 2

@@ -6,7 +6,9 @@ Clocks:
 - `realtime`: ticks are paced to wall time on absolute deadlines t0 + n * period (no drift from
   accumulated sleep error). The loop sleeps until shortly before a deadline and spins the rest
   (time.sleep overshoots by 50-100 us here). When it falls more than `MAX_LAG_TICKS` behind, it
-  drops the lost time instead of racing through a burst of ticks.
+  drops the lost time instead of racing through a burst of ticks. A backend whose `read` blocks
+  until the robot's next state (`self_paced = True`: the FR3, whose controller sends a state every
+  1 ms and expects the command in reply) is its own clock: the loop does not sleep for it.
 
 Measured per tick: compute time of `EdgeController.step` (the law + safety layer: what the issue's
 tick p50/p99 means) and the period between tick starts. A deadline miss is a period longer
@@ -141,8 +143,9 @@ class ControlLoop:
         n = 0
         period = self.period_ns
         deadline = time.perf_counter_ns()
+        paced = self.clock == "realtime" and not getattr(self.backend, "self_paced", False)
         while not stop.is_set() and (max_ticks is None or n < max_ticks):
-            if self.clock == "realtime":
+            if paced:
                 now = time.perf_counter_ns()
                 if now - deadline > MAX_LAG_TICKS * period:
                     deadline = now  # too far behind: drop the lost time

@@ -1,11 +1,14 @@
-"""The controller as a zenoh service around `loop.ControlLoop` (backend `sim-inproc` for now).
+"""The controller as a zenoh service around `loop.ControlLoop` (backends `sim-inproc` and `sim`;
+`fr3` runs its loop in its own process: `fr3.Fr3Service`).
 
 Subscribed: MotionChunk on `…/policy/chunk` (decoded in zenoh's callback, which only queues the
 chunk for the loop; undecodable payloads are dropped and counted). Published from the loop's
 thread, which is cheap at these rates: RobotState at 100 Hz (TCP pose and twist from the
 controller's FK, the sim's compensated F/T wrench), ControllerStatus at 10 Hz, TaskStatus of the
-in-process sim at 1 Hz and on change. Camera frames of the in-process sim render in their own
-thread from a copy of MjData (as services/sim/server.py does), outside the 1 kHz path.
+in-process sim at 1 Hz and on change. With the `sim` backend the sim service is the robot and
+publishes RobotState and TaskStatus itself; the controller publishes only ControllerStatus.
+Camera frames of the in-process sim render in their own thread from a copy of MjData (as
+services/sim/server.py does), outside the 1 kHz path.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from shared.messages import ControllerStatus, MotionChunk, RobotState
 from shared.pubsub import MessagePublisher, subscribe
 from shared.service import ServiceRuntime
 
-from .backends import JointReading, SimInprocBackend
+from .backends import Backend, JointReading
 from .core import TickOutput
 from .loop import ControlLoop
 
@@ -30,16 +33,17 @@ STATUS_EVERY = 100  # ticks: 10 Hz
 
 
 class ControllerService:
-    def __init__(self, backend: SimInprocBackend, rt: ServiceRuntime, clock: str = "realtime") -> None:
+    def __init__(self, backend: Backend, rt: ServiceRuntime, clock: str = "realtime") -> None:
         self.backend, self.rt = backend, rt
         self.keys = rt.keys
         s = rt.session
         self.loop = ControlLoop(backend, clock=clock, on_tick=self._on_tick)
-        self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True)
+        env = self.env = getattr(backend, "env", None)  # the in-process sim, when there is one
+        self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True) if env else None
         self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
-        self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
-        env = backend.env
-        self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in env.cameras}
+        self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0) if env else None
+        cameras = env.cameras if env is not None else ()
+        self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in cameras}
         self.dropped = 0  # undecodable or invalid chunk payloads
         self._last_task: tuple | None = None
         self._next_task_wall = 0.0
@@ -59,13 +63,13 @@ class ControllerService:
     # -- telemetry, on the loop's thread -----------------------------------------------------
     def _on_tick(self, loop: ControlLoop, reading: JointReading, out: TickOutput) -> None:
         n = loop.ticks
-        if n % STATE_EVERY == 0:
+        if self.state_pub is not None and n % STATE_EVERY == 0:
             self.state_pub.put(self.robot_state(reading, out))
         if n % STATUS_EVERY == 0:
             self.status_pub.put(self.status())
             self._publish_task()
-        env = self.backend.env
-        if env.steps >= env._next_frame_step and self.camera_pubs:
+        env = self.env
+        if env is not None and env.steps >= env._next_frame_step and self.camera_pubs:
             env._next_frame_step = env.steps + max(1, int(round(1.0 / (env.camera_hz * env.model.opt.timestep))))
             self._snapshot = copy.copy(env.data)  # the render thread owns the copy
             self._frame_request.set()
@@ -105,13 +109,20 @@ class ControllerService:
             jitter_us=st.jitter_us,
             deadline_misses=st.deadline_misses,
             ticks=st.ticks,
-            clamps={**ctrl.safety.clamps, "chunks_rejected": st.chunks_rejected, "payloads_dropped": self.dropped},
+            clamps={
+                **ctrl.safety.clamps,
+                "chunks_rejected": st.chunks_rejected,
+                "payloads_dropped": self.dropped,
+                **({"network_misses": self.backend.misses} if hasattr(self.backend, "misses") else {}),
+            },
             faults=list(ctrl.safety.faults),
             reason=(ctrl.last_rejection or ctrl.scheduler.reason)[:1000],
         )
 
     def _publish_task(self, force: bool = False) -> None:
-        status = self.backend.env.status()
+        if self.env is None:
+            return
+        status = self.env.status()
         key = (status.task_id, status.state, round(status.metric, 4), status.reason)
         now = time.monotonic()
         if force or key != self._last_task or now >= self._next_task_wall:
@@ -154,5 +165,6 @@ class ControllerService:
     def close(self) -> None:
         self._sub.undeclare()
         for pub in (self.state_pub, self.status_pub, self.task_pub, *self.camera_pubs.values()):
-            pub.close()
+            if pub is not None:
+                pub.close()
         self.backend.close()

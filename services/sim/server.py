@@ -1,6 +1,7 @@
 """The sim as a zenoh service.
 
-Published: RobotState on `…/robot/state` (default 100 Hz of sim time), CameraFrame on
+Published: RobotState on `…/robot/state` (default 100 Hz of sim time) and, in realtime while a
+subscriber matches (the controller's `sim` backend), on `…/sim/state` after every 1 ms step; CameraFrame on
 `…/camera/<name>` (default 10 Hz), TaskStatus on `…/task/status` (on change and at 1 Hz).
 Subscribed: JointTorqueCommand on `…/sim/command`. Queries: `…/sim/step` (lockstep exchange:
 a JointTorqueCommand in, the RobotState after its steps out), `…/sim/reset` (a TaskCommand
@@ -46,6 +47,9 @@ class SimServer:
         self.status_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
         self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in env.cameras}
         self.state_every = max(1, int(round(1.0 / (state_hz * env.model.opt.timestep))))
+        # Per-step state for a controller closing the loop in realtime (checked for a match every 100 steps).
+        self.step_state_pub = MessagePublisher(s, self.keys.sim("state"), first_put_wait_s=0, express=True)
+        self._step_state_matched = False
         self._pending: tuple[np.ndarray, float | None] | None = None
         self._last_status: tuple | None = None
         self._next_status_wall = 0.0
@@ -137,6 +141,11 @@ class SimServer:
         env = self.env
         if env.steps % self.state_every == 0:
             self.state_pub.put(env.state())
+        if self.clock == "realtime":
+            if env.steps % 100 == 0:
+                self._step_state_matched = self.step_state_pub.matched
+            if self._step_state_matched:
+                self.step_state_pub.put(env.state())
         if render_inline:
             for frame in env.frames_due():
                 self.camera_pubs[frame.name].put(frame)
@@ -213,5 +222,6 @@ class SimServer:
     def close(self) -> None:
         for q in self._queryables:
             q.undeclare()
+        self.step_state_pub.close()
         self._sub.undeclare()
         self.env.close()

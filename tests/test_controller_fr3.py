@@ -1,0 +1,151 @@
+"""The `fr3` backend (pylibfranka, loop in its own process) against franky-sim's libfranka server.
+
+The test starts `franky-sim --simulator mujoco --hostname 127.a.b.c` itself: libfranka always
+talks to port 1337 (and the gripper to 1338), so each run takes its own loopback address instead
+of its own port. franky-sim starts the arm at (0, 0, 0, -1.57, 0, 1.57, 0.785) (its CLI has no
+option for another pose) and compensates gravity itself, as the FR3 does; unlike the FR3 it does
+not compensate joint friction (fr3.xml: frictionloss 1.14 Nm on joints 1-4), and its physics run
+at about 0.8x real time on these 2 cores, which the robot clock (RobotState.time) absorbs.
+
+A scripted policy sends a chunk every 100 ms (wall) from the latest telemetry: hold 0.5 s, then a
+3 cm move along base y over 2 s (smoothstep), then hold. Chunks are stamped with the robot clock
+the loop reports, as a policy stamping from the published RobotState would.
+"""
+
+import random
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from compvla_test_support import script
+
+pytest.importorskip("pylibfranka")
+
+from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess, column_major  # noqa: E402
+from shared import se3  # noqa: E402
+from shared.messages import MotionChunk  # noqa: E402
+
+DT = 0.1
+T_STEPS = 25
+K = (30.0, 30.0, 30.0, 500.0, 500.0, 500.0)
+HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
+
+
+def free_loopback_address() -> str:
+    """A 127.a.b.c address where ports 1337 (robot) and 1338 (gripper) are free."""
+    rng = random.Random()
+    for _ in range(100):
+        addr = f"127.{rng.randrange(1, 255)}.{rng.randrange(0, 256)}.{rng.randrange(1, 255)}"
+        try:
+            for port in (1337, 1338):
+                with socket.socket() as s:
+                    s.bind((addr, port))
+            return addr
+        except OSError:
+            continue
+    raise RuntimeError("no free loopback address")
+
+
+def start_franky_sim(procs, addr: str, timeout_s: float = 60.0):
+    """franky-sim's server on addr; skips (with its output) when it cannot start on this machine."""
+    p = procs.start(script("franky-sim"), "--simulator", "mujoco", "--hostname", addr)
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def reader():
+        for line in p.stdout:
+            lines.append(line)
+            if "Connect to the server" in line:
+                ready.set()
+
+    threading.Thread(target=reader, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not ready.is_set() and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.05)
+    if not ready.is_set():
+        p.kill()
+        err = p.stderr.read()[-2000:] if p.poll() is not None else ""
+        pytest.skip(f"franky-sim --simulator mujoco could not start here: {''.join(lines)[-1000:]} {err}")
+    return p
+
+
+def smoothstep(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
+    knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
+    twists = np.array([se3.body_twist_between(a, b, DT) for a, b in zip(knots[:-1], knots[1:], strict=True)])
+    poses = se3.integrate_body_twists(start, twists, DT)
+    return MotionChunk(
+        seq=seq,
+        stamp_ns=obs_ns,
+        obs_stamp_ns=obs_ns,
+        T=T_STEPS,
+        start_pose=se3.matrix_to_pose(start),
+        twists=twists,
+        poses=np.array([se3.matrix_to_pose(P) for P in poses]),
+        gripper=np.full(T_STEPS, 0.04),
+        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
+        displacement=np.zeros((T_STEPS, 6)),
+    )
+
+
+def test_column_major():
+    T = np.arange(16.0).reshape(4, 4)
+    assert np.array_equal(column_major(T.flatten(order="F"), 4, 4), T)
+
+
+def test_fr3_backend_tracks_a_move_on_franky_sim(procs):
+    addr = free_loopback_address()
+    start_franky_sim(procs, addr)
+    loop = Fr3LoopProcess(Fr3LoopConfig(addr, record=True))
+    ready = loop.start(timeout_s=30.0)
+    try:
+        # pinocchio's FK and the robot's O_T_EE (column-major) agree.
+        assert ready["ee_disagreement_m"] < 1e-6
+        assert loop.poll(2.0) and loop.state is not None
+        t0 = loop.state["stamp_ns"]
+        P0 = loop.state["tcp"]
+        t_move = t0 + int(HOLD_S * 1e9)
+
+        def desired(t_ns: int) -> np.ndarray:
+            P = P0.copy()
+            P[1, 3] += DIST * smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
+            return P
+
+        seq = 0
+        end_ns = t_move + int((MOVE_S + SETTLE_S) * 1e9)
+        wall_deadline = time.monotonic() + 20.0
+        while loop.state["stamp_ns"] < end_ns and time.monotonic() < wall_deadline and loop.alive:
+            state = loop.state
+            loop.offer_chunk(chunk_towards(seq, state["stamp_ns"], state["tcp"], desired))
+            seq += 1
+            next_send = time.monotonic() + DT
+            while time.monotonic() < next_send:
+                loop.poll(0.01)
+        assert loop.alive, loop.ended
+    finally:
+        summary = loop.stop()
+    assert summary is not None and summary["fault"] is None, summary
+    assert not summary["faults"], summary["faults"]
+    t, tau, pos = summary["trace_t_ns"], summary["trace_tau"], summary["trace_pos"]
+    steps = np.abs(np.diff(np.vstack([np.zeros(7), tau]), axis=0)).max()
+    assert steps <= 1.0 + 1e-9, steps
+    st = summary["stats"]
+    err = np.array([np.linalg.norm(p - desired(int(ti))[:3, 3]) for ti, p in zip(t, pos, strict=True)])
+    moving = (t >= t_move) & (t <= t_move + int(MOVE_S * 1e9))
+    final = t >= end_ns - int(0.3 * 1e9)
+    print(
+        f"\nfr3 vs franky-sim: period p50 {st.period_p50_us:.0f} us p99 {st.period_p99_us:.0f} us, "
+        f"misses {st.deadline_misses}/{st.ticks}, late reads {summary['late_reads']}, "
+        f"tick p99 {st.tick_p99_us:.0f} us; tracking error max {err[moving].max() * 1e3:.2f} mm "
+        f"(mean {err[moving].mean() * 1e3:.2f} mm) during the move, final {err[final].max() * 1e3:.2f} mm, "
+        f"moved {np.linalg.norm(pos[-1] - pos[0]) * 1e3:.1f} mm, max torque step {steps:.3f} Nm"
+    )
+    assert np.linalg.norm(pos[-1] - P0[:3, 3]) > 0.02  # it moved
+    assert err[moving].max() < 0.010
+    assert err[final].max() < 0.005

@@ -1,0 +1,150 @@
+"""The `sim` backend: the controller closing the loop on `compvla-sim` over zenoh.
+
+The sim runs in its own process; the backend and the loop run here. A scripted policy sends a
+chunk every 100 ms of sim time (T = 25, dt = 0.1 s) from the TCP pose the sim reports (its own FK,
+independent of the controller's pinocchio model): hold, then a 3 cm move along base y over 1 s
+(smoothstep), then hold. The sim compensates gravity and, like the FR3's torque interface, has no
+joint friction, so the tracking tolerance is that of test_controller_sim.
+"""
+
+import signal
+import time
+
+import numpy as np
+import pytest
+from compvla_test_support import script, wait_until
+
+pytest.importorskip("mujoco")
+
+from services.controller.core import EdgeController  # noqa: E402
+from services.controller.loop import ControlLoop  # noqa: E402
+from services.controller.simzenoh import SimZenohBackend  # noqa: E402
+from shared import se3  # noqa: E402
+from shared.keys import Keys  # noqa: E402
+from shared.messages import MotionChunk  # noqa: E402
+from shared.session import session_scope  # noqa: E402
+
+KEYS = Keys.for_robot()
+DT = 0.1
+T_STEPS = 25
+K = (30.0, 30.0, 30.0, 500.0, 500.0, 500.0)
+HOLD_S, MOVE_S, SETTLE_S, DIST = 0.3, 1.0, 0.7, 0.03
+
+
+def smoothstep(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
+    knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
+    twists = np.array([se3.body_twist_between(a, b, DT) for a, b in zip(knots[:-1], knots[1:], strict=True)])
+    poses = se3.integrate_body_twists(start, twists, DT)
+    return MotionChunk(
+        seq=seq,
+        stamp_ns=obs_ns,
+        obs_stamp_ns=obs_ns,
+        T=T_STEPS,
+        start_pose=se3.matrix_to_pose(start),
+        twists=twists,
+        poses=np.array([se3.matrix_to_pose(P) for P in poses]),
+        gripper=np.full(T_STEPS, 0.04),
+        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
+        displacement=np.zeros((T_STEPS, 6)),
+    )
+
+
+def start_sim(procs, clock):
+    sim = procs.start(script("compvla-sim"), "--task", "erase", "--clock", clock, "--cameras", "")
+    return sim
+
+
+def wait_alive(session, sim):
+    def ready():
+        return [r for r in session.liveliness().get(KEYS.alive("sim"), timeout=0.5) if r.ok]
+
+    assert wait_until(ready, 60), sim.stderr.read() if sim.poll() is not None else "sim not alive"
+
+
+def run_move(loop: ControlLoop, backend: SimZenohBackend, ticks_for):
+    """Run hold + move + settle; returns (t_ns, tcp positions, torques, desired positions, t_move)."""
+    P0 = se3.pose_to_matrix(backend.state().tcp_pose)
+    t0 = backend.now_ns()
+    t_move = t0 + int(HOLD_S * 1e9)
+
+    def desired(t_ns: int) -> np.ndarray:
+        P = P0.copy()
+        P[1, 3] += DIST * smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
+        return P
+
+    end_ns = t_move + int((MOVE_S + SETTLE_S) * 1e9)
+    ts, pos, taus, want = [], [], [], []
+    seq, next_chunk = 0, t0
+    while backend.now_ns() < end_ns and len(ts) < ticks_for:
+        now = backend.now_ns()
+        if now >= next_chunk:
+            loop.offer_chunk(chunk_towards(seq, now, se3.pose_to_matrix(backend.state().tcp_pose), desired))
+            seq += 1
+            next_chunk = now + int(DT * 1e9)
+        out = loop.tick()
+        state = backend.state()
+        ts.append(state.stamp_ns)
+        pos.append(state.tcp_pose[:3].copy())
+        want.append(desired(state.stamp_ns)[:3, 3])
+        taus.append(out.tau)
+    return np.array(ts), np.array(pos), np.array(taus), np.array(want), t_move, end_ns, P0
+
+
+def test_sim_backend_lockstep_tracks_a_move(procs):
+    sim = start_sim(procs, "lockstep")
+    with session_scope() as s:
+        wait_alive(s, sim)
+        backend = SimZenohBackend(s, KEYS, clock="lockstep")
+        loop = ControlLoop(backend, EdgeController(), clock="lockstep")
+        t_wall = time.monotonic()
+        ts, pos, taus, want, t_move, end_ns, P0 = run_move(loop, backend, ticks_for=5000)
+        wall = time.monotonic() - t_wall
+        backend.close()
+    assert ts[-1] >= end_ns  # the whole sequence ran
+    assert np.all(np.diff(ts) == 1_000_000)  # lockstep: exactly one 1 ms step per tick, none lost
+    assert backend.misses == 0
+    steps = np.abs(np.diff(np.vstack([np.zeros(7), taus]), axis=0)).max()
+    err = np.linalg.norm(pos - want, axis=1)
+    moving = (ts >= t_move) & (ts <= t_move + int(MOVE_S * 1e9))
+    final = ts >= end_ns - int(0.2e9)
+    print(
+        f"\nsim over zenoh (lockstep): {len(ts)} ticks in {wall:.2f} s ({wall / len(ts) * 1e6:.0f} us per exchange), "
+        f"tracking error max {err[moving].max() * 1e3:.2f} mm during the move, final {err[final].max() * 1e3:.2f} mm, "
+        f"max torque step {steps:.3f} Nm, misses {backend.misses}"
+    )
+    assert steps <= 1.0 + 1e-9
+    assert not loop.controller.safety.faults
+    assert np.linalg.norm(pos[-1] - P0[:3, 3]) > 0.02
+    assert err[moving].max() < 0.008
+    assert err[final].max() < 0.003
+    sim.send_signal(signal.SIGTERM)
+    _, err_text = sim.communicate(timeout=20)
+    assert sim.returncode == 0, err_text
+
+
+def test_sim_backend_realtime_holds_smoothly(procs):
+    sim = start_sim(procs, "realtime")
+    with session_scope() as s:
+        wait_alive(s, sim)
+        backend = SimZenohBackend(s, KEYS, clock="realtime")
+        taus = []
+        loop = ControlLoop(backend, EdgeController(), clock="realtime", on_tick=lambda lp, r, out: taus.append(out.tau))
+        P0 = se3.pose_to_matrix(backend.state().tcp_pose)
+        loop.run(max_ticks=1500)
+        P1 = se3.pose_to_matrix(backend.state().tcp_pose)
+        st = loop.stats()
+        backend.close()
+    steps = np.abs(np.diff(np.vstack([np.zeros(7), np.array(taus)]), axis=0)).max()
+    print(
+        f"\nsim over zenoh (realtime): period p50 {st.period_p50_us:.0f} us p99 {st.period_p99_us:.0f} us, "
+        f"stale-state misses {backend.misses}/{st.ticks}, drift {np.linalg.norm(P1[:3, 3] - P0[:3, 3]) * 1e3:.2f} mm"
+    )
+    assert steps <= 1.0 + 1e-9
+    assert not loop.controller.safety.faults, loop.controller.safety.faults
+    assert np.linalg.norm(P1[:3, 3] - P0[:3, 3]) < 0.003
+    assert backend.misses < 0.5 * st.ticks  # the 1 kHz state stream arrives (on 2 shared cores, not every ms)
