@@ -324,6 +324,26 @@ def pose_to_matrix(pose: np.ndarray) -> np.ndarray:
     return T
 
 
+def poses_to_matrices(poses: np.ndarray) -> np.ndarray:
+    """(N, 7) wire poses -> (N, 4, 4) transforms in one vectorised pass (a chunk's 26 knots)."""
+    poses = np.asarray(poses, dtype=float)
+    q = poses[:, 3:7] / np.linalg.norm(poses[:, 3:7], axis=1, keepdims=True)
+    w, x, y, z = q.T
+    out = np.zeros((len(poses), 4, 4))
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - w * z)
+    out[:, 0, 2] = 2 * (x * z + w * y)
+    out[:, 1, 0] = 2 * (x * y + w * z)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - w * x)
+    out[:, 2, 0] = 2 * (x * z - w * y)
+    out[:, 2, 1] = 2 * (y * z + w * x)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    out[:, :3, 3] = poses[:, :3]
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def matrix_to_pose(T: np.ndarray) -> np.ndarray:
     """4x4 homogeneous transform -> wire pose (x, y, z, qw, qx, qy, qz)."""
     return np.concatenate([T[:3, 3], rot_to_quat(T[:3, :3])])

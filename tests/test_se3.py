@@ -202,3 +202,9 @@ def test_interpolation_follows_the_constant_twist_path(T0, xi, s):
     assert np.allclose(se3.interpolate_pose(T0, T1, 0.0), T0, atol=1e-9)
     assert np.allclose(se3.interpolate_pose(T0, T1, 1.0), T1, atol=1e-7)
     assert np.allclose(se3.interpolate_pose(T0, T1, s), T0 @ se3.exp_se3(s * xi), atol=1e-7)
+
+
+@given(st.lists(pose, min_size=1, max_size=5))
+def test_batch_pose_conversion_matches_one_by_one(Ts):
+    wire = np.stack([se3.matrix_to_pose(T) for T in Ts])
+    assert np.allclose(se3.poses_to_matrices(wire), np.stack([se3.pose_to_matrix(p) for p in wire]), atol=1e-12)

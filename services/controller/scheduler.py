@@ -53,7 +53,7 @@ class _Plan:
         self.T = chunk.T
         self.dt_ns = chunk.dt * 1e9
         self.end_ns = self.obs_ns + chunk.T * self.dt_ns
-        self.knots = [se3.pose_to_matrix(chunk.start_pose)] + [se3.pose_to_matrix(p) for p in chunk.poses]
+        self.knots = list(se3.poses_to_matrices(np.vstack([chunk.start_pose, chunk.poses])))
         self.twists = np.array(chunk.twists, dtype=float)
         # Per knot (k, d, gripper) in one row, knot 0 repeating step 0, so one interpolation does all.
         values = np.hstack([chunk.stiffness, chunk.displacement, chunk.gripper[:, None]]).astype(float)
