@@ -57,10 +57,10 @@ import pinocchio as pin
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.controller.core import EdgeController  # noqa: E402
-from services.controller.fr3_spec import HOME_Q, TAU_MAX  # noqa: E402
-from services.controller.kinematics import TCP_FRAME, FR3Kinematics, build_arm_model  # noqa: E402
 from services.controller.loop import MISS_FACTOR, ControlLoop  # noqa: E402
 from shared import codec, se3  # noqa: E402
+from shared.fr3 import HOME_Q, TAU_MAX  # noqa: E402
+from shared.kinematics import TCP_FRAME, FR3Kinematics, build_arm_model  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
 
 MS = 1_000_000

@@ -9,9 +9,9 @@ import pinocchio as pin
 import pytest
 
 from services.controller.core import EdgeController
-from services.controller.fr3_spec import HOME_Q
-from services.controller.kinematics import build_arm_model
 from shared import se3
+from shared.fr3 import HOME_Q
+from shared.kinematics import build_arm_model
 from shared.messages import MotionChunk
 
 MS = 1_000_000

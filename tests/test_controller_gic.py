@@ -10,10 +10,10 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from services.controller import gic
-from services.controller.fr3_spec import HOME_Q
-from services.controller.kinematics import FR3Kinematics
 from shared import se3
 from shared.compliance import compliance_frame
+from shared.fr3 import HOME_Q
+from shared.kinematics import FR3Kinematics
 from shared.se3 import adjoint_apply, adjoint_inv_apply
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-1.0, 1.0))

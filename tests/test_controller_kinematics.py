@@ -7,9 +7,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from services.controller import fr3_spec
-from services.controller.kinematics import FR3Kinematics
+from shared import fr3 as fr3_spec
 from shared import se3
+from shared.kinematics import FR3Kinematics
 
 
 @pytest.fixture(scope="module")

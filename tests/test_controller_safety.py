@@ -8,10 +8,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from services.controller.fr3_spec import HOME_Q, Q_MAX, TAU_MAX
 from services.controller.safety import SafetyLayer, SafetyLimits, validate_chunk
 from services.controller.scheduler import Reference
 from shared import se3
+from shared.fr3 import HOME_Q, Q_MAX, TAU_MAX
 from shared.messages import MotionChunk
 
 MS = 1_000_000

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.kinematics import FR3Kinematics
 from shared.messages import MotionChunk
 
 from .gic import GICController, GICGains
-from .kinematics import FR3Kinematics
 from .safety import SafetyLayer, SafetyLimits, validate_chunk
 from .scheduler import DEFAULT_BLEND_S, ChunkScheduler, Reference
 

@@ -25,7 +25,7 @@ TCP pose: the controller's pinocchio FK on franky-sim's URDF is the primary sour
 URDF; on a real FR3 it depends on the end effector configured in Desk). The pylibfranka Model is
 not needed: pinocchio gives the Jacobian and mass. Measured against franky-sim, `zero_jacobian`
 (flat, column-major) equals pinocchio's world-aligned TCP Jacobian, and `mass` equals pinocchio's
-M without the rotor armature (fr3_spec.ARMATURE) that the controller adds.
+M without the rotor armature (shared.fr3.ARMATURE) that the controller adds.
 
 Wrench: libfranka's `O_F_ext_hat_K` (force, torque; base frame, at the stiffness frame K = EE
 by default) rotated into the TCP frame and reordered to (torque, force). franky-sim reports zeros.

@@ -21,9 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared import se3
+from shared.fr3 import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
 
-from .fr3_spec import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
 from .scheduler import Reference
 
 

@@ -28,9 +28,10 @@ import mujoco
 import numpy as np
 
 from shared import se3
+from shared.fr3 import JOINT_NAMES, TAU_MAX
 
-ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
-TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
+ARM_JOINTS = JOINT_NAMES
+TORQUE_LIMITS = np.array(TAU_MAX)
 TCP_OFFSET = 0.1034
 FRICTION_RESIDUAL = 0.0
 TIMESTEP = 0.001

@@ -1,4 +1,4 @@
-"""FR3 constants the controller needs without loading a model (safety limits, default posture).
+"""FR3 constants, no model loaded: joint names and limits, rotor inertia, a default posture.
 
 Values are those of franky-sim's `fr3.urdf` (a test checks them against the URDF pinocchio loads).
 Note the MuJoCo model (fr3.xml) and Franka's FR3 datasheet use tighter joint ranges on joints

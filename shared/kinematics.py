@@ -1,4 +1,6 @@
-"""FR3 kinematics and mass matrix for the control law, from franky-sim's URDF through pinocchio.
+"""FR3 kinematics and mass matrix from franky-sim's URDF through pinocchio: the one definition of the
+TCP that the controller (control law) and the recorder (TCP poses of a demonstration) share.
+Needs pinocchio and franky-sim (the `edge` or `recorder` extra), so `shared` does not import it.
 
 TCP frame (../ARCHITECTURE.md "Conventions"): the Franka hand frame, i.e. the flange (link8,
 0.107 m along link7 z) turned by -pi/4 about its z axis, shifted 0.1034 m along that z. This is
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .fr3_spec import ARMATURE, HOME_Q, JOINT_NAMES
+from shared.fr3 import ARMATURE, HOME_Q, JOINT_NAMES
 
 URDF_PACKAGE = "franky_sim"
 URDF_RESOURCE = "assets/fr3.urdf"
