@@ -11,15 +11,25 @@ from shared.keys import Keys
 from shared.messages import ServiceHealth
 
 
-def wait_connected(session: zenoh.Session, timeout_s: float = 2.0) -> bool:
-    """Wait until the session has a peer or router: a query sent before that reaches nobody."""
+def wait_connected(session: zenoh.Session, timeout_s: float = 2.0, settle_s: float = 0.3) -> bool:
+    """Wait until the session has a peer or router and its peer set has settled.
+
+    A query sent before that reaches nobody; and since peers learn of each other by gossip
+    from the first one they meet, the others arrive a little later: wait until no new one has
+    appeared for `settle_s` (at most `timeout_s` in all).
+    """
     deadline = time.monotonic() + timeout_s
+    seen, stable_since = 0, None
     while time.monotonic() < deadline:
         info = session.info
-        if list(info.peers_zid()) or list(info.routers_zid()):
+        n = len(list(info.peers_zid())) + len(list(info.routers_zid()))
+        now = time.monotonic()
+        if n != seen:
+            seen, stable_since = n, now
+        elif n and now - stable_since >= settle_s:
             return True
         time.sleep(0.02)
-    return False
+    return seen > 0
 
 
 def live_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> dict[str, dict]:

@@ -79,3 +79,32 @@ def test_backends_without_a_robot_say_so():
     for args, message in cases:
         r = subprocess.run([script("compvla-controller"), *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and message in r.stderr, r.stderr
+
+
+def test_task_commands_reset_the_in_process_scene(procs):
+    import time as _time
+
+    from compvla_test_support import script as _script
+    from compvla_test_support import wait_until as _wait
+
+    from shared.keys import Keys
+    from shared.messages import TaskCommand, TaskStatus
+    from shared.pubsub import MessagePublisher, subscribe
+    from shared.session import session_scope
+
+    keys = Keys.for_robot()
+    ctrl = procs.start(_script("compvla-controller"), "--backend", "sim-inproc", "--clock", "lockstep", "--cameras", "")
+    statuses = []
+    with session_scope() as s:
+        sub = subscribe(s, keys.task_status, TaskStatus, lambda m, _: statuses.append(m))
+        assert _wait(lambda: statuses, 60)
+        cmd = MessagePublisher(s, keys.task_command, first_put_wait_s=5)
+        cmd.put(TaskCommand(stamp_ns=_time.time_ns(), command="start", task="cup_dispense", seed=1, task_id="e1"))
+        assert _wait(lambda: any(st.task_id == "e1" and st.task == "cup_dispense" for st in statuses), 20)
+        cmd.put(TaskCommand(stamp_ns=_time.time_ns(), command="stop", task_id="e1"))
+        assert _wait(lambda: any(st.task_id == "e1" and st.state == "stopped" for st in statuses), 20)
+        cmd.put(TaskCommand(stamp_ns=_time.time_ns(), command="start", task="nope", task_id="e2"))
+        assert _wait(lambda: any(st.task_id == "e2" and st.state == "failed" and "valid tasks" in st.reason
+                                 for st in statuses), 20)
+        sub.undeclare()
+    assert ctrl.poll() is None

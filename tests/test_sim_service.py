@@ -87,3 +87,25 @@ def test_unknown_task_on_the_command_line(procs):
     p = start_sim(procs, "--task", "wipe")
     _, err = p.communicate(timeout=60)
     assert p.returncode == 2 and "valid tasks: erase" in err
+
+
+def test_task_commands_start_and_stop_episodes(procs):
+    sim = start_sim(procs, "--clock", "lockstep", "--cameras", "front")
+    statuses = []
+    with session_scope() as s:
+        assert wait_until(lambda: [r for r in s.liveliness().get(KEYS.alive("sim"), timeout=0.5) if r.ok], 60)
+        sub = subscribe(s, KEYS.task_status, TaskStatus, lambda m, _: statuses.append(m))
+        from shared.pubsub import MessagePublisher
+
+        cmd = MessagePublisher(s, KEYS.task_command, first_put_wait_s=5)
+        cmd.put(TaskCommand(stamp_ns=0, command="start", task="pivot", seed=2, task_id="ep9", instruction="tip it"))
+        assert wait_until(lambda: any(st.task_id == "ep9" and st.task == "pivot" for st in statuses), 20)
+        assert [st for st in statuses if st.task_id == "ep9"][-1].instruction == "tip it"
+        cmd.put(TaskCommand(stamp_ns=0, command="stop", task_id="ep9"))
+        assert wait_until(lambda: any(st.task_id == "ep9" and st.state == "stopped" for st in statuses), 20)
+        cmd.put(TaskCommand(stamp_ns=0, command="start", task="wipe", task_id="bad"))
+        time.sleep(1.0)
+        assert sim.poll() is None  # an unknown task is refused, the sim goes on
+        sub.undeclare()
+    sim.send_signal(signal.SIGTERM)
+    assert sim.communicate(timeout=20)[0] is not None and sim.returncode == 0

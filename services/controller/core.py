@@ -38,9 +38,14 @@ class EdgeController:
         blend_s: float = DEFAULT_BLEND_S,
     ):
         self.kinematics = kinematics or FR3Kinematics()
-        self.law = GICController(gains)
-        self.safety = SafetyLayer(limits)
-        self.scheduler = ChunkScheduler(blend_s)
+        self._gains, self._limits, self._blend_s = gains, limits, blend_s
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget chunks, faults and the posture: a new episode starts from a hold where the arm is."""
+        self.law = GICController(self._gains)
+        self.safety = SafetyLayer(self._limits)
+        self.scheduler = ChunkScheduler(self._blend_s)
         self.last_reference: Reference | None = None
         self.last_rejection = ""
 

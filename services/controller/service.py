@@ -17,9 +17,10 @@ import copy
 import logging
 import threading
 import time
+from collections import deque
 
 from shared import se3
-from shared.messages import ControllerStatus, MotionChunk, RobotState
+from shared.messages import ControllerStatus, MotionChunk, RobotState, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, subscribe
 from shared.service import ServiceRuntime
 
@@ -50,6 +51,13 @@ class ControllerService:
         self._frame_request = threading.Event()
         self._snapshot = None
         self._sub = subscribe(s, self.keys.policy_chunk, MotionChunk, self._on_chunk, on_error=self._on_bad_chunk)
+        # With the in-process sim the controller owns the episode: task commands reset the scene.
+        self._task_commands: deque[TaskCommand] = deque(maxlen=16)
+        self._task_sub = (
+            subscribe(s, self.keys.task_command, TaskCommand, lambda m, _: self._task_commands.append(m))
+            if env is not None
+            else None
+        )
 
     # -- zenoh callbacks: tiny ---------------------------------------------------------------
     def _on_chunk(self, chunk: MotionChunk, _sample) -> None:
@@ -61,7 +69,41 @@ class ControllerService:
             log.warning("dropped invalid chunk payload", extra={"error": str(exc), "dropped": self.dropped})
 
     # -- telemetry, on the loop's thread -----------------------------------------------------
+    def _apply_task_command(self, cmd: TaskCommand) -> None:
+        """On the loop's thread, between ticks: start/reset a scene, or stop the episode."""
+        env = self.env
+        if cmd.command in ("start", "reset"):
+            try:
+                env.reset(cmd.task or None, cmd.seed, task_id=cmd.task_id if cmd.command == "start" else "")
+            except ValueError as exc:  # unknown task: say so on the task status, keep the old scene
+                log.warning("task command refused", extra={"error": str(exc)})
+                self.task_pub.put(
+                    TaskStatus(
+                        stamp_ns=self.backend.now_ns(),
+                        task_id=cmd.task_id,
+                        task=cmd.task,
+                        instruction=cmd.instruction,
+                        state="failed",
+                        reason=str(exc),
+                        source="controller",
+                    )
+                )
+                return
+            if cmd.instruction:
+                env.task.instruction = cmd.instruction
+            self.loop.controller.restart()
+            log.info(
+                "episode",
+                extra={"command": cmd.command, "task": env.task.name, "seed": env.seed, "task_id": cmd.task_id},
+            )
+        elif cmd.command == "stop" and env.task.outcome.state == "running":
+            env.task.outcome.state, env.task.outcome.reason = "stopped", "stopped by command"
+            self.loop.controller.restart()  # drop the episode's chunks: hold where the arm is
+        self._publish_task(force=True)
+
     def _on_tick(self, loop: ControlLoop, reading: JointReading, out: TickOutput) -> None:
+        while self._task_commands:
+            self._apply_task_command(self._task_commands.popleft())
         n = loop.ticks
         if self.state_pub is not None and n % STATE_EVERY == 0:
             self.state_pub.put(self.robot_state(reading, out))
@@ -132,8 +174,7 @@ class ControllerService:
 
     def _render_loop(self) -> None:
         env = self.backend.env
-        render_env = copy.copy(env)  # shares the model; its own renderer, made in this thread
-        render_env._renderer = None
+        render_env = None
         try:
             while not self.rt.stop_event.is_set():
                 if not self._frame_request.wait(0.1):
@@ -142,11 +183,19 @@ class ControllerService:
                 data = self._snapshot
                 if data is None:
                     continue
+                if render_env is None or render_env.model is not env.model:  # a reset builds a new model
+                    if render_env is not None:
+                        render_env.close()
+                    render_env = copy.copy(env)  # shares the model; its own renderer, made in this thread
+                    render_env._renderer = None
+                if data.qpos.shape[0] != render_env.model.nq:
+                    continue  # a snapshot of the scene before the reset
                 render_env.data = data
                 for cam in env.cameras:
                     self.camera_pubs[cam].put(render_env.render(cam))
         finally:
-            render_env.close()  # GL contexts belong to the thread that made them
+            if render_env is not None:
+                render_env.close()  # GL contexts belong to the thread that made them
 
     def run(self) -> None:
         log.info("serving", extra={"backend": self.backend.name, "clock": self.loop.clock})
@@ -164,6 +213,8 @@ class ControllerService:
 
     def close(self) -> None:
         self._sub.undeclare()
+        if self._task_sub is not None:
+            self._task_sub.undeclare()
         for pub in (self.state_pub, self.status_pub, self.task_pub, *self.camera_pubs.values()):
             if pub is not None:
                 pub.close()

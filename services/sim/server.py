@@ -56,6 +56,8 @@ class SimServer:
         self.overruns = 0
         self.commands = 0
         self._sub = subscribe(s, self.keys.sim("command"), JointTorqueCommand, self._on_command)
+        # Episodes: a task command starts (resets) or stops the scene, as the reset query does.
+        self._task_sub = subscribe(s, self.keys.task_command, TaskCommand, self._on_task_command)
         self._queryables = [
             s.declare_queryable(self.keys.sim("step"), self._on_step_query),
             s.declare_queryable(self.keys.sim("reset"), self._on_reset_query),
@@ -90,6 +92,9 @@ class SimServer:
             return query.reply_err(str(exc).encode())
         self.work.put(("reset", cmd, query))
 
+    def _on_task_command(self, cmd: TaskCommand, _sample: zenoh.Sample) -> None:
+        self.work.put(("reset" if cmd.command in ("start", "reset") else "stop", cmd, None))
+
     def _on_status_query(self, query: zenoh.Query) -> None:
         self.work.put(("status", None, query))
 
@@ -102,18 +107,29 @@ class SimServer:
             query.reply(query.key_expr, encode(self.env.state()))
         elif kind == "status":
             query.reply(query.key_expr, encode(self.env.status()))
+        elif kind == "stop":
+            outcome = self.env.task.outcome
+            if outcome.state == "running":
+                outcome.state, outcome.reason = "stopped", "stopped by command"
+            self._publish_status(force=True)
         elif kind == "reset":
             try:
                 self.env.reset(
                     (cmd.task or None) if cmd else None, cmd.seed if cmd else None, task_id=cmd.task_id if cmd else ""
                 )
             except ValueError as exc:
-                query.reply_err(str(exc).encode())
+                if query is not None:
+                    query.reply_err(str(exc).encode())
+                else:
+                    log.warning("task command refused", extra={"error": str(exc)})
                 return
+            if cmd is not None and cmd.instruction:
+                self.env.task.instruction = cmd.instruction
             status = self.env.status()
-            log.info("reset", extra={"task": status.task, "seed": self.env.seed})
+            log.info("reset", extra={"task": status.task, "seed": self.env.seed, "task_id": status.task_id})
             self.rt.set_health("ok", task=status.task, seed=self.env.seed)
-            query.reply(query.key_expr, encode(status))
+            if query is not None:
+                query.reply(query.key_expr, encode(status))
             self._publish_status(force=True)
 
     def _drain(self, timeout_s: float | None) -> None:
@@ -178,6 +194,8 @@ class SimServer:
                 self._render_env = copy.copy(self.env)  # shares the model; its own renderer, in this thread
                 self._render_env._renderer = None
             renderer_env = self._render_env
+            if data.qpos.shape[0] != renderer_env.model.nq:
+                continue  # a snapshot of the scene before a reset
             renderer_env.data = data
             for cam in self.env.cameras:
                 self.camera_pubs[cam].put(renderer_env.render(cam))
@@ -224,4 +242,5 @@ class SimServer:
             q.undeclare()
         self.step_state_pub.close()
         self._sub.undeclare()
+        self._task_sub.undeclare()
         self.env.close()
