@@ -62,7 +62,9 @@ class ServiceRuntime:
 
     def _on_health_query(self, query: zenoh.Query) -> None:
         with contextlib.suppress(Exception):
-            query.reply(query.key_expr, encode(self.health()))
+            # Reply on our own key, not the query's (a wildcard such as health/*): zenoh keeps one
+            # reply per key expression, so answering on the wildcard would hide the other services.
+            query.reply(self.keys.health(self.name), encode(self.health()))
 
     # --- lifecycle ----------------------------------------------------------------------
     def request_stop(self, reason: str = "requested") -> None:

@@ -15,9 +15,7 @@ SCRIPTS = [
     "compvla-gateway",
     "compvla-router",
 ]
-NOT_BUILT = {
-    "compvla-policy": 6,
-}
+NOT_BUILT: dict[str, int] = {}
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -40,10 +38,11 @@ def test_umbrella_subcommands_help():
         ["topics", "list", "--help"],
         ["topics", "echo", "--help"],
         ["topics", "hz", "--help"],
+        ["up", "--help"],
     ):
         r = subprocess.run([script("compvla"), *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
-    r = subprocess.run([script("compvla"), "up"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run([script("compvla"), "eval"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not available yet" in r.stderr
 
 

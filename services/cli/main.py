@@ -35,8 +35,14 @@ def build_parser() -> argparse.ArgumentParser:
         add_zenoh_arguments(sp)
         add_logging_arguments(sp)
 
-    up = sub.add_parser("up", help="launch the whole stack on this machine (issue 7: not available yet)")
-    up.add_argument("--task", default="erase")
+    up = sub.add_parser("up", help="launch the whole stack on this machine: controller (sim), policy, gateway")
+    up.add_argument("--task", default="erase", help="the sim scene the controller starts with")
+    up.add_argument("--policy", default="scripted", help="policy spec for compvla-policy serve (scripted, compvla:DIR)")
+    up.add_argument("--http-port", type=int, default=8080, help="the gateway's HTTP port")
+    up.add_argument("--cameras", default="front,side,wrist", help="cameras the sim publishes ('' for none)")
+    up.add_argument("--record", metavar="DIR", help="also run the recorder, writing episodes to DIR")
+    add_zenoh_arguments(up)
+    add_logging_arguments(up)
     ev = sub.add_parser("eval", help="evaluate a policy on a sim task (issue 7: not available yet)")
     ev.add_argument("--task", default="erase")
 
@@ -49,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command in ("up", "eval"):
+    if args.command == "eval":
         print(f"compvla {args.command}: not available yet (tracked in issue 7); nothing was started.", file=sys.stderr)
         return 2
     setup_logging("compvla", args.log_level, args.log_format)
@@ -59,12 +65,16 @@ def main(argv: list[str] | None = None) -> int:
             from services.cli.demo import run_demo
 
             return run_demo(settings, args.seconds)
-        from services.cli import topics
-
         stop = threading.Event()
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
+        if args.command == "up":
+            from services.cli.up import run_up
+
+            return run_up(settings, args.task, args.policy, args.http_port, args.cameras, args.record, stop)
+        from services.cli import topics
+
         with session_scope(settings) as session:
             keys = settings.keys
             if args.topics_command == "list":

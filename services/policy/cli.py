@@ -1,16 +1,86 @@
-"""compvla-policy: CompVLA policy: training and the streaming inference service."""
+"""compvla-policy: CompVLA policy: the streaming inference service (training: not available yet).
+
+    compvla-policy serve --policy scripted --task erase
+    compvla-policy serve --policy compvla:CHECKPOINT_DIR [--device cuda] [--instruction "erase the whiteboard"]
+
+The server itself is `services/policy/serve.py`; torch is imported only for model specs.
+"""
 
 from __future__ import annotations
 
+import argparse
 import sys
 
-from shared.service import not_available
+from shared.logs import add_logging_arguments, setup_logging
+from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="compvla-policy",
+        description="CompVLA policy: the streaming inference service (observations in, MotionChunks out).",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    s = sub.add_parser(
+        "serve",
+        help="serve a policy over zenoh",
+        description="Take the newest RobotState, camera frames and instruction from zenoh, run the policy in a "
+        "worker thread and publish MotionChunks on …/policy/chunk, stamped with their observation time. "
+        "Stale or incomplete observations are refused with the reason in TaskStatus and the health detail.",
+    )
+    s.add_argument(
+        "--policy",
+        required=True,
+        metavar="SPEC",
+        help="scripted (the task's scripted operator, no model), compvla:CHECKPOINT_DIR, pi0:CHECKPOINT_DIR",
+    )
+    s.add_argument("--device", default=None, help="torch device for model specs (default: cuda when present, else cpu)")
+    s.add_argument("--task", default="", help="start serving this task at once (else wait for a TaskCommand start)")
+    s.add_argument("--instruction", default="", help="instruction when the TaskCommand carries none")
+    s.add_argument("--max-obs-age", type=float, default=0.5, metavar="S", help="refuse older observations (s)")
+    s.add_argument(
+        "--period",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="start an inference every S seconds (back to back when one takes longer; 0: always back to back)",
+    )
+    s.add_argument(
+        "--clock",
+        choices=("wall", "robot"),
+        default="wall",
+        help="observation age against this host's wall clock, or the robot's clock (a simulator's sim time)",
+    )
+    add_zenoh_arguments(s)
+    add_logging_arguments(s)
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    return not_available(
-        "compvla-policy", "CompVLA policy: training and the streaming inference service.", issue=6, argv=argv
-    )
+    args = build_parser().parse_args(argv)
+    log = setup_logging("policy", args.log_level, args.log_format)
+    from shared.service import ServiceRuntime
+
+    from .serve import serve
+
+    try:
+        settings = settings_from_args(args)
+        with ServiceRuntime("policy", settings) as rt:
+            serve(
+                args.policy,
+                rt,
+                device=args.device,
+                max_age_s=args.max_obs_age,
+                period_s=args.period,
+                clock=args.clock,
+                task=args.task,
+                instruction=args.instruction,
+            )
+    except (ConfigError, ValueError) as exc:
+        log.error("cannot serve", extra={"error": str(exc)})
+        print(f"compvla-policy: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":

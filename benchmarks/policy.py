@@ -1,0 +1,177 @@
+"""Inference latency of CompVLA against pi0 of the same sizes, and pi0's prefix alone (issue 6).
+
+    python benchmarks/policy.py [--quick] [--preset tiny|paper] [--iters N] [--device cuda|cpu]
+
+Per iteration, interleaved (batch size 1, random weights, a normalised batch: images of the
+preset's resolution and cameras, a 13-value state, language tokens of the preset's length):
+
+- `compvla`: `CompVLAPolicy.predict_action_chunk`: the prefix KV cache once, 10 Euler steps of
+  the action expert, the twists integrated into the reference poses (the condition), 10 steps
+  of the compliance expert against the same cache;
+- `pi0`: the same network's pi0 path: image preparation, the prefix KV cache and 10 Euler steps
+  of the action expert -- exactly what lerobot's `PI0Pytorch.sample_actions` computes (its
+  embedding code is pi0's own, its VLM and action expert are pi0's modules of the same
+  variants), with the same weights and attention implementation. lerobot's PI0Policy itself is
+  not built: it fixes SigLIP so400m and a 257k vocabulary, so it cannot be built at tiny sizes,
+  and one code path for both presets keeps the comparison exact (`pi0_impl` in the JSON says so);
+- `pi0_prefix`: image preparation + images and language through the VLM, building the cache.
+
+`extra_over_expert` = (CompVLA - pi0) / (pi0 - prefix) on the p50s: CompVLA's extra time over
+the time pi0 spends in its expert; with the prefix shared it should be about 1 (the compliance
+expert has the action expert's size and step count), the issue's bound is 1.15.
+The last line printed is one JSON object. `--preset paper` (bfloat16, three cameras, 224x224)
+needs a CUDA GPU; without one it builds the model on the meta device and exits with an error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def percentile_ms(samples: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(samples) * 1e3, q))
+
+
+def build(preset: str, device: str):
+    import torch
+
+    from services.policy.compvla import CompVLAConfig, CompVLAPolicy
+
+    cfg = CompVLAConfig(preset=preset, device=device).default_features()
+    torch.manual_seed(0)
+    with torch.device(device):
+        policy = CompVLAPolicy(cfg)
+    return policy.to(device).eval()
+
+
+def make_batch(cfg, device: str) -> dict:
+    import torch
+
+    g = torch.Generator().manual_seed(0)
+    h, w = cfg.image_resolution
+    batch = {
+        key: torch.rand(1, 3, h, w, generator=g).to(device)
+        for key, feat in cfg.input_features.items()
+        if key.startswith("observation.images.")
+    }
+    state = np.concatenate([np.diag([1.0, -1.0, -1.0]).reshape(9), [0.4, 0.0, 0.3], [0.04]])
+    batch["observation.state"] = torch.tensor(state, dtype=torch.float32)[None].to(device)
+    n = cfg.tokenizer_max_length
+    valid = min(n, 10)  # an instruction of ~10 tokens, right-padded like the tokenizer step
+    tokens = torch.zeros(1, n, dtype=torch.long)
+    tokens[0, :valid] = torch.randint(4, cfg.vocab_size, (valid,), generator=g)
+    mask = torch.zeros(1, n, dtype=torch.bool)
+    mask[0, :valid] = True
+    batch["observation.language.tokens"] = tokens.to(device)
+    batch["observation.language.attention_mask"] = mask.to(device)
+    return batch
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="few iterations (a smoke run)")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    p.add_argument("--iters", type=int, default=None, help="timed iterations (default 50, quick 10)")
+    p.add_argument("--device", default=None, help="default: cuda when available, else cpu")
+    args = p.parse_args(argv)
+
+    import torch
+    from lerobot.policies.common.flow_matching import euler_integrate
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.preset == "paper" and not device.startswith("cuda"):
+        from services.policy.compvla import CompVLAConfig
+        from services.policy.compvla.modeling_compvla import CompVLAFlowMatching
+
+        with torch.device("meta"):
+            model = CompVLAFlowMatching(CompVLAConfig.paper())
+        n = sum(p.numel() for p in model.parameters())
+        print(
+            f"benchmarks/policy.py: --preset paper needs a CUDA GPU (bfloat16, 3 cameras, 224x224; "
+            f"{n / 1e9:.2f}B parameters: built on the meta device only); torch.cuda.is_available() is False "
+            "here. Run --preset tiny on the CPU.",
+            file=sys.stderr,
+        )
+        return 2
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"benchmarks/policy.py: --device {device} but CUDA is not available", file=sys.stderr)
+        return 2
+
+    iters = args.iters or (10 if args.quick else 50)
+    warmup = 2 if args.quick else 5
+    t0 = time.perf_counter()
+    policy = build(args.preset, device)
+    cfg = policy.config
+    batch = make_batch(cfg, device)
+    model = policy.model
+    build_s = time.perf_counter() - t0
+
+    def sync():
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    @torch.inference_mode()
+    def run_compvla():
+        policy.predict_action_chunk(batch)
+
+    @torch.inference_mode()
+    def run_pi0():
+        images, img_masks, lang_tokens, lang_masks, state = policy._inputs(batch)
+        noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), state.device)
+        prefix_pad, kv = model.compute_prefix(images, img_masks, lang_tokens, lang_masks)
+        euler_integrate(
+            lambda x, t: model.denoise_action(state, prefix_pad, kv, x, t), noise, cfg.num_inference_steps
+        ).cpu()
+
+    @torch.inference_mode()
+    def run_prefix():
+        images, img_masks, lang_tokens, lang_masks, _ = policy._inputs(batch)
+        model.compute_prefix(images, img_masks, lang_tokens, lang_masks)
+
+    runs = {"compvla": run_compvla, "pi0": run_pi0, "prefix": run_prefix}
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for i in range(warmup + iters):
+        for name, fn in runs.items():
+            sync()
+            start = time.perf_counter()
+            fn()
+            sync()
+            if i >= warmup:
+                times[name].append(time.perf_counter() - start)
+
+    c50, p50, pre50 = (percentile_ms(times[k], 50) for k in ("compvla", "pi0", "prefix"))
+    device_name = (
+        torch.cuda.get_device_name(0) if device.startswith("cuda") else f"cpu ({torch.get_num_threads()} threads)"
+    )
+    for name in runs:
+        print(f"{name:8s} p50 {percentile_ms(times[name], 50):9.2f} ms  p99 {percentile_ms(times[name], 99):9.2f} ms")
+    print(f"model built in {build_s:.1f} s, {sum(p.numel() for p in policy.parameters()) / 1e6:.1f}M parameters")
+    result = {
+        "preset": args.preset,
+        "device": device_name,
+        "dtype": cfg.dtype,
+        "cameras": len([k for k in batch if k.startswith("observation.images.")]),
+        "iters": iters,
+        "compvla_p50_ms": round(c50, 3),
+        "compvla_p99_ms": round(percentile_ms(times["compvla"], 99), 3),
+        "pi0_p50_ms": round(p50, 3),
+        "pi0_p99_ms": round(percentile_ms(times["pi0"], 99), 3),
+        "pi0_prefix_p50_ms": round(pre50, 3),
+        "ratio_p50": round(c50 / p50, 4),
+        "extra_over_expert": round((c50 - p50) / (p50 - pre50), 4) if p50 > pre50 else None,
+        "pi0_impl": "compvla action-expert-only path (pi0's modules and embedding code, same weights)",
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

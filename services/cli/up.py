@@ -1,0 +1,78 @@
+"""`compvla up`: the whole stack on this machine, one child process per service.
+
+controller (sim-inproc: the MuJoCo FR3 and the GIC loop), policy, gateway and, with
+`--record DIR`, the recorder. They meet on the embedded loopback zenoh; `compvla up` waits
+until each one holds its liveliness token, prints where the gateway listens, and stops them
+all (SIGTERM, then SIGKILL after a grace period) on Ctrl-C or when one of them dies.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from shared.discovery import live_services
+from shared.session import ZenohSettings, session_scope
+
+
+def _command(name: str, *args: str) -> list[str]:
+    return [sys.executable, "-m", f"services.{name}.cli", *args]
+
+
+def plan(task: str, policy: str, http_port: int, cameras: str, record: str | None) -> dict[str, list[str]]:
+    procs = {
+        "controller": _command("controller", "--backend", "sim-inproc", "--task", task, "--clock", "realtime",
+                               "--cameras", cameras),
+        "policy": _command("policy", "serve", "--policy", policy),
+        "gateway": _command("gateway", "--http-port", str(http_port)),
+    }
+    if record:
+        procs["recorder"] = _command("recorder", "record", "--out", record)
+    return procs
+
+
+def run_up(settings: ZenohSettings, task: str, policy: str, http_port: int, cameras: str, record: str | None,
+           stop: threading.Event, ready_timeout_s: float = 90.0) -> int:
+    env = dict(os.environ, COMPVLA_ROBOT=settings.robot, COMPVLA_ZENOH_PORT=str(settings.port))
+    if settings.prefix:
+        env["COMPVLA_PREFIX"] = settings.prefix
+    children: dict[str, subprocess.Popen] = {}
+    try:
+        for name, cmd in plan(task, policy, http_port, cameras, record).items():
+            children[name] = subprocess.Popen(cmd, env=env)
+        with session_scope(settings) as session:
+            deadline = time.monotonic() + ready_timeout_s
+            alive: dict = {}
+            while set(children) - set(alive):
+                dead = [n for n, p in children.items() if p.poll() is not None]
+                if dead or time.monotonic() > deadline or stop.is_set():
+                    why = f"{', '.join(dead)} exited" if dead else "not ready in time"
+                    print(f"compvla up: {why}; waiting for: {sorted(set(children) - set(alive))}", file=sys.stderr)
+                    return 1
+                alive = live_services(session, settings.keys, timeout_s=0.5)
+            print(f"compvla up: {', '.join(sorted(children))} are up under {settings.keys.prefix}")
+            print(f"  start an episode: curl -X POST localhost:{http_port}/episodes -H 'content-type: application/json'"
+                  f" -d '{{\"task\": \"{task}\"}}'")
+            print(f"  follow it:        curl localhost:{http_port}/episodes/<task_id>   (docs: /docs)")
+            print("  Ctrl-C stops the stack", flush=True)
+            while not stop.wait(0.5):
+                dead = [n for n, p in children.items() if p.poll() is not None]
+                if dead:
+                    print(f"compvla up: {', '.join(dead)} exited; stopping the stack", file=sys.stderr)
+                    return 1
+        return 0
+    finally:
+        for p in children.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 15.0
+        for p in children.values():
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()

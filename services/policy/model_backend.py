@@ -1,0 +1,129 @@
+"""Model backends of the inference service (torch): `compvla:DIR`, and `pi0:DIR` (not available yet).
+
+`compvla:DIR` is a directory written by `CompVLAPolicy.save_pretrained` plus its processors
+(`policy_preprocessor.json` / `policy_postprocessor.json` and their statistics, as
+lerobot-train saves them under `checkpoints/<step>/pretrained_model`). The weights are loaded
+strictly (a missing or unexpected key is an error, never random weights). CUDA is used when
+present (`torch.cuda.is_available()`), else the CPU; `--device` overrides.
+
+Observation -> batch: the cameras the policy was trained with (`observation.images.<name>`)
+as [0, 1] floats, `observation.state` = TCP rotation row-major (9) + position (3) + gripper
+width (1) of the RobotState (the dataset layout of `configuration_compvla`), `task` = the
+instruction. The start pose of the chunk is the RobotState's TCP pose itself.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shared import se3
+
+log = logging.getLogger("compvla.policy")
+IMAGE_PREFIX = "observation.images."
+
+
+def state_vector(tcp_pose: np.ndarray, gripper_width: float) -> np.ndarray:
+    """RobotState -> observation.state (13): R row-major (9), p (3), gripper (1)."""
+    T = se3.pose_to_matrix(np.asarray(tcp_pose, dtype=float))
+    return np.concatenate([T[:3, :3].reshape(9), T[:3, 3], [gripper_width]]).astype(np.float32)
+
+
+def pick_device(device: str | None) -> str:
+    if device:
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: CUDA is not available on this host")
+        return device
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+class CompVLABackend:
+    needs_instruction = True
+
+    def __init__(self, path: str, device: str | None = None) -> None:
+        from lerobot.configs import FeatureType, PreTrainedConfig
+        from lerobot.policies.factory import make_pre_post_processors
+
+        from .compvla import CompVLAConfig, CompVLAPolicy
+
+        root = Path(path)
+        for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+            if not (root / name).is_file():
+                raise ValueError(
+                    f"compvla:{path}: no {name} there; expected a directory saved with "
+                    "CompVLAPolicy.save_pretrained and its processors (pre/post .save_pretrained)"
+                )
+        self.device = pick_device(device)
+        config = PreTrainedConfig.from_pretrained(root)
+        if not isinstance(config, CompVLAConfig):
+            raise ValueError(f"compvla:{path}: config type is {config.type!r}, not 'compvla'")
+        config.device = self.device
+        self.policy = CompVLAPolicy.from_pretrained(root, config=config, strict=True).to(self.device).eval()
+        self.config = config
+        self.pre, self.post = make_pre_post_processors(
+            config,
+            pretrained_path=str(root),
+            preprocessor_overrides={"device_processor": {"device": self.device}},
+        )
+        self.cameras = tuple(
+            key.removeprefix(IMAGE_PREFIX)
+            for key, feat in config.input_features.items()
+            if feat.type is FeatureType.VISUAL and not key.removeprefix(IMAGE_PREFIX).startswith("empty_camera_")
+        )
+        self.name = "compvla"
+        self._variant = f"compvla:{root.name}"
+
+    def check_task(self, task: str) -> str | None:
+        return None  # a language-conditioned policy takes any task with an instruction
+
+    def start_episode(self, task: str, instruction: str) -> None:
+        self.policy.reset()
+
+    def policy_name(self) -> str:
+        return self._variant
+
+    def batch(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str) -> dict:
+        batch = {
+            IMAGE_PREFIX + name: torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+            for name, img in images.items()
+        }
+        batch["observation.state"] = torch.from_numpy(state)[None]
+        batch["task"] = [instruction]
+        return self.pre(batch)
+
+    def _run(self, images, state, instruction) -> dict:
+        out = self.policy.predict_motion_chunk(self.batch(images, state, instruction), postprocessor=self.post)
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+        return out
+
+    def warmup(self, iterations: int = 2) -> None:
+        h, w = self.config.image_resolution
+        images = {cam: np.zeros((h, w, 3), dtype=np.uint8) for cam in self.cameras}
+        state = state_vector(np.array([0.4, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0]), 0.04)
+        for _ in range(iterations):
+            self._run(images, state, "warm up")
+
+    @torch.inference_mode()
+    def infer(self, obs) -> dict:
+        out = self._run(obs.images, state_vector(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
+        return {
+            "start": se3.pose_to_matrix(obs.state.tcp_pose),
+            "twists": out["twists"][0],
+            "gripper": out["gripper"][0],
+            "stiffness": out["stiffness"][0],
+            "displacement": out["displacement"][0],
+            "dt": self.config.chunk_dt,
+        }
+
+
+def load_model_backend(kind: str, path: str, device: str | None = None):
+    if kind == "compvla":
+        return CompVLABackend(path, device)
+    raise ValueError(
+        "pi0:CHECKPOINT_DIR is not available yet (issue 6, baselines): serving vanilla pi0 needs its action "
+        "layout on this dataset (motion only) and the stiff execution gains; use compvla:CHECKPOINT_DIR"
+    )

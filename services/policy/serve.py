@@ -1,0 +1,467 @@
+"""The streaming inference service: observations from zenoh in, MotionChunks out (`compvla-policy serve`).
+
+Threads (zenoh callbacks only store the newest message, never compute):
+
+- zenoh callbacks: RobotState (…/robot/state), TaskCommand (…/task/command) and TaskStatus
+  (…/task/status) are decoded and kept as "latest" with their local arrival time;
+- camera worker: CameraFrames (…/camera/*) arrive through a `WorkerSubscriber` (a ring of
+  the newest samples; decoding and JPEG decompression happen there, not in zenoh's thread);
+- inference worker (`PolicyServer._infer_loop`): every `period_s` (default 0.1 s, the
+  dataset's 10 Hz) it snapshots the newest state, frames and the active instruction, checks
+  them, runs the backend, integrates the twists from the start pose
+  (`shared.se3.integrate_body_twists`) and publishes the MotionChunk stamped with the
+  RobotState's stamp (`obs_stamp_ns`; `start_pose` = that state's TCP pose for the models).
+  When an inference takes longer than the period, the next one starts as soon as the chunk is
+  published (back to back). A chunk covers T * dt = 2.5 s, so the next one is ready long
+  before the current one runs out while the latency stays under the horizon;
+- main thread: TaskStatus (source "policy") on change and at 1 Hz, ServiceHealth detail
+  (latency p50/p99, observation age, refusals), a log line every 10 s.
+
+Refusals (no chunk is published, the reason goes into TaskStatus.reason and the health detail):
+no RobotState yet, a stale one (older than `max_age_s`, default 0.5 s), a required camera
+missing or stale, no instruction for a model that needs one, an unsupported task, an
+inference error or an invalid chunk. Observation age is measured against `clock`: `wall`
+(time.time_ns(); hosts synchronised by NTP/PTP) or `robot` (the robot's clock advanced by
+the local time since its latest RobotState arrived: for a simulator stamping sim time, like
+ROS's use_sim_time; a state stream that stops is then stale by its arrival time).
+
+Backends (`load_backend`): `scripted` (services/policy/scripted.py, no torch), `compvla:DIR`
+(services/policy/model_backend.py, a saved CompVLAPolicy with its processors). torch is
+imported only for model specs.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from shared import se3
+from shared.messages import CameraFrame, MotionChunk, RobotState, TaskCommand, TaskStatus
+from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
+from shared.service import ServiceRuntime
+
+log = logging.getLogger("compvla.policy")
+STATS_WINDOW = 200  # inferences kept for the latency / age percentiles
+RETRY_S = 0.05  # after a refusal, look again this soon
+CLOCKS = ("wall", "robot")
+
+
+# --- what a backend sees and returns ---------------------------------------------------------
+
+
+@dataclass
+class Observation:
+    state: RobotState
+    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
+    instruction: str
+    task: str
+    age_s: float  # of the RobotState, at the snapshot
+
+
+class PolicyBackend(Protocol):
+    name: str
+    device: str
+    cameras: tuple[str, ...]  # camera names the policy needs (…/camera/<name>)
+    needs_instruction: bool
+
+    def check_task(self, task: str) -> str | None: ...  # a reason when the task is not supported
+
+    def start_episode(self, task: str, instruction: str) -> None: ...
+
+    def warmup(self) -> None: ...
+
+    def policy_name(self) -> str: ...
+
+    def infer(self, obs: Observation) -> dict[str, Any]:
+        """start (4x4), twists (T, 6), gripper (T,), stiffness (T, 6), displacement (T, 6), dt."""
+        ...
+
+
+def load_backend(spec: str, device: str | None = None) -> PolicyBackend:
+    """`scripted`, `compvla:DIR` or `pi0:DIR` (a clear error until the pi0 baseline exists)."""
+    kind, _, path = spec.partition(":")
+    if kind == "scripted" and not path:
+        from .scripted import ScriptedBackend
+
+        return ScriptedBackend()
+    if kind in ("compvla", "pi0") and path:
+        from .model_backend import load_model_backend
+
+        return load_model_backend(kind, path, device)
+    raise ValueError(f"unknown policy spec {spec!r}: use scripted, compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR")
+
+
+# --- the newest observations -----------------------------------------------------------------
+
+
+def _decode_image(frame: CameraFrame) -> np.ndarray:
+    if frame.encoding == "rgb8":
+        return frame.data
+    import io
+
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(frame.data.tobytes())).convert("RGB"))
+    if img.shape != (frame.height, frame.width, 3):
+        raise ValueError(
+            f"camera {frame.name!r}: jpeg decodes to {img.shape}, header says {frame.height}x{frame.width}"
+        )
+    return img
+
+
+def _percentiles(values) -> tuple[float, float]:
+    if not values:
+        return 0.0, 0.0
+    arr = np.asarray(values, dtype=float)
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+
+@dataclass
+class Episode:
+    task_id: str
+    task: str
+    instruction: str
+
+
+@dataclass
+class Status:
+    state: str = "idle"
+    reason: str = "waiting for a task (TaskCommand start, or --task / --instruction)"
+    task_id: str = ""
+    task: str = ""
+    instruction: str = ""
+    refused: int = 0
+    chunks: int = 0
+    latencies_s: deque = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+    ages_s: deque = field(default_factory=lambda: deque(maxlen=STATS_WINDOW))
+
+
+class PolicyServer:
+    def __init__(
+        self,
+        backend: PolicyBackend,
+        rt: ServiceRuntime,
+        *,
+        max_age_s: float = 0.5,
+        period_s: float = 0.1,
+        clock: str = "wall",
+        task: str = "",
+        instruction: str = "",
+    ) -> None:
+        if clock not in CLOCKS:
+            raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        if max_age_s <= 0 or period_s < 0:
+            raise ValueError("max_age_s must be > 0 and period_s >= 0")
+        self.backend, self.rt, self.keys = backend, rt, rt.keys
+        self.max_age_s, self.period_s, self.clock = max_age_s, period_s, clock
+        self.default_instruction = instruction
+        self.lock = threading.Lock()
+        self.status = Status()
+        self.episode: Episode | None = None
+        self._state: tuple[RobotState, float] | None = None  # (message, monotonic arrival)
+        self._frames: dict[str, tuple[np.ndarray, int, float]] = {}  # name -> (image, stamp_ns, arrival)
+        self._task_instructions: dict[str, str] = {}  # task -> instruction seen in others' TaskStatus
+        self._seq = 0
+        self._last_logged_reason = None
+        s = rt.session
+        self.chunk_pub = MessagePublisher(s, self.keys.policy_chunk, first_put_wait_s=1.0, stop_event=rt.stop_event)
+        self.status_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
+        self._subs = [
+            subscribe(s, self.keys.robot_state, RobotState, self._on_state),
+            subscribe(s, self.keys.task_command, TaskCommand, self._on_command),
+            subscribe(s, self.keys.task_status, TaskStatus, self._on_task_status),
+        ]
+        self._camera_sub = (
+            WorkerSubscriber(s, self.keys.cameras, CameraFrame, self._on_frame, capacity=4 * len(backend.cameras))
+            if backend.cameras
+            else None
+        )
+        if task or instruction:
+            self.start_episode(Episode("", task, instruction))
+
+    # -- zenoh callbacks: tiny ------------------------------------------------------------------
+    def _on_state(self, msg: RobotState, _sample) -> None:
+        self._state = (msg, time.monotonic())
+
+    def _on_frame(self, frame: CameraFrame, _sample) -> None:
+        if frame.name in self.backend.cameras:
+            self._frames[frame.name] = (_decode_image(frame), frame.stamp_ns, time.monotonic())
+
+    def _on_command(self, cmd: TaskCommand, _sample) -> None:
+        if cmd.command == "start":
+            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction))
+        else:
+            self.end_episode("stopped" if cmd.command == "stop" else "idle", f"task command {cmd.command}")
+
+    def _on_task_status(self, st: TaskStatus, _sample) -> None:
+        if st.source == "policy":
+            return
+        if st.task and st.instruction:
+            self._task_instructions[st.task] = st.instruction
+        ep = self.episode
+        if ep is not None and st.state in ("succeeded", "failed", "stopped") and st.task in ("", ep.task):
+            if not ep.task_id or st.task_id in ("", ep.task_id):
+                self.end_episode("idle", f"episode ended: {st.state} ({st.source or 'task'})")
+
+    # -- episodes -------------------------------------------------------------------------------
+    def start_episode(self, ep: Episode) -> None:
+        reason = self.backend.check_task(ep.task) if ep.task or not self.backend.needs_instruction else None
+        with self.lock:
+            if reason:
+                self.episode = None
+                self._set_status("failed", reason, ep)
+                log.warning("task refused", extra={"task": ep.task, "reason": reason})
+                return
+            self.backend.start_episode(ep.task, ep.instruction)
+            self.episode = ep
+            self._set_status("running", "", ep)
+        log.info("episode", extra={"task": ep.task, "task_id": ep.task_id, "instruction": ep.instruction})
+
+    def end_episode(self, state: str, reason: str) -> None:
+        with self.lock:
+            if self.episode is None and self.status.state != "running":
+                return
+            self.episode = None
+            self._set_status(state, reason, None)
+        log.info("episode over", extra={"reason": reason})
+
+    def _set_status(self, state: str, reason: str, ep: Episode | None) -> None:
+        st = self.status
+        changed = (st.state, st.reason) != (state, reason)
+        st.state, st.reason = state, reason
+        if ep is not None or state != "running":
+            # A status after the episode ended carries no task_id: it must not overwrite the
+            # outcome others reported for that episode.
+            st.task_id = ep.task_id if ep is not None and state != "idle" else ""
+            st.task = ep.task if ep is not None else ""
+            st.instruction = ep.instruction if ep is not None else ""
+        if changed:
+            self._publish_status()
+
+    def _publish_status(self) -> None:
+        st = self.status
+        self.status_pub.put(
+            TaskStatus(
+                stamp_ns=time.time_ns(),
+                task_id=st.task_id,
+                task=st.task,
+                instruction=st.instruction[:4000],
+                state=st.state,
+                reason=st.reason[:4000],
+                source="policy",
+            )
+        )
+
+    # -- observations ---------------------------------------------------------------------------
+    def _now_ns(self, state: tuple[RobotState, float] | None) -> int:
+        if self.clock == "wall" or state is None:
+            return time.time_ns()
+        msg, arrival = state
+        return msg.stamp_ns + int((time.monotonic() - arrival) * 1e9)
+
+    def snapshot(self, ep: Episode) -> tuple[Observation | None, str]:
+        """The newest complete, fresh observation, or None and the reason it is refused."""
+        state = self._state
+        if state is None:
+            return None, f"incomplete observation: no RobotState received on {self.keys.robot_state}"
+        msg, arrival = state
+        now_ns = self._now_ns(state)
+        since_arrival = time.monotonic() - arrival
+        age = max((now_ns - msg.stamp_ns) / 1e9, since_arrival if self.clock == "robot" else 0.0)
+        limit = f"limit {self.max_age_s:.2f} s"
+        if age > self.max_age_s:
+            return None, f"stale observation: RobotState is {age:.2f} s old ({limit}, clock {self.clock})"
+        if age < -self.max_age_s:
+            return None, (
+                f"RobotState stamp is {-age:.2f} s in the future: clocks not synchronised "
+                "(use --clock robot for a simulator's clock)"
+            )
+        images = {}
+        for cam in self.backend.cameras:
+            frame = self._frames.get(cam)
+            if frame is None:
+                need = ", ".join(self.backend.cameras)
+                return None, f"incomplete observation: no frame from camera {cam!r} on {self.keys.camera(cam)} " + (
+                    f"(the policy needs {need})"
+                )
+            img, stamp, _ = frame
+            cam_age = (now_ns - stamp) / 1e9
+            if cam_age > self.max_age_s:
+                return None, f"stale observation: camera {cam!r} frame is {cam_age:.2f} s old ({limit})"
+            images[cam] = img
+        instruction = ep.instruction or self.default_instruction or self._task_instructions.get(ep.task, "")
+        if self.backend.needs_instruction and not instruction:
+            return None, f"no instruction for task {ep.task!r}: give one in the TaskCommand or --instruction"
+        return Observation(msg, images, instruction, ep.task, age), ""
+
+    # -- inference ------------------------------------------------------------------------------
+    def build_chunk(self, out: dict[str, Any], obs: Observation, ep: Episode) -> MotionChunk:
+        start = np.asarray(out["start"], dtype=float)
+        twists = np.asarray(out["twists"], dtype=float)
+        dt = float(out["dt"])
+        poses = se3.integrate_body_twists(start, twists, dt)
+        self._seq += 1
+        return MotionChunk(
+            seq=self._seq - 1,
+            stamp_ns=self._now_ns(self._state),
+            obs_stamp_ns=obs.state.stamp_ns,
+            task_id=ep.task_id,
+            policy=self.backend.policy_name(),
+            dt=dt,
+            T=len(twists),
+            start_pose=se3.matrix_to_pose(start),
+            twists=twists,
+            poses=np.stack([se3.matrix_to_pose(T) for T in poses]),
+            gripper=np.asarray(out["gripper"], dtype=float),
+            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
+            displacement=np.asarray(out["displacement"], dtype=float),
+        )
+
+    def step(self) -> bool:
+        """One cycle: snapshot, check, infer, publish. True when a chunk went out."""
+        ep = self.episode
+        if ep is None:
+            return False
+        obs, reason = self.snapshot(ep)
+        if obs is not None:
+            t0 = time.perf_counter()
+            try:
+                out = self.backend.infer(obs)
+                chunk = self.build_chunk(out, obs, ep)
+            except Exception as exc:  # a model error must not take the service down
+                log.exception("inference failed")
+                reason = f"inference failed: {type(exc).__name__}: {str(exc)[:300]}"
+            else:
+                latency = time.perf_counter() - t0
+                if self.episode is not ep:  # stopped while inferring
+                    return False
+                self.chunk_pub.put(chunk)
+                with self.lock:
+                    st = self.status
+                    st.chunks += 1
+                    st.latencies_s.append(latency)
+                    st.ages_s.append(obs.age_s)
+                    if st.state == "running" and st.reason:
+                        self._set_status("running", "", ep)
+                return True
+        with self.lock:
+            self.status.refused += 1
+            if self.episode is ep:
+                self._set_status("running", f"refused: {reason}", ep)
+        if reason != self._last_logged_reason:
+            self._last_logged_reason = reason
+            log.warning("observation refused", extra={"reason": reason})
+        return False
+
+    def _infer_loop(self) -> None:
+        stop = self.rt.stop_event
+        next_t = time.monotonic()
+        while not stop.is_set():
+            delay = next_t - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+            start = time.monotonic()
+            published = self.step()
+            # Fixed period; back to back when an inference overran it; soon again after a refusal.
+            next_t = start + self.period_s if published else time.monotonic() + RETRY_S
+            if published:
+                self._last_logged_reason = None
+
+    # -- health and the main loop ---------------------------------------------------------------
+    def health_detail(self) -> dict[str, Any]:
+        st = self.status
+        with self.lock:
+            lat = _percentiles(st.latencies_s)
+            ages = _percentiles(st.ages_s)
+            last_age = st.ages_s[-1] if st.ages_s else 0.0
+        state = self._state
+        obs_age = ""
+        if state is not None:
+            obs_age = round((self._now_ns(state) - state[0].stamp_ns) / 1e6, 1)
+        return {
+            "policy": self.backend.name,
+            "device": self.backend.device,
+            "task": st.task,
+            "task_state": st.state,
+            "reason": st.reason,
+            "chunks": st.chunks,
+            "refused": st.refused,
+            "latency_p50_ms": round(lat[0] * 1e3, 2),
+            "latency_p99_ms": round(lat[1] * 1e3, 2),
+            "obs_age_ms": obs_age,  # of the newest RobotState, now
+            "obs_age_used_ms": round(last_age * 1e3, 1),  # of the state behind the last chunk
+            "obs_age_p50_ms": round(ages[0] * 1e3, 1),
+            "obs_age_p99_ms": round(ages[1] * 1e3, 1),
+            "max_obs_age_s": self.max_age_s,
+            "period_s": self.period_s,
+            "clock": self.clock,
+        }
+
+    def update_health(self, warmup_ms: float) -> dict[str, Any]:
+        detail = self.health_detail()
+        refusing = bool(detail["reason"]) and detail["task_state"] in ("running", "failed")
+        self.rt.set_health("degraded" if refusing else "ok", phase="serving", warmup_ms=round(warmup_ms, 1), **detail)
+        return detail
+
+    def run(self, warmup_ms: float = 0.0) -> None:
+        self.update_health(warmup_ms)
+        worker = threading.Thread(target=self._infer_loop, name="policy-infer", daemon=True)
+        worker.start()
+        next_status = next_log = time.monotonic()
+        try:
+            while not self.rt.stop_event.wait(0.1):
+                detail = self.update_health(warmup_ms)
+                now = time.monotonic()
+                if now >= next_status:
+                    next_status = now + 1.0
+                    with self.lock:
+                        self._publish_status()
+                if now >= next_log:
+                    next_log = now + 10.0
+                    keys = ("task_state", "chunks", "refused", "latency_p50_ms", "latency_p99_ms", "obs_age_ms")
+                    log.info("serving", extra={k: detail[k] for k in keys})
+        finally:
+            self.rt.stop_event.set()
+            worker.join(10.0)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        if self._camera_sub is not None:
+            self._camera_sub.close()
+        self.chunk_pub.close()
+        self.status_pub.close()
+
+
+def serve(
+    spec: str,
+    rt: ServiceRuntime,
+    *,
+    device: str | None = None,
+    max_age_s: float = 0.5,
+    period_s: float = 0.1,
+    clock: str = "wall",
+    task: str = "",
+    instruction: str = "",
+) -> None:
+    """Load the backend, warm it up, then serve until the runtime stops."""
+    rt.set_health("starting", policy=spec, phase="loading")
+    backend = load_backend(spec, device)
+    rt.set_health("starting", policy=backend.name, device=backend.device, phase="warmup")
+    t0 = time.perf_counter()
+    backend.warmup()
+    warmup_ms = (time.perf_counter() - t0) * 1e3
+    log.info("ready", extra={"policy": backend.name, "device": backend.device, "warmup_ms": round(warmup_ms, 1)})
+    server = PolicyServer(
+        backend, rt, max_age_s=max_age_s, period_s=period_s, clock=clock, task=task, instruction=instruction
+    )
+    try:
+        server.run(warmup_ms)
+    finally:
+        server.close()

@@ -1,0 +1,236 @@
+"""The inference service (issue 6, deliverable 5) over zenoh with real sessions: observations in ->
+valid MotionChunks out with the right stamps; incomplete and stale observations refused with the
+reason visible; the scripted path without torch."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+from compvla_test_support import wait_until
+
+from shared import se3
+from shared.codec import decode
+from shared.messages import CameraFrame, MotionChunk, RobotState, ServiceHealth, TaskCommand, TaskStatus
+from shared.pubsub import MessagePublisher, subscribe
+from shared.session import session_scope, settings_from_env
+
+CAMERAS = ["front", "side"]
+INSTRUCTION = "erase the whiteboard"
+
+
+def robot_state(stamp_ns: int, i: int) -> RobotState:
+    # TCP pointing down, moving slowly in x so that each state is distinct.
+    return RobotState(
+        stamp_ns=stamp_ns,
+        q=np.zeros(7),
+        dq=np.zeros(7),
+        tau_measured=np.zeros(7),
+        tcp_pose=[0.4 + 1e-4 * i, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0],
+        tcp_twist=np.zeros(6),
+        wrench_tcp=np.zeros(6),
+        gripper_width=0.04,
+        mode="test",
+    )
+
+
+class Observations:
+    """Publishes RobotState at 50 Hz and camera frames at 10 Hz from a thread; `stale` shifts the
+    state stamps 2 s into the past, `cameras` picks which cameras publish."""
+
+    def __init__(self, session, keys, size: tuple[int, int]) -> None:
+        self.keys, self.size = keys, size
+        self.state_pub = MessagePublisher(session, keys.robot_state, first_put_wait_s=0)
+        self.cam_pubs = {c: MessagePublisher(session, keys.camera(c), first_put_wait_s=0) for c in CAMERAS}
+        self.cameras: list[str] = []
+        self.stale = False
+        self.states: dict[int, RobotState] = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        rng = np.random.default_rng(0)
+        h, w = self.size
+        i = 0
+        while not self.stop.wait(0.02):
+            stamp = time.time_ns() - (2_000_000_000 if self.stale else 0)
+            st = robot_state(stamp, i)
+            self.states[stamp] = st
+            self.state_pub.put(st)
+            if i % 5 == 0:
+                for cam in list(self.cameras):
+                    img = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8)
+                    self.cam_pubs[cam].put(CameraFrame(stamp_ns=time.time_ns(), name=cam, width=w, height=h, data=img))
+            i += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2)
+        for pub in (self.state_pub, *self.cam_pubs.values()):
+            pub.close()
+
+
+def health(session, keys, service="policy") -> ServiceHealth | None:
+    for reply in session.get(keys.health(service), timeout=2.0):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes(), ServiceHealth)
+    return None
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("lerobot")
+    from services.policy.compvla import CompVLAConfig, CompVLAPolicy, make_compvla_pre_post_processors
+
+    path = tmp_path_factory.mktemp("compvla_tiny")
+    cfg = CompVLAConfig.tiny(device="cpu").default_features(CAMERAS)
+    # Statistics in SI-like units: small twists, stiffness around 300, displacement around 1 cm.
+    action_mean = np.concatenate([np.zeros(6), [0.04], np.full(6, 300.0), np.full(6, 0.01), np.zeros(7)])
+    action_std = np.concatenate([np.full(6, 0.02), [0.01], np.full(6, 50.0), np.full(6, 0.005), np.full(7, 0.5)])
+    stats = {
+        "observation.state": {"mean": np.zeros(13), "std": np.ones(13)},
+        "action": {"mean": action_mean, "std": action_std},
+    }
+    torch.manual_seed(0)
+    policy = CompVLAPolicy(cfg, dataset_stats=stats)
+    pre, post = make_compvla_pre_post_processors(cfg, stats)
+    policy.save_pretrained(path)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path, cfg.image_resolution
+
+
+def test_compvla_service_observations_in_chunks_out(procs, tiny_checkpoint):
+    path, size = tiny_checkpoint
+    settings = settings_from_env()
+    keys = settings.keys
+    chunks: list[MotionChunk] = []
+    statuses: list[TaskStatus] = []
+    service = procs.python(
+        "-m", "services.policy.cli", "serve", "--policy", f"compvla:{path}", "--max-obs-age", "0.5", "--device", "cpu"
+    )
+    with session_scope(settings) as session:
+        subs = [
+            subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m)),
+            subscribe(
+                session, keys.task_status, TaskStatus, lambda m, _: statuses.append(m) if m.source == "policy" else None
+            ),
+        ]
+        obs = Observations(session, keys, size)
+        try:
+            commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
+            # The service subscribes to commands after loading and warming up the model.
+            assert commands.wait_for_subscriber(120), service.stderr.read() if service.poll() is not None else ""
+            commands.put(
+                TaskCommand(
+                    stamp_ns=time.time_ns(), command="start", task_id="ep1", task="erase", instruction=INSTRUCTION
+                )
+            )
+
+            # 1. States but no camera frames: incomplete, refused with the reason.
+            def reason_has(text):
+                return any(text in s.reason for s in statuses)
+
+            assert wait_until(lambda: reason_has("no frame from camera"), timeout=20), [s.reason for s in statuses]
+            assert not chunks
+            assert wait_until(lambda: (h := health(session, keys)) is not None and h.state == "degraded", timeout=5)
+            h = health(session, keys)
+            assert "incomplete observation" in h.detail["reason"]
+            assert h.detail["device"] == "cpu" and h.detail["warmup_ms"] > 0
+
+            # 2. Complete, fresh observations: valid chunks stamped with a published state.
+            obs.cameras = list(CAMERAS)
+            assert wait_until(lambda: len(chunks) >= 3, timeout=30), [s.reason for s in statuses[-3:]]
+            for c in chunks[:3]:
+                assert c.obs_stamp_ns in obs.states, "obs_stamp_ns must be the stamp of a published RobotState"
+                state = obs.states[c.obs_stamp_ns]
+                np.testing.assert_allclose(c.start_pose, state.tcp_pose, atol=1e-12)
+                assert (c.T, c.dt, c.task_id, c.policy) == (25, 0.1, "ep1", f"compvla:{path.name}")
+                assert c.stamp_ns >= c.obs_stamp_ns
+                poses = se3.integrate_body_twists(se3.pose_to_matrix(c.start_pose), c.twists, c.dt)
+                np.testing.assert_allclose(c.poses[:, :3], poses[:, :3, 3], atol=1e-9)
+                assert (c.stiffness >= 0).all() and np.isfinite(c.displacement).all()
+            assert [c.seq for c in chunks[:3]] == [0, 1, 2]
+
+            def healthy():
+                h = health(session, keys)
+                return h is not None and h.state == "ok" and h.detail["chunks"] >= 3
+
+            assert wait_until(healthy, timeout=5)
+            h = health(session, keys)
+            assert h.detail["latency_p50_ms"] > 0
+            assert h.detail["latency_p99_ms"] >= h.detail["latency_p50_ms"]
+            assert 0 <= h.detail["obs_age_p50_ms"] < 500
+
+            # 3. Stale states (stamped 2 s ago): refused, no further chunks.
+            obs.stale = True
+            assert wait_until(lambda: reason_has("stale observation: RobotState"), timeout=10)
+            time.sleep(0.3)  # a chunk in flight may still land
+            n = len(chunks)
+            time.sleep(0.5)
+            assert len(chunks) == n
+            assert wait_until(lambda: (h := health(session, keys)) is not None and h.state == "degraded", timeout=5)
+            assert "stale observation" in health(session, keys).detail["reason"]
+
+            # 4. Stop: no chunks, status stopped.
+            obs.stale = False
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id="ep1", task="erase"))
+            assert wait_until(lambda: statuses[-1].state == "stopped", timeout=5)
+        finally:
+            obs.close()
+            for sub in subs:
+                sub.undeclare()
+    assert service.poll() is None, service.stderr.read()
+
+
+BLOCK_TORCH = r"""
+import importlib.abc, runpy, sys
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in {'torch', 'lerobot', 'torchvision', 'transformers'}:
+            raise ImportError(f'scripted policy: {name} must not be imported')
+sys.meta_path.insert(0, Block())
+sys.argv = ['compvla-policy', 'serve', '--policy', 'scripted']
+runpy.run_module('services.policy.cli', run_name='__main__')
+"""
+
+
+def test_scripted_service_without_torch(procs):
+    """The scripted path imports no torch; a task without a script is answered with a clear status;
+    erase gets chunks from the observed pose."""
+    settings = settings_from_env()
+    keys = settings.keys
+    service = procs.python("-c", BLOCK_TORCH)
+    statuses: list[TaskStatus] = []
+    chunks: list[MotionChunk] = []
+    with session_scope(settings) as session:
+        subs = [
+            subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m)),
+            subscribe(
+                session, keys.task_status, TaskStatus, lambda m, _: statuses.append(m) if m.source == "policy" else None
+            ),
+        ]
+        obs = Observations(session, keys, (8, 8))
+        try:
+            commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
+            assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="p1", task="pivot"))
+            assert wait_until(lambda: any(s.state == "failed" for s in statuses), timeout=10)
+            failed = next(s for s in statuses if s.state == "failed")
+            assert failed.task_id == "p1" and "no scripted policy for task 'pivot' yet" in failed.reason
+            assert not chunks
+
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="e1", task="erase"))
+            assert wait_until(lambda: len(chunks) >= 2, timeout=10)
+            c = chunks[0]
+            assert c.obs_stamp_ns in obs.states and c.task_id == "e1" and c.policy == "scripted:erase"
+            np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-9)
+        finally:
+            obs.close()
+            for sub in subs:
+                sub.undeclare()
+    assert service.poll() is None, service.stderr.read()
