@@ -15,21 +15,11 @@ SCRIPTS = [
     "compvla-gateway",
     "compvla-router",
 ]
-NOT_BUILT: dict[str, int] = {}
-
-
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_help(name):
     r = subprocess.run([script(name), "--help"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "usage:" in r.stdout
-
-
-@pytest.mark.parametrize("name,issue", sorted(NOT_BUILT.items()))
-def test_services_not_built_say_so(name, issue):
-    r = subprocess.run([script(name)], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2
-    assert f"not available yet (tracked in issue {issue})" in r.stderr
 
 
 def test_umbrella_subcommands_help():
