@@ -2,7 +2,8 @@
 clean stop on SIGINT/SIGTERM.
 
     with ServiceRuntime("sim", settings) as rt:
-        rt.set_health("ok", task="erase")
+        ...                                 # subscriptions, publishers
+        rt.set_health("ok", task="erase")   # now listed as alive (liveliness token)
         while not rt.stop_event.wait(0.1):
             ...
 
@@ -46,8 +47,13 @@ class ServiceRuntime:
 
     # --- health -------------------------------------------------------------------------
     def set_health(self, state: str, **detail: str | int | float | bool) -> None:
+        """Update the health answer. The first state past "starting" also declares the liveliness
+        token: a service is listed as alive only once its subscriptions exist, so nothing sent to
+        it after it shows up is lost."""
         self._health_state = state
         self._health_detail.update(detail)
+        if state not in ("starting", "stopping") and self._token is None and self.session is not None:
+            self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
 
     def health(self) -> ServiceHealth:
         return ServiceHealth(
@@ -84,9 +90,8 @@ class ServiceRuntime:
                 self._previous_handlers[sig] = signal.signal(sig, self._on_signal)
         try:
             self.session = open_session(self.settings)
-            # Health first: whoever sees the token can query it straight away.
+            # Health answers from the start ("starting"); the token follows with set_health("ok").
             self._queryable = self.session.declare_queryable(self.keys.health(self.name), self._on_health_query)
-            self._token = self.session.liveliness().declare_token(self.keys.alive(self.name))
         except BaseException:
             self._close()
             raise

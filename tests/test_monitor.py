@@ -18,7 +18,9 @@ def test_list_shows_live_service_and_key(procs):
 
     def listed():
         listing.update(json.loads(run(procs, "list", "--json", "--window", "1.0")))
-        return "monpub" in listing["services"] and listing["keys"]
+        state = listing["keys"].get("compvla/fr3/robot/state", {})
+        # Once listed, the publisher needs a moment to see the monitor's subscription and start.
+        return "monpub" in listing["services"] and state.get("rate_hz", 0) >= 10
 
     assert wait_until(listed, 30, step=0.1)
     assert listing["services"]["monpub"]["state"] == "ok"
