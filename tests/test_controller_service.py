@@ -108,3 +108,21 @@ def test_task_commands_reset_the_in_process_scene(procs):
                                  for st in statuses), 20)
         sub.undeclare()
     assert ctrl.poll() is None
+
+
+def test_in_process_sim_cameras_are_published(procs):
+    from compvla_test_support import script as _script
+    from compvla_test_support import wait_until as _wait
+
+    from shared.keys import Keys
+    from shared.messages import CameraFrame
+    from shared.pubsub import WorkerSubscriber
+    from shared.session import session_scope
+
+    keys = Keys.for_robot()
+    procs.start(_script("compvla-controller"), "--backend", "sim-inproc", "--clock", "realtime", "--cameras", "front",
+                "--camera-hz", "5")
+    frames = []
+    with session_scope() as s, WorkerSubscriber(s, keys.camera("front"), CameraFrame, lambda m, _: frames.append(m)):
+        assert _wait(lambda: len(frames) >= 3, 60)
+    assert frames[0].data.shape == (224, 224, 3) and frames[-1].stamp_ns > frames[0].stamp_ns

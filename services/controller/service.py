@@ -13,9 +13,7 @@ services/sim/server.py does), outside the 1 kHz path.
 
 from __future__ import annotations
 
-import copy
 import logging
-import threading
 import time
 from collections import deque
 
@@ -48,8 +46,11 @@ class ControllerService:
         self.dropped = 0  # undecodable or invalid chunk payloads
         self._last_task: tuple | None = None
         self._next_task_wall = 0.0
-        self._frame_request = threading.Event()
-        self._snapshot = None
+        self.frames = None
+        if self.camera_pubs:
+            from services.sim.frames import FrameRenderer  # the in-process sim's API
+
+            self.frames = FrameRenderer(env, lambda f: self.camera_pubs[f.name].put(f), name="controller-render")
         self._sub = subscribe(s, self.keys.policy_chunk, MotionChunk, self._on_chunk, on_error=self._on_bad_chunk)
         # With the in-process sim the controller owns the episode: task commands reset the scene.
         self._task_commands: deque[TaskCommand] = deque(maxlen=16)
@@ -110,11 +111,8 @@ class ControllerService:
         if n % STATUS_EVERY == 0:
             self.status_pub.put(self.status())
             self._publish_task()
-        env = self.env
-        if env is not None and env.steps >= env._next_frame_step and self.camera_pubs:
-            env._next_frame_step = env.steps + max(1, int(round(1.0 / (env.camera_hz * env.model.opt.timestep))))
-            self._snapshot = copy.copy(env.data)  # the render thread owns the copy
-            self._frame_request.set()
+        if self.frames is not None:
+            self.frames.maybe_snapshot()
 
     def robot_state(self, reading: JointReading, out: TickOutput) -> RobotState:
         kin = self.loop.controller.kinematics
@@ -172,44 +170,18 @@ class ControllerService:
             self._next_task_wall = now + 1.0
             self.task_pub.put(status)
 
-    def _render_loop(self) -> None:
-        env = self.backend.env
-        render_env = None
-        try:
-            while not self.rt.stop_event.is_set():
-                if not self._frame_request.wait(0.1):
-                    continue
-                self._frame_request.clear()
-                data = self._snapshot
-                if data is None:
-                    continue
-                if render_env is None or render_env.model is not env.model:  # a reset builds a new model
-                    if render_env is not None:
-                        render_env.close()
-                    render_env = copy.copy(env)  # shares the model; its own renderer, made in this thread
-                    render_env._renderer = None
-                if data.qpos.shape[0] != render_env.model.nq:
-                    continue  # a snapshot of the scene before the reset
-                render_env.data = data
-                for cam in env.cameras:
-                    self.camera_pubs[cam].put(render_env.render(cam))
-        finally:
-            if render_env is not None:
-                render_env.close()  # GL contexts belong to the thread that made them
-
     def run(self) -> None:
         log.info("serving", extra={"backend": self.backend.name, "clock": self.loop.clock})
         self.rt.set_health("ok", backend=self.backend.name, clock=self.loop.clock)
         self._publish_task(force=True)
-        renderer = threading.Thread(target=self._render_loop, name="controller-render", daemon=True)
-        if self.camera_pubs:
-            renderer.start()
+        if self.frames is not None:
+            self.frames.start()
         try:
             self.loop.run(stop=self.rt.stop_event)
         finally:
             self.rt.stop_event.set()
-            if renderer.is_alive():
-                renderer.join(2.0)
+            if self.frames is not None:
+                self.frames.stop()
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -15,17 +15,15 @@ that rendering never stalls the physics.
 
 from __future__ import annotations
 
-import copy
 import logging
 import queue
-import threading
 import time
 
-import mujoco
 import numpy as np
 import zenoh
 
 from services.sim.env import SimEnv
+from services.sim.frames import FrameRenderer
 from shared.codec import CodecError, decode, encode
 from shared.messages import JointTorqueCommand, TaskCommand
 from shared.pubsub import MessagePublisher, subscribe
@@ -63,9 +61,7 @@ class SimServer:
             s.declare_queryable(self.keys.sim("reset"), self._on_reset_query),
             s.declare_queryable(self.keys.sim("status"), self._on_status_query),
         ]
-        self._frame_request = threading.Event()
-        self._snapshot: mujoco.MjData | None = None
-        self._render_env: SimEnv | None = None
+        self.frames = FrameRenderer(env, lambda f: self.camera_pubs[f.name].put(f))
 
     # --- inputs: zenoh callbacks stay tiny and hand work to the physics thread -------------
     # (one thread owns the env: MuJoCo's GL contexts are bound to the thread that made them)
@@ -165,10 +161,8 @@ class SimServer:
         if render_inline:
             for frame in env.frames_due():
                 self.camera_pubs[frame.name].put(frame)
-        elif env.steps >= env._next_frame_step:
-            env._next_frame_step = env.steps + max(1, int(round(1.0 / (env.camera_hz * env.model.opt.timestep))))
-            self._snapshot = copy.copy(env.data)  # MjData copies deeply; the render thread owns it
-            self._frame_request.set()
+        else:
+            self.frames.maybe_snapshot()
         self._publish_status()
 
     def _publish_status(self, force: bool = False) -> None:
@@ -179,28 +173,6 @@ class SimServer:
             self._last_status = key
             self._next_status_wall = now + 1.0
             self.status_pub.put(status)
-
-    def _render_loop(self) -> None:
-        while not self.rt.stop_event.is_set():
-            if not self._frame_request.wait(0.1):
-                continue
-            self._frame_request.clear()
-            data = self._snapshot
-            if data is None:
-                continue
-            if self._render_env is None or self._render_env.model is not self.env.model:
-                if self._render_env is not None:
-                    self._render_env.close()
-                self._render_env = copy.copy(self.env)  # shares the model; its own renderer, in this thread
-                self._render_env._renderer = None
-            renderer_env = self._render_env
-            if data.qpos.shape[0] != renderer_env.model.nq:
-                continue  # a snapshot of the scene before a reset
-            renderer_env.data = data
-            for cam in self.env.cameras:
-                self.camera_pubs[cam].put(renderer_env.render(cam))
-        if self._render_env is not None:
-            self._render_env.close()  # GL contexts belong to the thread that made them
 
     def run(self) -> None:
         """Serve until the runtime is asked to stop."""
@@ -213,8 +185,7 @@ class SimServer:
                 self._drain(timeout_s=0.2)
                 self._publish_status()
             return
-        renderer = threading.Thread(target=self._render_loop, name="sim-render", daemon=True)
-        renderer.start()
+        self.frames.start()
         dt = self.env.model.opt.timestep
         next_t = time.monotonic()
         while not self.rt.stop_event.is_set():
@@ -235,7 +206,7 @@ class SimServer:
                 self.env.step()
             self._after_step(render_inline=False)
             next_t += dt
-        renderer.join(1.0)
+        self.frames.stop()
 
     def close(self) -> None:
         for q in self._queryables:
