@@ -8,36 +8,43 @@ import urllib.request
 
 from compvla_test_support import free_port, script, wait_until
 
+TOKEN = "up-test-token"
+
 
 def http(method, url, body=None):
     data = json.dumps(body).encode() if body is not None else None
-    req = urllib.request.Request(url, data=data, method=method, headers={"content-type": "application/json"})
+    req = urllib.request.Request(
+        url, data=data, method=method, headers={"content-type": "application/json", "Authorization": f"Bearer {TOKEN}"}
+    )
     with urllib.request.urlopen(req, timeout=5) as r:
         return r.status, json.loads(r.read())
 
 
 def test_rest_episode_through_the_whole_stack(procs):
     port = free_port()
-    up = procs.start(script("compvla"), "up", "--http-port", str(port), "--cameras", "")
+    up = procs.start(
+        script("compvla"), "up", "--http-port", str(port), "--cameras", "", env={"COMPVLA_GATEWAY_TOKEN": TOKEN}
+    )
     base = f"http://127.0.0.1:{port}"
 
     def healthy():
         try:
-            services = http("GET", f"{base}/health")[1]["services"]
+            services = http("GET", f"{base}/v1/health")[1]["services"]
         except OSError:
             return False
         return {"controller", "policy", "gateway"} <= set(services)
 
     assert wait_until(healthy, 120, step=0.5), "the stack did not come up"
-    services = http("GET", f"{base}/health")[1]["services"]
+    services = http("GET", f"{base}/v1/health")[1]["services"]
     assert all(services[s]["state"] != "error" for s in ("controller", "policy", "gateway")), services
-    status, ep = http("POST", f"{base}/episodes", {"task": "erase", "seed": 2})
+    status, ep = http("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 2})
     assert status == 202
-    url = f"{base}/episodes/{ep['task_id']}"
+    url = f"{base}/v1/tasks/{ep['task_id']}"
     done = wait_until(lambda: http("GET", url)[1]["state"] not in ("pending", "running"), 90, step=0.5)
-    assert done, json.dumps([http("GET", url)[1], http("GET", f"{base}/health")[1]])
+    assert done, json.dumps([http("GET", url)[1], http("GET", f"{base}/v1/health")[1]])
     final = http("GET", url)[1]
-    assert final["state"] == "succeeded" and final["metric"] == 1.0, final
+    assert final["state"] == "succeeded" and final["success"] is True and final["metric"] == 1.0, final
+    assert 2.0 < final["peak_force_n"] < 60.0  # it pressed, and below the safety stop
     up.send_signal(signal.SIGINT)
     t0 = time.monotonic()
     up.communicate(timeout=40)

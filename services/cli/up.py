@@ -9,6 +9,7 @@ all (SIGTERM, then SIGKILL after a grace period) on Ctrl-C or when one of them d
 from __future__ import annotations
 
 import os
+import secrets
 import signal
 import subprocess
 import sys
@@ -25,8 +26,9 @@ def _command(name: str, *args: str) -> list[str]:
 
 def plan(task: str, policy: str, http_port: int, cameras: str, record: str | None) -> dict[str, list[str]]:
     procs = {
-        "controller": _command("controller", "--backend", "sim-inproc", "--task", task, "--clock", "realtime",
-                               "--cameras", cameras),
+        "controller": _command(
+            "controller", "--backend", "sim-inproc", "--task", task, "--clock", "realtime", "--cameras", cameras
+        ),
         "policy": _command("policy", "serve", "--policy", policy),
         "gateway": _command("gateway", "--http-port", str(http_port)),
     }
@@ -35,9 +37,20 @@ def plan(task: str, policy: str, http_port: int, cameras: str, record: str | Non
     return procs
 
 
-def run_up(settings: ZenohSettings, task: str, policy: str, http_port: int, cameras: str, record: str | None,
-           stop: threading.Event, ready_timeout_s: float = 90.0) -> int:
-    env = dict(os.environ, COMPVLA_ROBOT=settings.robot, COMPVLA_ZENOH_PORT=str(settings.port))
+def run_up(
+    settings: ZenohSettings,
+    task: str,
+    policy: str,
+    http_port: int,
+    cameras: str,
+    record: str | None,
+    stop: threading.Event,
+    ready_timeout_s: float = 90.0,
+) -> int:
+    token = os.environ.get("COMPVLA_GATEWAY_TOKEN") or secrets.token_urlsafe(16)
+    env = dict(
+        os.environ, COMPVLA_ROBOT=settings.robot, COMPVLA_ZENOH_PORT=str(settings.port), COMPVLA_GATEWAY_TOKEN=token
+    )
     if settings.prefix:
         env["COMPVLA_PREFIX"] = settings.prefix
     children: dict[str, subprocess.Popen] = {}
@@ -55,9 +68,12 @@ def run_up(settings: ZenohSettings, task: str, policy: str, http_port: int, came
                     return 1
                 alive = live_services(session, settings.keys, timeout_s=0.5)
             print(f"compvla up: {', '.join(sorted(children))} are up under {settings.keys.prefix}")
-            print(f"  start an episode: curl -X POST localhost:{http_port}/episodes -H 'content-type: application/json'"
-                  f" -d '{{\"task\": \"{task}\"}}'")
-            print(f"  follow it:        curl localhost:{http_port}/episodes/<task_id>   (docs: /docs)")
+            print(f"  gateway: http://127.0.0.1:{http_port} (docs: /docs), bearer token: {token}")
+            print(
+                f"  start a task: curl -X POST localhost:{http_port}/v1/tasks -H 'Authorization: Bearer {token}'"
+                f" -H 'content-type: application/json' -d '{{\"task\": \"{task}\"}}'"
+            )
+            print(f"  follow it:    curl -H 'Authorization: Bearer {token}' localhost:{http_port}/v1/tasks/<task_id>")
             print("  Ctrl-C stops the stack", flush=True)
             while not stop.wait(0.5):
                 dead = [n for n, p in children.items() if p.poll() is not None]

@@ -4,32 +4,57 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
 import threading
+from pathlib import Path
 
 from shared.logs import add_logging_arguments, setup_logging
 from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+
+TOKEN_ENV = "COMPVLA_GATEWAY_TOKEN"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="compvla-gateway",
-        description="REST gateway: POST /episodes {task, instruction, seed} starts an episode (a TaskCommand on "
-        "…/task/command); GET /episodes/{id} follows its TaskStatus; GET /health lists live services. "
+        description="REST gateway: POST /v1/tasks {instruction, task, robot, max_duration_s} starts an episode "
+        "(a TaskCommand on …/task/command); GET /v1/tasks/{id} follows it; GET /v1/health lists live services. "
+        f"Requests need 'Authorization: Bearer <token>', the token from --token-file or ${TOKEN_ENV}. "
         "OpenAPI docs at /docs.",
-        epilog='example: curl -X POST localhost:8080/episodes -H "content-type: application/json" '
-        '-d \'{"task": "erase", "instruction": "erase the whiteboard"}\'',
+        epilog='example: curl -X POST localhost:8080/v1/tasks -H "Authorization: Bearer $TOKEN" '
+        '-H "content-type: application/json" -d \'{"task": "erase", "instruction": "erase the whiteboard"}\'',
     )
     p.add_argument("--host", default="127.0.0.1", help="HTTP bind address (0.0.0.0 to serve the lab network)")
     p.add_argument("--http-port", type=int, default=8080, help="HTTP port")
+    p.add_argument("--token-file", type=Path, help=f"file holding the bearer token (else ${TOKEN_ENV})")
+    p.add_argument("--insecure", action="store_true", help="serve without a token (loopback tests only)")
     add_zenoh_arguments(p)
     add_logging_arguments(p)
     return p
 
 
+def read_token(args: argparse.Namespace) -> str | None:
+    if args.token_file is not None:
+        try:
+            token = args.token_file.read_text().strip()
+        except OSError as exc:
+            raise ConfigError(f"cannot read the token file: {exc}") from None
+    else:
+        token = os.environ.get(TOKEN_ENV, "").strip()
+    if not token and not args.insecure:
+        raise ConfigError(f"no bearer token: give --token-file or set ${TOKEN_ENV} (or --insecure)")
+    return token or None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     log = setup_logging("gateway", args.log_level, args.log_format)
+    try:
+        token = read_token(args)
+    except ConfigError as exc:
+        print(f"compvla-gateway: {exc}", file=sys.stderr)
+        return 2
     import uvicorn
 
     from services.gateway.app import Gateway, create_app
@@ -43,17 +68,18 @@ def main(argv: list[str] | None = None) -> int:
             yield
 
     try:
-        with ServiceRuntime("gateway", settings_from_args(args)) as rt:
-            gateway = Gateway(rt.session, rt.keys)
+        settings = settings_from_args(args)
+        with ServiceRuntime("gateway", settings) as rt:
+            gateway = Gateway(rt.session, settings)
             config = uvicorn.Config(
-                create_app(gateway), host=args.host, port=args.http_port, log_level="warning", access_log=False
+                create_app(gateway, token), host=args.host, port=args.http_port, log_level="warning", access_log=False
             )
             server = Server(config)
             threading.Thread(
                 target=lambda: (rt.stop_event.wait(), setattr(server, "should_exit", True)), daemon=True
             ).start()
-            rt.set_health("ok", http=f"{args.host}:{args.http_port}")
-            log.info("serving", extra={"http": f"http://{args.host}:{args.http_port}"})
+            rt.set_health("ok", http=f"{args.host}:{args.http_port}", auth=token is not None)
+            log.info("serving", extra={"http": f"http://{args.host}:{args.http_port}", "auth": token is not None})
             server.run()
             gateway.close()
             if not rt.stop_event.is_set() and not server.started:
