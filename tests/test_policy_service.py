@@ -130,6 +130,11 @@ def test_compvla_service_observations_in_chunks_out(procs, tiny_checkpoint):
                     stamp_ns=time.time_ns(), command="start", task_id="ep1", task="erase", instruction=INSTRUCTION
                 )
             )
+            # The test plays the scene's owner too: it confirms the task runs, and until then the
+            # policy waits (states from before a reset would plan from the last episode's end).
+            assert wait_until(lambda: any("waiting for the scene" in s.reason for s in statuses), timeout=20)
+            scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
+            scene.put(TaskStatus(stamp_ns=time.time_ns(), task_id="ep1", task="erase", state="running", source="sim"))
 
             # 1. States but no camera frames: incomplete, refused with the reason.
             def reason_has(text):
@@ -137,9 +142,15 @@ def test_compvla_service_observations_in_chunks_out(procs, tiny_checkpoint):
 
             assert wait_until(lambda: reason_has("no frame from camera"), timeout=20), [s.reason for s in statuses]
             assert not chunks
-            assert wait_until(lambda: (h := health(session, keys)) is not None and h.state == "degraded", timeout=5)
+            assert wait_until(
+                lambda: (
+                    (h := health(session, keys)) is not None
+                    and h.state == "degraded"
+                    and "incomplete observation" in h.detail["reason"]
+                ),
+                timeout=10,
+            )
             h = health(session, keys)
-            assert "incomplete observation" in h.detail["reason"]
             assert h.detail["device"] == "cpu" and h.detail["warmup_ms"] > 0
 
             # 2. Complete, fresh observations: valid chunks stamped with a published state.

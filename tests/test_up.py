@@ -3,6 +3,7 @@ policy, the controller and the sim carry out to success."""
 
 import json
 import signal
+import subprocess
 import time
 import urllib.request
 
@@ -45,6 +46,11 @@ def test_rest_episode_through_the_whole_stack(procs):
     final = http("GET", url)[1]
     assert final["state"] == "succeeded" and final["success"] is True and final["metric"] == 1.0, final
     assert 2.0 < final["peak_force_n"] < 60.0  # it pressed, and below the safety stop
+    # The same through `compvla run`: a second task on the now idle robot, followed to its end.
+    run = subprocess.run([script("compvla"), "run", "erase the whiteboard", "--task", "erase", "--seed", "3",
+                          "--gateway", base, "--token", TOKEN], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "episode: erase -> succeeded" in run.stdout and "metric 100%" in run.stdout
     up.send_signal(signal.SIGINT)
     t0 = time.monotonic()
     up.communicate(timeout=40)

@@ -43,11 +43,18 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--record", metavar="DIR", help="also run the recorder, writing episodes to DIR")
     add_zenoh_arguments(up)
     add_logging_arguments(up)
+    run = sub.add_parser("run", help="run one task through the gateway (REST) and follow it to its outcome")
+    run.add_argument("instruction", nargs="?", default="", help="language instruction (default: the task's own)")
+    run.add_argument("--task", required=True, help="task name (erase, pivot, cup_dispense, pick_place)")
+    run.add_argument("--seed", type=int, default=None, help="scene seed (sim)")
+    run.add_argument("--gateway", default="http://127.0.0.1:8080", help="gateway URL")
+    run.add_argument("--token", default=None, help="bearer token (default: $COMPVLA_GATEWAY_TOKEN)")
+    run.add_argument("--max-duration", type=float, default=120.0, help="stop the task after this long (s)")
     ev = sub.add_parser("eval", help="evaluate a policy on a sim task (issue 7: not available yet)")
     ev.add_argument("--task", default="erase")
 
-    demo = sub.add_parser("demo", help="one erase episode end to end: sim + controller + a scripted policy")
-    demo.add_argument("--seconds", type=float, default=20.0, help="give up after this long")
+    demo = sub.add_parser("demo", help="one erase episode end to end: compvla up, then compvla run (scripted policy)")
+    demo.add_argument("--seconds", type=float, default=60.0, help="stop the task after this long")
     add_zenoh_arguments(demo)
     add_logging_arguments(demo)
     return p
@@ -55,20 +62,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "run":
+        from services.cli.run import GatewayClient, run_task, token_from_env
+
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        client = GatewayClient(args.gateway, args.token or token_from_env())
+        return run_task(client, args.instruction, args.task, args.seed, args.max_duration, stop)
     if args.command == "eval":
         print(f"compvla {args.command}: not available yet (tracked in issue 7); nothing was started.", file=sys.stderr)
         return 2
     setup_logging("compvla", args.log_level, args.log_format)
     try:
         settings = settings_from_args(args)
-        if args.command == "demo":
-            from services.cli.demo import run_demo
-
-            return run_demo(settings, args.seconds)
         stop = threading.Event()
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: stop.set())
+        if args.command == "demo":
+            from services.cli.demo import run_demo
+
+            return run_demo(settings, args.seconds, stop)
         if args.command == "up":
             from services.cli.up import run_up
 

@@ -122,11 +122,18 @@ def _percentiles(values) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
+SCENE_ACK_TIMEOUT_S = 2.0  # how long to wait for the scene to confirm a started task
+
+
 @dataclass
 class Episode:
     task_id: str
     task: str
     instruction: str
+    # A task started by a TaskCommand waits until the scene's owner (sim or controller) reports
+    # it running: states from before its reset would plan from where the last episode ended.
+    ready: bool = True
+    started: float = field(default_factory=time.monotonic)
 
 
 @dataclass
@@ -195,7 +202,7 @@ class PolicyServer:
 
     def _on_command(self, cmd: TaskCommand, _sample) -> None:
         if cmd.command == "start":
-            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction))
+            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=not cmd.task_id))
         else:
             self.end_episode("stopped" if cmd.command == "stop" else "idle", f"task command {cmd.command}")
 
@@ -205,6 +212,9 @@ class PolicyServer:
         if st.task and st.instruction:
             self._task_instructions[st.task] = st.instruction
         ep = self.episode
+        if ep is not None and not ep.ready and st.task_id == ep.task_id and st.state == "running":
+            self._state = None  # only states from after the reset from now on
+            ep.ready = True
         if ep is not None and st.state in ("succeeded", "failed", "stopped") and st.task in ("", ep.task):
             if not ep.task_id or st.task_id in ("", ep.task_id):
                 self.end_episode("idle", f"episode ended: {st.state} ({st.source or 'task'})")
@@ -328,7 +338,9 @@ class PolicyServer:
         ep = self.episode
         if ep is None:
             return False
-        obs, reason = self.snapshot(ep)
+        if not ep.ready and time.monotonic() - ep.started > SCENE_ACK_TIMEOUT_S:
+            ep.ready = True  # nobody owns a scene (a real robot): go on with the current state
+        obs, reason = self.snapshot(ep) if ep.ready else (None, f"waiting for the scene to start task {ep.task_id}")
         if obs is not None:
             t0 = time.perf_counter()
             try:
