@@ -55,6 +55,8 @@ def main() -> int:
             if args.count and i >= args.count:
                 break
             next_t += period
+            if next_t < time.monotonic() - period:
+                next_t = time.monotonic()  # the first put waited for a subscriber: no catch-up burst
             delay = next_t - time.monotonic()
             if delay > 0:
                 rt.stop_event.wait(delay)
