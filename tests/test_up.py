@@ -2,6 +2,7 @@
 policy, the controller and the sim carry out to success."""
 
 import json
+import os
 import signal
 import subprocess
 import time
@@ -47,10 +48,44 @@ def test_rest_episode_through_the_whole_stack(procs):
     assert final["state"] == "succeeded" and final["success"] is True and final["metric"] == 1.0, final
     assert 2.0 < final["peak_force_n"] < 60.0  # it pressed, and below the safety stop
     # The same through `compvla run`: a second task on the now idle robot, followed to its end.
-    run = subprocess.run([script("compvla"), "run", "erase the whiteboard", "--task", "erase", "--seed", "3",
-                          "--gateway", base, "--token", TOKEN], capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [
+            script("compvla"),
+            "run",
+            "erase the whiteboard",
+            "--task",
+            "erase",
+            "--seed",
+            "3",
+            "--gateway",
+            base,
+            "--token",
+            TOKEN,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stdout + run.stderr
     assert "episode: erase -> succeeded" in run.stdout and "metric 100%" in run.stdout
+    # Kill the policy mid-task: the task fails saying why, the stack restarts the policy,
+    # and the next task runs.
+    _, third = http("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 4})
+    url = f"{base}/v1/tasks/{third['task_id']}"
+    assert wait_until(lambda: http("GET", url)[1]["state"] == "running", 30, step=0.2)
+    time.sleep(1.5)
+    os.kill(http("GET", f"{base}/v1/health")[1]["services"]["policy"]["pid"], signal.SIGKILL)
+    assert wait_until(lambda: http("GET", url)[1]["state"] == "failed", 30, step=0.2)
+    assert "policy service went away" in http("GET", url)[1]["reason"]
+    assert wait_until(healthy, 90, step=0.5), "the policy was not restarted"
+    time.sleep(1.0)
+    run = subprocess.run(
+        [script("compvla"), "run", "--task", "erase", "--seed", "5", "--gateway", base, "--token", TOKEN],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
     up.send_signal(signal.SIGINT)
     t0 = time.monotonic()
     up.communicate(timeout=40)

@@ -2,8 +2,9 @@
 
 controller (sim-inproc: the MuJoCo FR3 and the GIC loop), policy, gateway and, with
 `--record DIR`, the recorder. They meet on the embedded loopback zenoh; `compvla up` waits
-until each one holds its liveliness token, prints where the gateway listens, and stops them
-all (SIGTERM, then SIGKILL after a grace period) on Ctrl-C or when one of them dies.
+until each one holds its liveliness token, prints where the gateway listens, restarts a
+service that dies (at most 3 times a minute), and stops them all (SIGTERM, then SIGKILL after
+a grace period) on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import time
 
 from shared.discovery import live_services
 from shared.session import ZenohSettings, session_scope
+
+MAX_RESTARTS_PER_MINUTE = 3
 
 
 def _command(name: str, *args: str) -> list[str]:
@@ -54,8 +57,9 @@ def run_up(
     if settings.prefix:
         env["COMPVLA_PREFIX"] = settings.prefix
     children: dict[str, subprocess.Popen] = {}
+    procs = plan(task, policy, http_port, cameras, record)
     try:
-        for name, cmd in plan(task, policy, http_port, cameras, record).items():
+        for name, cmd in procs.items():
             children[name] = subprocess.Popen(cmd, env=env)
         with session_scope(settings) as session:
             deadline = time.monotonic() + ready_timeout_s
@@ -75,11 +79,19 @@ def run_up(
             )
             print(f"  follow it:    curl -H 'Authorization: Bearer {token}' localhost:{http_port}/v1/tasks/<task_id>")
             print("  Ctrl-C stops the stack", flush=True)
+            restarts: dict[str, list[float]] = {}
             while not stop.wait(0.5):
-                dead = [n for n, p in children.items() if p.poll() is not None]
-                if dead:
-                    print(f"compvla up: {', '.join(dead)} exited; stopping the stack", file=sys.stderr)
-                    return 1
+                for name, p in list(children.items()):
+                    if p.poll() is None:
+                        continue
+                    # Supervision: restart a service that died, unless it keeps dying.
+                    recent = [t for t in restarts.get(name, []) if time.monotonic() - t < 60.0]
+                    if len(recent) >= MAX_RESTARTS_PER_MINUTE:
+                        print(f"compvla up: {name} keeps exiting; stopping the stack", file=sys.stderr)
+                        return 1
+                    print(f"compvla up: {name} exited ({p.returncode}); restarting it", file=sys.stderr, flush=True)
+                    restarts[name] = [*recent, time.monotonic()]
+                    children[name] = subprocess.Popen(procs[name], env=env)
         return 0
     finally:
         for p in children.values():

@@ -77,7 +77,16 @@ class RobotLink:
         self._subs = [
             subscribe(s, keys.task_status, TaskStatus, self._on_status),
             subscribe(s, keys.robot_state, RobotState, self._on_state),
+            s.liveliness().declare_subscriber(keys.key("alive", "*"), self._on_liveliness),
         ]
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        """A service that runs the task went away (crash, kill): the task fails, saying which."""
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        service = str(sample.key_expr).rsplit("/", 1)[-1]
+        if service in ("policy", "controller", "sim") and self.active:
+            self._gateway.fail(self.active, f"{service} service went away during the task")
 
     def _on_status(self, st: TaskStatus, _sample: zenoh.Sample) -> None:
         self._gateway.on_status(self, st)
@@ -175,6 +184,20 @@ class Gateway:
         if task is None:
             raise HTTPException(status_code=404, detail=f"no task {task_id!r} was started by this gateway")
         return task
+
+    def fail(self, task_id: str, reason: str) -> None:
+        with self.lock:
+            task = self.tasks.get(task_id)
+            if task is None or task.state in TERMINAL:
+                return
+            task.state, task.success, task.reason = "failed", False, reason
+            task.finished_at_ns = time.time_ns()
+            link = self.robots.get(task.robot)
+            if link is not None and link.active == task_id:
+                link.active = None
+        self.robots[task.robot].commands.put(
+            TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id=task_id, task=task.task)
+        )
 
     def stop(self, task_id: str, reason: str = "stopped by request") -> TaskInfo:
         task = self.get(task_id)
