@@ -58,7 +58,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import MISS_FACTOR, ControlLoop  # noqa: E402
-from shared import codec, se3  # noqa: E402
+from shared import chunks, codec, se3  # noqa: E402
 from shared.fr3 import HOME_Q, TAU_MAX  # noqa: E402
 from shared.kinematics import TCP_FRAME, FR3Kinematics, build_arm_model  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
@@ -117,20 +117,9 @@ def build_chunk(seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_
     """A chunk from `start` (the pose observed at obs_ns, path time t_obs) onto the path's next knots."""
     times = [t_obs + (i + 1) * DT for i in range(T_STEPS)]
     knots = [start] + [path.pose(t) for t in times]
-    twists = np.array([se3.body_twist_between(a, b, DT) for a, b in zip(knots[:-1], knots[1:], strict=True)])
-    poses = se3.integrate_body_twists(start, twists, DT)
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=obs_ns + LATENCY_MS * MS,
-        obs_stamp_ns=obs_ns,
-        T=T_STEPS,
-        start_pose=se3.matrix_to_pose(start),
-        twists=twists,
-        poses=np.array([se3.matrix_to_pose(P) for P in poses]),
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.array([path.stiffness(t) for t in times]),
-        displacement=np.array([path.displacement(t) for t in times]),
-    )
+    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns + LATENCY_MS * MS, obs_stamp_ns=obs_ns,
+                             gripper=np.full(T_STEPS, 0.04), stiffness=np.array([path.stiffness(t) for t in times]),
+                             displacement=np.array([path.displacement(t) for t in times]))
 
 
 # -- robosuite OSC_POSE, ported -----------------------------------------------------------------

@@ -19,7 +19,7 @@ from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import ControlLoop  # noqa: E402
 from services.sim.env import SimEnv  # noqa: E402
 from services.sim.tasks.erase import FACE_BELOW_TCP  # noqa: E402
-from shared import se3  # noqa: E402
+from shared import chunks, se3  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
 
 DT = 0.1
@@ -39,21 +39,10 @@ def chunk_towards(seq, obs_ns, start, desired, t_obs, k=K_TRACK, d=None, gripper
     between consecutive knots, so integrating them from start reproduces the knots exactly.
     """
     knots = [start] + [desired(t_obs + (i + 1) * DT) for i in range(T_STEPS)]
-    twists = np.array([se3.body_twist_between(a, b, DT) for a, b in zip(knots[:-1], knots[1:], strict=True)])
-    poses = se3.integrate_body_twists(start, twists, DT)
     disp = np.zeros((T_STEPS, 6)) if d is None else np.array([d(t_obs + (i + 1) * DT) for i in range(T_STEPS)])
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        T=T_STEPS,
-        start_pose=se3.matrix_to_pose(start),
-        twists=twists,
-        poses=np.array([se3.matrix_to_pose(P) for P in poses]),
-        gripper=np.full(T_STEPS, gripper),
-        stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
-        displacement=disp,
-    )
+    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns, obs_stamp_ns=obs_ns,
+                             gripper=np.full(T_STEPS, gripper), stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
+                             displacement=disp)
 
 
 class Rig:

@@ -19,7 +19,7 @@ pytest.importorskip("mujoco")
 from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import ControlLoop  # noqa: E402
 from services.controller.simzenoh import SimZenohBackend  # noqa: E402
-from shared import se3  # noqa: E402
+from shared import chunks, se3  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
 from shared.session import session_scope  # noqa: E402
@@ -38,20 +38,8 @@ def smoothstep(s: float) -> float:
 
 def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
     knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
-    twists = np.array([se3.body_twist_between(a, b, DT) for a, b in zip(knots[:-1], knots[1:], strict=True)])
-    poses = se3.integrate_body_twists(start, twists, DT)
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        T=T_STEPS,
-        start_pose=se3.matrix_to_pose(start),
-        twists=twists,
-        poses=np.array([se3.matrix_to_pose(P) for P in poses]),
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
+    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns, obs_stamp_ns=obs_ns, gripper=np.full(T_STEPS, 0.04),
+                             stiffness=np.tile(np.asarray(K), (T_STEPS, 1)), displacement=np.zeros((T_STEPS, 6)))
 
 
 def start_sim(procs, clock):

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared import se3
+from shared import chunks, se3
 
 HORIZON, DT = 25, 0.1
 DESCENT_M, DESCENT_S = 0.05, 2.0  # the task starts the eraser 5 cm above the board
@@ -54,7 +54,7 @@ class WipePlan:
         knots = [self.pose(obs_ns + int(i * DT * 1e9)) for i in range(HORIZON + 1)]
         return {
             "start": knots[0],
-            "twists": np.stack([se3.body_twist_between(knots[i], knots[i + 1], DT) for i in range(HORIZON)]),
+            "twists": chunks.twists_through(knots, DT),
             "gripper": np.full(HORIZON, GRIPPER),
             "stiffness": np.tile(K, (HORIZON, 1)),
             "displacement": np.stack([self.displacement(obs_ns + int(i * DT * 1e9)) for i in range(1, HORIZON + 1)]),

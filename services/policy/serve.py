@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from shared import se3
+from shared import chunks
 from shared.messages import CameraFrame, MotionChunk, RobotState, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
 from shared.service import ServiceRuntime
@@ -312,25 +312,12 @@ class PolicyServer:
 
     # -- inference ------------------------------------------------------------------------------
     def build_chunk(self, out: dict[str, Any], obs: Observation, ep: Episode) -> MotionChunk:
-        start = np.asarray(out["start"], dtype=float)
-        twists = np.asarray(out["twists"], dtype=float)
-        dt = float(out["dt"])
-        poses = se3.integrate_body_twists(start, twists, dt)
         self._seq += 1
-        return MotionChunk(
-            seq=self._seq - 1,
-            stamp_ns=self._now_ns(self._state),
-            obs_stamp_ns=obs.state.stamp_ns,
-            task_id=ep.task_id,
-            policy=self.backend.policy_name(),
-            dt=dt,
-            T=len(twists),
-            start_pose=se3.matrix_to_pose(start),
-            twists=twists,
-            poses=np.stack([se3.matrix_to_pose(T) for T in poses]),
-            gripper=np.asarray(out["gripper"], dtype=float),
-            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
-            displacement=np.asarray(out["displacement"], dtype=float),
+        return chunks.from_twists(
+            np.asarray(out["start"], dtype=float), out["twists"], float(out["dt"]),
+            seq=self._seq - 1, stamp_ns=self._now_ns(self._state), obs_stamp_ns=obs.state.stamp_ns,
+            task_id=ep.task_id, policy=self.backend.policy_name(), gripper=out["gripper"],
+            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None), displacement=out["displacement"],
         )
 
     def step(self) -> bool:
