@@ -439,28 +439,6 @@ def measure_inproc(seconds: float) -> dict:
         backend.close()
 
 
-def free_loopback_address() -> str:
-    """A 127.a.b.c address with libfranka's ports 1337 (robot) and 1338 (gripper) free.
-
-    libfranka always uses these ports, so a run takes its own loopback address instead (another
-    engineer's tests may run a franky-sim at the same time).
-    """
-    import random
-    import socket
-
-    rng = random.Random()
-    for _ in range(100):
-        addr = f"127.{rng.randrange(1, 255)}.{rng.randrange(0, 256)}.{rng.randrange(1, 255)}"
-        try:
-            for port in (1337, 1338):
-                with socket.socket() as sock:
-                    sock.bind((addr, port))
-            return addr
-        except OSError:
-            continue
-    raise RuntimeError("no free loopback address")
-
-
 def start_franky_sim(addr: str, timeout_s: float = 60.0) -> subprocess.Popen:
     """`franky-sim --simulator mujoco` bound to addr, returned once it says it accepts connections."""
     exe = Path(sys.executable).with_name("franky-sim")
@@ -506,6 +484,7 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
     every 100 ms (wall) planned from the latest telemetry, stamped with the robot clock.
     """
     try:
+        from services.controller import fr3
         from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess
     except ImportError as exc:
         return None, f"no fr3 loop process in services.controller.fr3: {exc}"
@@ -515,7 +494,7 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
         return None, f"pylibfranka not importable: {exc}"
     warm, n = int(warmup_s * 1000), int(seconds * 1000)
     try:
-        server = start_franky_sim(free_loopback_address())
+        server = start_franky_sim(fr3.free_loopback_address())
     except RuntimeError as exc:
         return None, str(exc)
     loop = None

@@ -12,8 +12,6 @@ A scripted policy sends a chunk every 100 ms (wall) from the latest telemetry: h
 the loop reports, as a policy stamping from the published RobotState would.
 """
 
-import random
-import socket
 import threading
 import time
 
@@ -23,6 +21,7 @@ from compvla_test_support import script
 
 pytest.importorskip("pylibfranka")
 
+from services.controller import fr3  # noqa: E402
 from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess, column_major  # noqa: E402
 from shared import chunks  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
@@ -31,21 +30,6 @@ DT = 0.1
 T_STEPS = 25
 K = (30.0, 30.0, 30.0, 500.0, 500.0, 500.0)
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
-
-
-def free_loopback_address() -> str:
-    """A 127.a.b.c address where ports 1337 (robot) and 1338 (gripper) are free."""
-    rng = random.Random()
-    for _ in range(100):
-        addr = f"127.{rng.randrange(1, 255)}.{rng.randrange(0, 256)}.{rng.randrange(1, 255)}"
-        try:
-            for port in (1337, 1338):
-                with socket.socket() as s:
-                    s.bind((addr, port))
-            return addr
-        except OSError:
-            continue
-    raise RuntimeError("no free loopback address")
 
 
 def start_franky_sim(procs, addr: str, timeout_s: float = 60.0):
@@ -88,7 +72,7 @@ def test_column_major():
 
 
 def test_fr3_backend_tracks_a_move_on_franky_sim(procs):
-    addr = free_loopback_address()
+    addr = fr3.free_loopback_address()
     start_franky_sim(procs, addr)
     loop = Fr3LoopProcess(Fr3LoopConfig(addr, record=True))
     ready = loop.start(timeout_s=30.0)
