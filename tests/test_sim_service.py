@@ -9,7 +9,7 @@ from compvla_test_support import script, wait_until
 
 from shared.codec import decode, encode
 from shared.keys import Keys
-from shared.messages import CameraFrame, JointTorqueCommand, RobotState, TaskCommand, TaskStatus
+from shared.messages import CameraFrame, JointTorqueCommand, RobotState, ServiceHealth, TaskCommand, TaskStatus
 from shared.pubsub import subscribe
 from shared.session import session_scope
 
@@ -64,6 +64,20 @@ def test_lockstep_exchange_reset_and_bad_input(procs):
         assert (second.stamp_ns - first.stamp_ns) == 50_000_000
         assert np.linalg.norm(second.tcp_pose[:3] - first.tcp_pose[:3]) < 1e-4
 
+        # A NaN torque command is refused (the last valid one is kept) and reported in the health.
+        from shared.pubsub import MessagePublisher
+
+        raw = MessagePublisher(s, KEYS.sim("command"), first_put_wait_s=5)
+        payload = bytearray(encode(JointTorqueCommand(stamp_ns=0, tau=np.full(7, 1.5))))
+        at = payload.index(np.full(7, 1.5).tobytes())
+        payload[at : at + 8] = np.array([np.nan]).tobytes()
+        raw.put_bytes(bytes(payload))
+
+        def refused():
+            r = [x.ok for x in s.get(KEYS.health("sim"), timeout=2.0) if x.ok]
+            return r and decode(r[0].payload.to_bytes(), ServiceHealth).detail.get("refused_commands", 0) >= 1
+
+        assert wait_until(refused, 10)
         bad = query(s, KEYS.sim("step"), b"\x00garbage")
         assert bad.err is not None and "malformed" in bad.err.payload.to_bytes().decode()
         unknown = query(s, KEYS.sim("reset"), encode(TaskCommand(stamp_ns=0, command="reset", task="wipe")))

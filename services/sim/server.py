@@ -53,7 +53,10 @@ class SimServer:
         self._next_status_wall = 0.0
         self.overruns = 0
         self.commands = 0
-        self._sub = subscribe(s, self.keys.sim("command"), JointTorqueCommand, self._on_command)
+        self.bad_commands = 0  # payloads on …/sim/command that did not decode (NaN, wrong shape, garbage)
+        self._sub = subscribe(
+            s, self.keys.sim("command"), JointTorqueCommand, self._on_command, on_error=self._on_bad_command
+        )
         # Episodes: a task command starts (resets) or stops the scene, as the reset query does.
         self._task_sub = subscribe(s, self.keys.task_command, TaskCommand, self._on_task_command)
         self._queryables = [
@@ -165,6 +168,11 @@ class SimServer:
             self.frames.maybe_snapshot()
         self._publish_status()
 
+    def _on_bad_command(self, exc: Exception) -> None:
+        self.bad_commands += 1
+        if self.bad_commands == 1 or self.bad_commands % 100 == 0:
+            log.warning("refused torque command", extra={"error": str(exc), "refused": self.bad_commands})
+
     def _publish_status(self, force: bool = False) -> None:
         status = self.env.status()
         key = (status.task_id, status.state, round(status.metric, 4), status.reason)
@@ -173,6 +181,14 @@ class SimServer:
             self._last_status = key
             self._next_status_wall = now + 1.0
             self.status_pub.put(status)
+            log_ = self.env.robot.log  # the torque interface's own refusals and clips
+            self.rt.set_health(
+                "ok",
+                refused_commands=self.bad_commands + log_.rejected,
+                clipped_commands=log_.clipped,
+                command_faults=",".join(log_.faults),
+                safety_stop=self.env.robot.reflex or "",
+            )
 
     def run(self) -> None:
         """Serve until the runtime is asked to stop."""
