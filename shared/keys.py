@@ -75,6 +75,14 @@ class Keys:
     def teleop(self, *parts: str) -> str:
         return self.key("teleop", *parts)
 
+    @property
+    def teleop_target(self) -> str:
+        return self.key("teleop", "target")
+
+    @property
+    def ft_raw(self) -> str:
+        return self.key("ft", "raw")
+
     def alive(self, service: str) -> str:
         return self.key("alive", check_chunk(service, "service name"))
 

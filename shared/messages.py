@@ -241,6 +241,43 @@ class ServiceHealth(Message):
     uptime_s: float = 0.0
 
 
+class TeleopTarget(Message):
+    """A teleoperation source's target for the follower's TCP (`…/teleop/target`, up to 1 kHz):
+    a leader arm's TCP pose or a scripted operator's. The controller follows it with slight
+    compliance only when started with `--teleop`, and holds when targets stop coming."""
+
+    stamp_ns: int = Field(ge=0)
+    seq: int = Field(default=0, ge=0)
+    source: str = Field(default="", max_length=256)  # "leader:<host>" | "scripted:<task>"
+    pose: Array("<f8", 7)  # TCP target in the base frame
+    gripper: float = Field(default=0.08, ge=0.0, le=0.08)  # width, m
+
+    @model_validator(mode="after")
+    def _check_pose(self) -> TeleopTarget:
+        _check_quaternions("pose", self.pose)
+        return self
+
+
+class FTReading(Message):
+    """A wrist F/T sensor's raw reading with its calibration (`…/ft/raw`, at the state rate).
+
+    `wrench` is what the sensor measures in its own frame, rotation first (torque, force), the
+    load below it included; `load_mass` (kg) and `load_com` (m, sensor frame) describe that
+    load, `tcp_in_sensor` is the TCP pose in the sensor frame. The recorder's converter runs the
+    paper's F/T pipeline (App. B) on these readings."""
+
+    stamp_ns: int = Field(ge=0)
+    wrench: Array("<f8", 6)
+    load_mass: float = Field(ge=0.0, le=100.0)
+    load_com: Array("<f8", 3)
+    tcp_in_sensor: Array("<f8", 7)
+
+    @model_validator(mode="after")
+    def _check_pose(self) -> FTReading:
+        _check_quaternions("tcp_in_sensor", self.tcp_in_sensor)
+        return self
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (
@@ -252,5 +289,7 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         TaskStatus,
         JointTorqueCommand,
         ServiceHealth,
+        TeleopTarget,
+        FTReading,
     )
 }

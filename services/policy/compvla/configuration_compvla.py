@@ -9,7 +9,7 @@ the fields left unset:
 - ``tiny``: a small vision tower, two tiny Gemma layers, a 128-token vocabulary and a tokenizer
   built locally (`tokenizer_compvla.TINY_TOKENIZER`): for CPU tests.
 
-Data layout (the contract with the recorder's dataset converter):
+Data layout (the contract with the recorder's dataset converter, `shared.dataset`):
 
 - ``observation.state`` (13): TCP rotation matrix flattened row-major (9), TCP position in the
   base frame (3), gripper (1).
@@ -33,12 +33,8 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-# Wire layout of state and action (see the module docstring).
-STATE_DIM = 13
-CONDITION_DIM = 13  # R (9) + p (3) + gripper (1) per step
-MOTION_DIM = 7  # twist (6) + gripper (1)
-COMPLIANCE_DIM = 12  # k (6) + d (6)
-JOINT_DIM = 7
+# Wire layout of state and action (see the module docstring): the dataset contract.
+from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM, STATE_DIM  # noqa: E402
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 

@@ -1,0 +1,119 @@
+"""The LeRobot dataset layout: the contract between the recorder's converter and the policy.
+
+A converted demonstration is a LeRobot dataset at `FPS` (10 Hz, the chunk step of the paper):
+
+- ``observation.images.<camera>``: video features of the cameras in `CAMERAS` (rgb, H x W x 3).
+- ``observation.state`` (13): TCP rotation matrix flattened row-major (9), TCP position in the
+  base frame (3), gripper width (1).
+- ``action`` (26): at step t, the TCP body twist (omega, v) that takes the pose of step t to
+  that of step t+1 in one step (6), the gripper width of step t+1 (1), the compliance labels
+  k (6) and d (6) of step t, and the joint angles of step t+1 (7, the auxiliary target).
+  One packed feature because lerobot's data loader gives future windows (the chunk) to
+  ``action`` only; `ACTION_NAMES` names every channel.
+
+Per-episode facts lerobot has no field for (scene seed, outcome, metric, source MCAP file) are
+in `EPISODES_META`, one JSON object per line, keyed by ``episode_index``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from shared import se3
+
+FPS = 10
+DT = 1.0 / FPS
+CAMERAS = ("front", "side", "wrist")
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+EPISODES_META = "meta/compvla_episodes.jsonl"
+
+STATE_DIM = 13
+CONDITION_DIM = 13  # the compliance expert's per-step pose condition has the state's layout
+MOTION_DIM = 7  # twist (6) + gripper (1)
+COMPLIANCE_DIM = 12  # k (6) + d (6)
+JOINT_DIM = 7
+ACTION_DIM = MOTION_DIM + COMPLIANCE_DIM + JOINT_DIM
+
+TWIST = slice(0, 6)
+GRIPPER = 6
+STIFFNESS = slice(7, 13)
+DISPLACEMENT = slice(13, 19)
+JOINTS = slice(19, 26)
+
+_AXES6 = ("rx", "ry", "rz", "x", "y", "z")
+STATE_NAMES = [f"R{i}{j}" for i in range(3) for j in range(3)] + ["x", "y", "z", "gripper"]
+ACTION_NAMES = (
+    [f"twist_{a}" for a in ("wx", "wy", "wz", "vx", "vy", "vz")]
+    + ["gripper"]
+    + [f"k_{a}" for a in _AXES6]
+    + [f"d_{a}" for a in _AXES6]
+    + [f"q{i}" for i in range(1, 8)]
+)
+assert len(STATE_NAMES) == STATE_DIM and len(ACTION_NAMES) == ACTION_DIM
+
+
+def image_key(camera: str) -> str:
+    return f"observation.images.{camera}"
+
+
+def state_vector(T: np.ndarray, gripper: float | np.ndarray) -> np.ndarray:
+    """(..., 13) state from (..., 4, 4) TCP poses and gripper widths."""
+    T = np.asarray(T, dtype=float)
+    g = np.broadcast_to(np.asarray(gripper, dtype=float), T.shape[:-2])[..., None]
+    return np.concatenate([T[..., :3, :3].reshape(*T.shape[:-2], 9), T[..., :3, 3], g], axis=-1)
+
+
+def pose_from_state(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 4, 4) poses (rotations re-orthonormalised) and (...) gripper widths from states."""
+    state = np.asarray(state, dtype=float)
+    R = state[..., :9].reshape(*state.shape[:-1], 3, 3)
+    u, _, vt = np.linalg.svd(R)  # nearest rotation: a learned or float32 state is not exactly one
+    R = u @ vt
+    T = np.zeros((*state.shape[:-1], 4, 4))
+    T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = R, state[..., 9:12], 1.0
+    return T, state[..., 12]
+
+
+def pack_action(twist, gripper, k, d, q) -> np.ndarray:
+    """(N, 26) actions from (N, 6) twists, (N,) grippers, (N, 6) k, (N, 6) d, (N, 7) joints."""
+    return np.concatenate(
+        [np.asarray(twist), np.asarray(gripper)[:, None], np.asarray(k), np.asarray(d), np.asarray(q)], axis=1
+    ).astype(np.float32)
+
+
+def unpack_action(action: np.ndarray) -> dict[str, np.ndarray]:
+    a = np.asarray(action)
+    return {
+        "twist": a[..., TWIST],
+        "gripper": a[..., GRIPPER],
+        "stiffness": a[..., STIFFNESS],
+        "displacement": a[..., DISPLACEMENT],
+        "joints": a[..., JOINTS],
+    }
+
+
+def actions_from_trajectory(T: np.ndarray, gripper: np.ndarray, q: np.ndarray, k: np.ndarray, d: np.ndarray):
+    """(N, 26) actions of an (N,) trajectory at `FPS`: step t moves pose t to pose t+1 (the
+    last step repeats the last pose: zero twist)."""
+    n = len(T)
+    nxt = np.minimum(np.arange(n) + 1, n - 1)
+    twist = np.stack([se3.body_twist_between(T[i], T[j], DT) for i, j in enumerate(nxt)])
+    return pack_action(twist, gripper[nxt], k, d, q[nxt])
+
+
+def read_episodes_meta(root: str | Path) -> list[dict]:
+    path = Path(root) / EPISODES_META
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def append_episode_meta(root: str | Path, record: dict) -> None:
+    path = Path(root) / EPISODES_META
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(record, sort_keys=True) + "\n")
