@@ -11,12 +11,14 @@ from shared.messages import (
     MESSAGE_TYPES,
     CameraFrame,
     ControllerStatus,
+    FTReading,
     JointTorqueCommand,
     MotionChunk,
     RobotState,
     ServiceHealth,
     TaskCommand,
     TaskStatus,
+    TeleopTarget,
 )
 
 T = 25
@@ -73,6 +75,14 @@ def examples():
         TaskStatus(stamp_ns=2, task="erase", state="running", metric=0.25, source="sim"),
         ServiceHealth(stamp_ns=3, service="sim", state="ok", detail={"task": "erase", "rate": 1.5}),
         JointTorqueCommand(stamp_ns=4, seq=2, tau=np.arange(7.0), gripper=0.04, steps=5),
+        TeleopTarget(stamp_ns=5, seq=1, source="scripted:erase", pose=[0.4, 0, 0.3, 0, 1, 0, 0], gripper=0.02),
+        FTReading(
+            stamp_ns=6,
+            wrench=np.arange(6.0),
+            load_mass=0.73,
+            load_com=[0, 0, 0.05],
+            tcp_in_sensor=[0, 0, 0.1, 1, 0, 0, 0],
+        ),
     ]
 
 
