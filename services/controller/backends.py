@@ -21,6 +21,8 @@ from typing import Protocol
 
 import numpy as np
 
+from shared import se3
+
 BACKENDS = ("sim-inproc", "sim", "fr3")
 
 
@@ -97,6 +99,11 @@ class SimInprocBackend:
 
     def tau_measured(self) -> np.ndarray | None:
         return self.env.robot.measured_torque()
+
+    def ft_reading(self) -> dict:
+        """The raw wrist F/T reading with its calibration (`shared.messages.FTReading` fields)."""
+        wrench, mass, com, T_s_tcp = self.env.robot.ft_raw()
+        return {"wrench": wrench, "load_mass": mass, "load_com": com, "tcp_in_sensor": se3.matrix_to_pose(T_s_tcp)}
 
     def gripper_width(self) -> float:
         return self.env.robot.measured_gripper_width()

@@ -37,6 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--cameras", default="front,side,wrist", help="sim-inproc: comma list of cameras ('' for none)")
     p.add_argument("--camera-hz", type=float, default=10.0, help="sim-inproc: camera rate (sim time)")
+    p.add_argument(
+        "--teleop",
+        action="store_true",
+        help="follow a teleop source's TeleopTargets on …/teleop/target (a leader arm or `compvla-recorder demos`) "
+        "with slight compliance, instead of policy chunks; holds when targets stop",
+    )
     p.add_argument("--robot-ip", default="", help="fr3: the robot's (or franky-sim's) address")
     p.add_argument(
         "--enforce-realtime",
@@ -66,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     from shared.service import ServiceRuntime
 
     from .service import ControllerService
+    from .teleop import TeleopGains
 
     try:
         settings = settings_from_args(args)
@@ -73,7 +80,9 @@ def main(argv: list[str] | None = None) -> int:
             from .fr3 import Fr3LoopConfig, Fr3Service
 
             with ServiceRuntime("controller", settings) as rt:
-                service = Fr3Service(Fr3LoopConfig(args.robot_ip, enforce_realtime=args.enforce_realtime), rt)
+                teleop = TeleopGains() if args.teleop else None
+                cfg = Fr3LoopConfig(args.robot_ip, enforce_realtime=args.enforce_realtime, teleop=teleop)
+                service = Fr3Service(cfg, rt)
                 try:
                     service.run()
                 finally:
@@ -90,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
                 backend = SimInprocBackend(args.task, args.seed, camera_hz=args.camera_hz, cameras=cameras)
-            service = ControllerService(backend, rt, clock=args.clock)
+            service = ControllerService(backend, rt, clock=args.clock, teleop=TeleopGains() if args.teleop else None)
             try:
                 service.run()
             finally:

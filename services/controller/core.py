@@ -11,11 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.kinematics import FR3Kinematics
-from shared.messages import MotionChunk
+from shared.messages import MotionChunk, TeleopTarget
 
 from .gic import GICController, GICGains
 from .safety import SafetyLayer, SafetyLimits, validate_chunk
 from .scheduler import DEFAULT_BLEND_S, ChunkScheduler, Reference
+from .teleop import TeleopFollower, TeleopGains
 
 
 @dataclass(slots=True)
@@ -36,9 +37,11 @@ class EdgeController:
         gains: GICGains | None = None,
         limits: SafetyLimits | None = None,
         blend_s: float = DEFAULT_BLEND_S,
+        teleop: TeleopGains | None = None,
     ):
+        """`teleop` given: follow TeleopTargets (`offer_teleop`) and refuse policy chunks."""
         self.kinematics = kinematics or FR3Kinematics()
-        self._gains, self._limits, self._blend_s = gains, limits, blend_s
+        self._gains, self._limits, self._blend_s, self._teleop = gains, limits, blend_s, teleop
         self.restart()
 
     def restart(self) -> None:
@@ -46,21 +49,40 @@ class EdgeController:
         self.law = GICController(self._gains)
         self.safety = SafetyLayer(self._limits)
         self.scheduler = ChunkScheduler(self._blend_s)
+        self.teleop = TeleopFollower(self._teleop) if self._teleop is not None else None
         self.last_reference: Reference | None = None
         self.last_rejection = ""
 
     def offer_chunk(self, chunk: MotionChunk, now_ns: int) -> str | None:
         """Validate and schedule a chunk; None when accepted, else the reason (also in last_rejection)."""
-        reason = validate_chunk(chunk, now_ns, self.safety.limits)
+        if self.teleop is not None:
+            reason = "teleop mode: the controller follows the teleop source, not policy chunks"
+        else:
+            reason = validate_chunk(chunk, now_ns, self.safety.limits)
         if reason is None:
             reason = self.scheduler.offer(chunk, now_ns, current=self.last_reference)
         if reason is not None:
             self.last_rejection = reason
         return reason
 
+    def offer_teleop(self, target: TeleopTarget, now_ns: int) -> str | None:
+        """Follow a teleop target; None when accepted, else the reason (also in last_rejection)."""
+        if self.teleop is None:
+            reason = "not in teleop mode (start the controller with --teleop)"
+        else:
+            reason = self.teleop.offer(target, now_ns, current=self.last_reference)
+        if reason is not None:
+            self.last_rejection = reason
+        return reason
+
+    @property
+    def source(self) -> ChunkScheduler | TeleopFollower:
+        """Where the reference comes from: `seq`, `obs_stamp_ns`, `reason` and `sample(t_ns)`."""
+        return self.teleop if self.teleop is not None else self.scheduler
+
     def step(self, q, dq, t_ns: int) -> TickOutput:
         kin = self.kinematics.update(q, dq)
-        ref = self.scheduler.sample(t_ns)
+        ref = self.source.sample(t_ns)
         ref = self.safety.reference(ref, kin.q, kin.dq, kin.T, t_ns)
         if ref is None:
             tau, wrench = None, np.zeros(6)

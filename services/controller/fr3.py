@@ -171,6 +171,7 @@ class Fr3LoopConfig:
     max_ticks: int | None = None
     gains: object | None = None  # gic.GICGains
     limits: object | None = None  # safety.SafetyLimits
+    teleop: object | None = None  # teleop.TeleopGains: follow TeleopTargets instead of chunks
     extra: dict = field(default_factory=dict)
 
 
@@ -187,12 +188,12 @@ def _status(loop, backend, dropped: int, max_step: float) -> dict:
     return {
         "stamp_ns": backend.now_ns(),
         "mode": ctrl.safety.mode,
-        "chunk_seq": ctrl.scheduler.seq,
-        "obs_stamp_ns": ctrl.scheduler.obs_stamp_ns,
+        "chunk_seq": ctrl.source.seq,
+        "obs_stamp_ns": ctrl.source.obs_stamp_ns,
         "stats": st,
         "clamps": dict(ctrl.safety.clamps),
         "faults": list(ctrl.safety.faults),
-        "reason": ctrl.last_rejection or ctrl.scheduler.reason,
+        "reason": ctrl.last_rejection or ctrl.source.reason,
         "late_reads": backend.late_reads,
         "telemetry_dropped": dropped,
         "max_tau_step": max_step,
@@ -211,7 +212,7 @@ def loop_process_main(cfg: Fr3LoopConfig, chunks, telemetry, stop) -> None:
     except Exception as exc:  # no robot: report it, nothing to stop
         _put(telemetry, ("ended", {"fault": f"robot: cannot connect to {cfg.robot_ip}: {exc}"}), dropped)
         return
-    controller = EdgeController(gains=cfg.gains, limits=cfg.limits)
+    controller = EdgeController(gains=cfg.gains, limits=cfg.limits, teleop=cfg.teleop)
     kin = controller.kinematics
     kin.update(np.array(backend.state.q), np.zeros(7))
     disagreement = float(np.linalg.norm(kin.T[:3, 3] - backend.ee_pose()[:3, 3]))
@@ -449,7 +450,7 @@ class Fr3Service:
     """
 
     def __init__(self, cfg: Fr3LoopConfig, rt) -> None:
-        from shared.messages import MotionChunk
+        from shared.messages import MotionChunk, TeleopTarget
         from shared.pubsub import MessagePublisher, subscribe
 
         self.cfg, self.rt = cfg, rt
@@ -460,6 +461,11 @@ class Fr3Service:
         self.dropped = 0
         self._sub = subscribe(
             s, rt.keys.policy_chunk, MotionChunk, lambda chunk, _: self.proc.offer_chunk(chunk), on_error=self._bad
+        )
+        self._teleop_sub = (
+            subscribe(s, rt.keys.teleop_target, TeleopTarget, lambda t, _: self.proc.offer_chunk(t), on_error=self._bad)
+            if cfg.teleop is not None
+            else None
         )
 
     def _bad(self, exc: Exception) -> None:
@@ -490,6 +496,8 @@ class Fr3Service:
 
     def close(self) -> None:
         self._sub.undeclare()
+        if self._teleop_sub is not None:
+            self._teleop_sub.undeclare()
         summary = self.proc.stop()
         if summary is not None:
             self.status_pub.put(status_message(summary, fault=summary.get("fault")))

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.messages import TeleopTarget
+
 from .backends import Backend, JointReading
 from .core import EdgeController, TickOutput
 
@@ -98,7 +100,7 @@ class ControlLoop:
 
     # -- inputs from other threads -----------------------------------------------------------
     def offer_chunk(self, chunk) -> None:
-        """Queue a chunk for the next tick (thread-safe, never blocks)."""
+        """Queue a chunk (or a TeleopTarget) for the next tick (thread-safe, never blocks)."""
         self._inbox.append(chunk)
 
     def stop(self) -> None:
@@ -110,7 +112,9 @@ class ControlLoop:
         backend, ctrl = self.backend, self.controller
         reading = backend.read()
         while self._inbox:
-            reason = ctrl.offer_chunk(self._inbox.popleft(), reading.t_ns)
+            item = self._inbox.popleft()
+            offer = ctrl.offer_teleop if isinstance(item, TeleopTarget) else ctrl.offer_chunk
+            reason = offer(item, reading.t_ns)
             if reason is None:
                 self.chunks_accepted += 1
             else:

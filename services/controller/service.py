@@ -18,13 +18,14 @@ import time
 from collections import deque
 
 from shared import se3
-from shared.messages import ControllerStatus, MotionChunk, RobotState, TaskCommand, TaskStatus
+from shared.messages import ControllerStatus, FTReading, MotionChunk, RobotState, TaskCommand, TaskStatus, TeleopTarget
 from shared.pubsub import MessagePublisher, subscribe
 from shared.service import ServiceRuntime
 
 from .backends import Backend, JointReading
-from .core import TickOutput
+from .core import EdgeController, TickOutput
 from .loop import ControlLoop
+from .teleop import TeleopGains
 
 log = logging.getLogger("compvla.controller")
 STATE_EVERY = 10  # ticks: 100 Hz at 1 kHz
@@ -32,15 +33,19 @@ STATUS_EVERY = 100  # ticks: 10 Hz
 
 
 class ControllerService:
-    def __init__(self, backend: Backend, rt: ServiceRuntime, clock: str = "realtime") -> None:
+    def __init__(
+        self, backend: Backend, rt: ServiceRuntime, clock: str = "realtime", teleop: TeleopGains | None = None
+    ) -> None:
         self.backend, self.rt = backend, rt
         self.keys = rt.keys
         s = rt.session
-        self.loop = ControlLoop(backend, clock=clock, on_tick=self._on_tick)
+        self.loop = ControlLoop(backend, EdgeController(teleop=teleop), clock=clock, on_tick=self._on_tick)
         env = self.env = getattr(backend, "env", None)  # the in-process sim, when there is one
         self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True) if env else None
         self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
         self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0) if env else None
+        has_ft = env is not None and hasattr(backend, "ft_reading")
+        self.ft_pub = MessagePublisher(s, self.keys.ft_raw, first_put_wait_s=0) if has_ft else None
         cameras = env.cameras if env is not None else ()
         self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in cameras}
         self.dropped = 0  # undecodable or invalid chunk payloads
@@ -52,6 +57,11 @@ class ControllerService:
 
             self.frames = FrameRenderer(env, lambda f: self.camera_pubs[f.name].put(f), name="controller-render")
         self._sub = subscribe(s, self.keys.policy_chunk, MotionChunk, self._on_chunk, on_error=self._on_bad_chunk)
+        self._teleop_sub = (
+            subscribe(s, self.keys.teleop_target, TeleopTarget, self._on_chunk, on_error=self._on_bad_chunk)
+            if teleop is not None
+            else None
+        )
         # With the in-process sim the controller owns the episode: task commands reset the scene.
         self._task_commands: deque[TaskCommand] = deque(maxlen=16)
         self._task_sub = (
@@ -108,6 +118,8 @@ class ControllerService:
         n = loop.ticks
         if self.state_pub is not None and n % STATE_EVERY == 0:
             self.state_pub.put(self.robot_state(reading, out))
+            if self.ft_pub is not None:
+                self.ft_pub.put(FTReading(stamp_ns=reading.t_ns, **self.backend.ft_reading()))
         if n % STATUS_EVERY == 0:
             self.status_pub.put(self.status())
             self._publish_task()
@@ -134,13 +146,13 @@ class ControllerService:
         loop, ctrl = self.loop, self.loop.controller
         st = loop.stats()
         now = self.backend.now_ns()
-        obs = ctrl.scheduler.obs_stamp_ns
+        obs = ctrl.source.obs_stamp_ns
         mode = ctrl.safety.mode
         return ControllerStatus(
             stamp_ns=now,
             mode=mode if mode in ("idle", "hold", "tracking", "fault") else "idle",
             backend=self.backend.name,
-            chunk_seq=ctrl.scheduler.seq,
+            chunk_seq=ctrl.source.seq,
             chunk_age_ms=(now - obs) / 1e6 if obs >= 0 else 0.0,
             tick_p50_us=st.tick_p50_us,
             tick_p99_us=st.tick_p99_us,
@@ -156,7 +168,7 @@ class ControllerService:
                 **({"network_misses": self.backend.misses} if hasattr(self.backend, "misses") else {}),
             },
             faults=list(ctrl.safety.faults),
-            reason=(ctrl.last_rejection or ctrl.scheduler.reason)[:1000],
+            reason=(ctrl.last_rejection or ctrl.source.reason)[:1000],
         )
 
     def _publish_task(self, force: bool = False) -> None:
@@ -185,9 +197,11 @@ class ControllerService:
 
     def close(self) -> None:
         self._sub.undeclare()
+        if self._teleop_sub is not None:
+            self._teleop_sub.undeclare()
         if self._task_sub is not None:
             self._task_sub.undeclare()
-        for pub in (self.state_pub, self.status_pub, self.task_pub, *self.camera_pubs.values()):
+        for pub in (self.state_pub, self.status_pub, self.task_pub, self.ft_pub, *self.camera_pubs.values()):
             if pub is not None:
                 pub.close()
         self.backend.close()

@@ -91,8 +91,9 @@ class RobotInterface:
         mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.ids.tcp_site, v, 1)
         return v  # MuJoCo's object velocity is (rot, lin): our order already
 
-    def wrench_tcp(self) -> np.ndarray:
-        """Compensated wrench the robot exerts on the environment, at the TCP, in the TCP frame."""
+    def ft_raw(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        """The wrist sensor's raw reading (torque, force; sensor frame, load included), the load's
+        mass and centre of mass (sensor frame), and the TCP pose in the sensor frame."""
         m, d, ids = self.model, self.data, self.ids
         reading = np.concatenate(
             [
@@ -102,12 +103,18 @@ class RobotInterface:
         )
         R_s = d.site_xmat[ids.ft_site].reshape(3, 3)
         p_s = d.site_xpos[ids.ft_site]
-        # Static compensation of the load below the sensor (hand, fingers, a mounted tool).
+        # The load below the sensor: hand, fingers, a mounted tool.
         masses = m.body_mass[self._load_bodies]
         total = float(masses.sum())
         com_w = (d.xipos[self._load_bodies] * masses[:, None]).sum(axis=0) / total
-        wrench_s = contact_wrench_from_reading(reading, R_s, total, R_s.T @ (com_w - p_s))
-        return transform_wrench(wrench_s, se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose())
+        return reading, total, R_s.T @ (com_w - p_s), se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose()
+
+    def wrench_tcp(self) -> np.ndarray:
+        """Compensated wrench the robot exerts on the environment, at the TCP, in the TCP frame."""
+        reading, mass, com_s, T_s_tcp = self.ft_raw()
+        R_s = self.data.site_xmat[self.ids.ft_site].reshape(3, 3)
+        wrench_s = contact_wrench_from_reading(reading, R_s, mass, com_s)  # static compensation
+        return transform_wrench(wrench_s, T_s_tcp)
 
     def external_joint_torque(self) -> np.ndarray:
         """Joint torques caused by contacts and limits (what the FR3's collision detection sees)."""
