@@ -276,6 +276,8 @@ class Recorder:
                 return
             if cmd.command == "start":
                 meta = {"task": cmd.task, "instruction": cmd.instruction, "task_id": cmd.task_id}
+                if cmd.seed is not None:
+                    meta["seed"] = str(cmd.seed)
                 self.begin(episode_name(cmd.task_id, cmd.task), meta)
             elif cmd.command == "stop":
                 self.end()

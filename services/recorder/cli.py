@@ -1,6 +1,7 @@
 """compvla-recorder: capture episodes from zenoh to MCAP; list and repair them.
 
-`demos` (scripted teleoperation) and `convert` (MCAP -> LeRobot dataset) are tracked in issue 5.
+`demos` records scripted teleoperated demonstrations in the sim; `convert` (MCAP -> LeRobot
+dataset) turns episodes into a training set.
 """
 
 from __future__ import annotations
@@ -31,8 +32,26 @@ def build_parser() -> argparse.ArgumentParser:
     ls.add_argument("dir", type=Path)
     rp = sub.add_parser("repair", help="repair or discard partial episodes left by a killed recorder")
     rp.add_argument("dir", type=Path)
-    for name in ("demos", "convert"):
-        sub.add_parser(name, help="(issue 5: not available yet)")
+    dm = sub.add_parser(
+        "demos",
+        help="record scripted teleoperated demonstrations in the sim, unattended",
+        description="A scripted operator per task drives the follower (compvla-controller --backend sim-inproc "
+        "--teleop, started as a child process) through leader targets on …/teleop/target, feeling the contact "
+        "wrench on …/robot/state; every stream is recorded into one MCAP file per episode. Episode i uses scene "
+        "seed SEED + i. Then: compvla-recorder convert OUT DATASET.",
+    )
+    dm.add_argument("--task", required=True, help="sim task with a scripted operator (erase)")
+    dm.add_argument("--episodes", type=int, default=10, help="number of demonstrations")
+    dm.add_argument("--out", required=True, type=Path, help="directory for the MCAP episodes")
+    dm.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")
+    dm.add_argument("--cameras", default="front,side,wrist", help="cameras to render and record ('' for none)")
+    dm.add_argument("--camera-hz", type=float, default=30.0, help="camera rate (the paper records 30 fps)")
+    dm.add_argument(
+        "--no-controller", action="store_true", help="a follower (compvla-controller --teleop) runs already"
+    )
+    add_zenoh_arguments(dm)
+    add_logging_arguments(dm)
+    sub.add_parser("convert", help="(issue 5: not available yet)")
     return p
 
 
@@ -54,9 +73,54 @@ def cmd_list(directory: Path) -> int:
     return 0
 
 
+def cmd_demos(args) -> int:
+    import os
+
+    from services.recorder.demos import run_demos
+    from services.recorder.operators import OPERATORS
+    from shared.service import ServiceRuntime
+
+    setup_logging("recorder", args.log_level, args.log_format)
+    if args.task not in OPERATORS:
+        print(
+            f"compvla-recorder demos: no scripted operator for task {args.task!r} yet "
+            f"(scripted operators: {', '.join(sorted(OPERATORS))})",
+            file=sys.stderr,
+        )
+        return 2
+    if args.episodes < 1:
+        print("compvla-recorder demos: --episodes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        settings = settings_from_args(args)
+        child_env = dict(os.environ, COMPVLA_ZENOH_PORT=str(settings.port), COMPVLA_ROBOT=settings.robot)
+        if settings.prefix:
+            child_env["COMPVLA_PREFIX"] = settings.prefix
+        with ServiceRuntime("recorder", settings) as rt:
+            results = run_demos(
+                rt,
+                args.task,
+                args.episodes,
+                args.out,
+                seed=args.seed,
+                spawn_controller=not args.no_controller,
+                cameras=args.cameras,
+                camera_hz=args.camera_hz,
+                child_env=child_env,
+            )
+    except (ConfigError, OSError, TimeoutError, RuntimeError) as exc:
+        print(f"compvla-recorder demos: {exc}", file=sys.stderr)
+        return 2
+    ok = sum(r.state == "succeeded" for r in results)
+    print(f"{ok}/{len(results)} demonstrations succeeded; episodes in {args.out}")
+    return 0 if results else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command in ("demos", "convert"):
+    if args.command == "demos":
+        return cmd_demos(args)
+    if args.command in ("convert",):
         print(f"compvla-recorder {args.command}: not available yet (tracked in issue 5)", file=sys.stderr)
         return 2
     if args.command == "list":

@@ -1,0 +1,213 @@
+"""`compvla-recorder demos`: unattended teleoperated demonstrations in the MuJoCo sim.
+
+The same path as a human demonstration, with the human replaced by a scripted operator:
+the follower is `compvla-controller --backend sim-inproc --teleop` (started here as a child
+process unless `--no-controller` says one runs already), the operator (services.recorder.operators)
+publishes leader targets on `…/teleop/target` and feels the contact wrench on `…/robot/state`,
+and the recorder captures every stream over zenoh into one MCAP file per episode. Episode i
+uses scene seed `seed + i`; the outcome the sim reports becomes the episode's metadata.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared import se3
+from shared.keys import Keys
+from shared.messages import RobotState, TaskCommand, TaskStatus, TeleopTarget
+from shared.pubsub import MessagePublisher, subscribe
+
+from .capture import Recorder
+from .operators import OPERATORS, make_operator
+
+log = logging.getLogger("compvla.recorder.demos")
+TARGET_HZ = 200.0
+
+
+@dataclass
+class DemoResult:
+    seed: int
+    state: str
+    metric: float
+    reason: str
+    duration_s: float
+    path: str = ""
+
+
+@dataclass
+class _Latest:
+    state: RobotState | None = None
+    status: TaskStatus | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+def controller_command(task: str, cameras: str, camera_hz: float) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "services.controller.cli",
+        "--backend",
+        "sim-inproc",
+        "--teleop",
+        "--task",
+        task,
+        "--cameras",
+        cameras,
+        "--camera-hz",
+        str(camera_hz),
+    ]
+
+
+class DemoRunner:
+    """Runs scripted demonstrations through a live follower and records them."""
+
+    def __init__(self, session, keys: Keys, out: Path, task: str, flush_s: float = 0.5) -> None:
+        if task not in OPERATORS:
+            raise ValueError(f"no scripted operator for task {task!r} yet (scripted operators: {sorted(OPERATORS)})")
+        self.session, self.keys, self.task, self.out = session, keys, task, out
+        self.latest = _Latest()
+        self.recorder = Recorder(session, keys, out, flush_s=flush_s)
+        self.commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
+        self.targets = MessagePublisher(session, keys.teleop_target, first_put_wait_s=0, express=True)
+        self._subs = [
+            subscribe(session, keys.robot_state, RobotState, self._on_state),
+            subscribe(session, keys.task_status, TaskStatus, self._on_status),
+        ]
+        self.seq = 0
+
+    def _on_state(self, msg: RobotState, _sample) -> None:
+        self.latest.state = msg
+
+    def _on_status(self, msg: TaskStatus, _sample) -> None:
+        self.latest.status = msg
+
+    def wait_follower(self, timeout_s: float, stop: threading.Event) -> None:
+        """Until the follower publishes state and listens to teleop targets and task commands."""
+        deadline = time.monotonic() + timeout_s
+        while not stop.is_set():
+            if self.latest.state is not None and self.targets.matched and self.commands.matched:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no follower (compvla-controller --teleop) within {timeout_s:.0f} s")
+            time.sleep(0.05)
+
+    def run_episode(self, seed: int, stop: threading.Event, max_s: float = 90.0) -> DemoResult:
+        task_id = f"demo-{self.task}-{seed}"
+        self.commands.put(
+            TaskCommand(stamp_ns=time.time_ns(), command="start", task=self.task, task_id=task_id, seed=seed)
+        )
+        t_start = time.monotonic()
+        # The scene is reset when the follower's task status carries this episode's id.
+        while not stop.is_set():
+            st = self.latest.status
+            if st is not None and st.task_id == task_id and st.state == "running":
+                break
+            if st is not None and st.task_id == task_id and st.state == "failed":
+                return DemoResult(seed, "failed", 0.0, st.reason, 0.0)
+            if time.monotonic() - t_start > 15.0:
+                raise TimeoutError(f"the follower did not start episode {task_id}")
+            time.sleep(0.01)
+        reset_ns = self.latest.status.stamp_ns
+        while not stop.is_set() and (self.latest.state is None or self.latest.state.stamp_ns < reset_ns):
+            time.sleep(0.005)
+        first = self.latest.state
+        operator = make_operator(self.task, first, np.random.default_rng(seed))
+        t0 = time.monotonic()
+        period = 1.0 / TARGET_HZ
+        next_t = t0
+        while not stop.is_set():
+            t = time.monotonic() - t0
+            st = self.latest.status
+            if st is not None and st.task_id == task_id and st.state != "running":
+                break  # the sim decided the episode
+            T = operator.target(t, self.latest.state)
+            if T is None or t > max_s:
+                break
+            self.seq += 1
+            self.targets.put(
+                TeleopTarget(
+                    stamp_ns=time.time_ns(),
+                    seq=self.seq,
+                    source=f"scripted:{self.task}",
+                    pose=se3.matrix_to_pose(T),
+                    gripper=operator.gripper,
+                )
+            )
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        time.sleep(0.3)  # the last state and status of the episode reach the recorder
+        st = self.latest.status
+        self.commands.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id=task_id))
+        state = st.state if st is not None and st.task_id == task_id else "unknown"
+        if state == "running":
+            state = "stopped"  # the operator finished before the sim decided
+        metric = st.metric if st is not None and st.task_id == task_id else 0.0
+        reason = st.reason if st is not None and st.task_id == task_id else ""
+        return DemoResult(seed, state, metric, reason, time.monotonic() - t_start)
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self.recorder.close()
+        self.commands.close()
+        self.targets.close()
+
+
+def run_demos(
+    rt,
+    task: str,
+    episodes: int,
+    out: Path,
+    seed: int = 0,
+    spawn_controller: bool = True,
+    cameras: str = "front,side,wrist",
+    camera_hz: float = 30.0,
+    child_env: dict | None = None,
+) -> list[DemoResult]:
+    """Record `episodes` demonstrations; progress on stderr. Returns one result per episode."""
+    out.mkdir(parents=True, exist_ok=True)
+    child = None
+    if spawn_controller:
+        child = subprocess.Popen(controller_command(task, cameras, camera_hz), env=child_env)
+    runner = DemoRunner(rt.session, rt.keys, out, task)
+    results: list[DemoResult] = []
+    try:
+        runner.recorder.start()
+        runner.wait_follower(60.0, rt.stop_event)
+        rt.set_health("ok", task=task, episodes=episodes)
+        for i in range(episodes):
+            if rt.stop_event.is_set():
+                break
+            if child is not None and child.poll() is not None:
+                raise RuntimeError(f"the follower (compvla-controller) exited with code {child.returncode}")
+            r = runner.run_episode(seed + i, rt.stop_event)
+            results.append(r)
+            ok = sum(x.state == "succeeded" for x in results)
+            print(
+                f"[{i + 1}/{episodes}] seed {r.seed}: {r.state} metric {r.metric:.2f} {r.reason} "
+                f"({r.duration_s:.1f} s) - {ok}/{len(results)} succeeded",
+                file=sys.stderr,
+                flush=True,
+            )
+            rt.set_health("ok", task=task, episodes=episodes, done=len(results), succeeded=ok)
+            time.sleep(0.5)  # the recorder finishes the episode file before the next reset
+    finally:
+        runner.close()
+        if child is not None:
+            child.terminate()
+            try:
+                child.wait(15)
+            except subprocess.TimeoutExpired:
+                child.kill()
+    paths = sorted(str(p) for p in out.glob("*.mcap"))
+    for r, p in zip(results, paths[-len(results) :] if results else [], strict=False):
+        r.path = p
+    return results
