@@ -52,6 +52,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(dm)
     add_logging_arguments(dm)
     sub.add_parser("convert", help="(issue 5: not available yet)")
+    from services.recorder.leader import add_arguments as add_teleop_arguments
+
+    tp = sub.add_parser(
+        "teleop",
+        help="leader-follower teleoperation: a leader FR3 (pylibfranka) drives the follower, with haptic feedback",
+        description="Publishes the leader FR3's TCP pose as TeleopTargets for `compvla-controller --teleop` and "
+        "renders the follower's contact wrench on the leader as haptic torque (1 kHz torque control).",
+    )
+    add_teleop_arguments(tp)
+    add_zenoh_arguments(tp)
+    add_logging_arguments(tp)
     return p
 
 
@@ -118,6 +129,10 @@ def cmd_demos(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "teleop":
+        from services.recorder.leader import run as run_teleop
+
+        return run_teleop(args)
     if args.command == "demos":
         return cmd_demos(args)
     if args.command in ("convert",):

@@ -1,0 +1,767 @@
+"""Leader-follower teleoperation: a leader FR3, read through pylibfranka, is the teleop source.
+
+`compvla-recorder teleop --leader-ip IP` drives the follower (`compvla-controller --teleop`, any
+backend) from a second FR3 that an operator moves by hand, as in the paper's demonstration setup:
+
+- The leader runs in torque control at 1 kHz (the robot is the clock). Each tick it reads q, dq,
+  computes the TCP pose with `shared.kinematics.FR3Kinematics` (pinocchio on franky-sim's URDF,
+  the same TCP the follower uses) and commands the haptic torque below.
+- The parent process holds the zenoh session (`ServiceRuntime("teleop")`) and publishes the
+  leader's TCP pose as a `TeleopTarget` on `…/teleop/target` (`--rate-hz`, default 1000; source
+  `leader:<ip>`, seq = the leader's tick count, stamp = the leader's robot clock offset to the
+  wall clock once at connect, as the controller stamps RobotState).
+- It subscribes to the follower's `…/robot/state` and hands each `wrench_tcp` to the loop.
+
+Haptic law (`LeaderTorque`), per tick:
+
+    tau = J_l^T W_l - D dq  (+ the emulated hand's torque, tests and demos only)
+    W_l = -alpha * Ad(R_l^T R_f) W_f   with deadband and bounds on |force| and |moment|
+
+W_f is the wrench the follower exerts on its environment (RobotState.wrench_tcp: TCP frame,
+(torque, force), the project's sign convention), so the environment pushes the follower with
+-W_f; the leader's hand feels alpha times that. W_f is rotated from the follower's TCP frame
+(its RobotState.tcp_pose) through the base into the leader's TCP frame, where J_l (pinocchio's
+body Jacobian at the TCP, rotation first) expects it; both wrenches are taken about the TCP, the
+point that the teleop mapping makes correspond. alpha (`--haptic-gain`, default 0.5) below 1
+keeps the loop through the operator's hand passive with margin. A light joint damping D (2 Nm s/rad
+on joints 1-4, 0.5 on 5-7) keeps the gravity-compensated leader from drifting or swinging without
+making it heavy to guide. The command is checked finite, clamped per joint (20 Nm on joints 1-4,
+5 Nm on 5-7: a haptic device, not a manipulator) and rate limited to 1 Nm per tick (FCI allows
+1000 Nm/s; pylibfranka's writeOnce applies no limit). The haptic wrench is low-passed (10 ms);
+with no follower wrench for 100 ms (measured on arrival: the follower's stamps are on its own
+clock) it is dropped at once and the rate limit ramps the torque out.
+
+pylibfranka's bindings do not release the GIL, so the loop has its own process ("spawn"). The
+loop writes its newest pose into shared memory (a sequence lock: no pickling, no feeder thread
+in the loop's process); follower wrenches go into it through a multiprocessing queue that the loop
+drains with get_nowait once per tick; status comes back at 10 Hz. With `--leader-gripper` a third
+small process reads the leader's Franka hand (Gripper.read_once blocks for its next state, GIL
+held) and its width is published as the target's gripper width; otherwise `--gripper-width`.
+
+SIGINT / SIGTERM: the loop ramps the torque to zero at the rate limit, sends a last command with
+motion_finished and closes the connection; the parent then closes the zenoh session. A libfranka
+error (reflex, network) ends the loop; the service reports it (health "error") and exits 1.
+
+`--emulate-hand-path line|circle` is for tests and demos only, off by default: it adds the
+torque of a virtual spring (400 N/m, 20 Nm/rad, damped) that pulls the leader's TCP along a
+scripted path from where it starts, as an operator's hand would (line: 5 cm along base +y in 3 s
+after 1 s; circle: 3 cm radius in the base x-y plane, one turn per 6 s). Never use it with a
+person at the leader.
+
+The follower refuses targets more than 5 cm / 0.5 rad from its reference (teleop.TeleopGains):
+the two arms must start aligned; its refusal reason is logged and put in this service's health.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from shared import se3
+
+log = logging.getLogger("compvla.teleop")
+STATUS_EVERY = 100  # ticks: 10 Hz
+STOP_RAMP_TICKS = 100  # at most 100 Nm of torque to ramp out at 1 Nm per tick
+HAND_PATHS = ("line", "circle")
+
+
+def _vec(*v: float) -> np.ndarray:
+    return np.array(v, dtype=float)
+
+
+# --- the haptic torque law (pure: no robot, no process) -------------------------------------------
+@dataclass(frozen=True)
+class HapticGains:
+    alpha: float = 0.5  # haptic gain: the leader renders alpha x the follower's contact wrench
+    damping: np.ndarray = field(default_factory=lambda: _vec(2.0, 2.0, 2.0, 2.0, 0.5, 0.5, 0.5))  # Nm s/rad
+    force_max: float = 20.0  # N, bound on the rendered force
+    moment_max: float = 2.0  # Nm, bound on the rendered moment
+    force_deadband: float = 1.0  # N: follower force below this renders nothing (sensor bias)
+    moment_deadband: float = 0.1  # Nm
+    filter_s: float = 0.01  # s, first-order low-pass of the rendered wrench (the wrench comes at 100 Hz)
+    stale_s: float = 0.1  # s: no follower wrench for this long renders nothing
+    tau_max: np.ndarray = field(default_factory=lambda: _vec(20.0, 20.0, 20.0, 20.0, 5.0, 5.0, 5.0))  # Nm
+    tau_step: float = 1.0  # Nm per tick (FCI: 1000 Nm/s at 1 kHz)
+
+
+def _shrink(v: np.ndarray, deadband: float, bound: float) -> np.ndarray:
+    """v shortened by `deadband` (zero inside it), then bounded in norm."""
+    n = math.sqrt(float(v @ v))
+    if n <= deadband:
+        return np.zeros(3)
+    scale = min(n - deadband, bound) / n
+    return v * scale
+
+
+def haptic_wrench(
+    wrench_follower: np.ndarray, R_follower: np.ndarray, R_leader: np.ndarray, gains: HapticGains
+) -> np.ndarray:
+    """The wrench to render at the leader's TCP, in the leader's TCP frame, (torque, force).
+
+    `wrench_follower` is what the follower exerts on its environment, in its TCP frame
+    (RobotState.wrench_tcp); the environment pushes it with the opposite wrench, and the leader
+    renders alpha times that, rotated from the follower's TCP axes into the leader's."""
+    w = np.asarray(wrench_follower, dtype=float)
+    R = np.asarray(R_leader, dtype=float).T @ np.asarray(R_follower, dtype=float)
+    moment = -gains.alpha * (R @ w[:3])
+    force = -gains.alpha * (R @ w[3:])
+    return np.concatenate(
+        [
+            _shrink(moment, gains.moment_deadband, gains.moment_max),
+            _shrink(force, gains.force_deadband, gains.force_max),
+        ]
+    )
+
+
+def haptic_torque(J: np.ndarray, wrench_leader: np.ndarray) -> np.ndarray:
+    """Joint torque of a TCP-frame wrench: tau = J^T W (J: body Jacobian at the TCP, rotation first)."""
+    return np.asarray(J, dtype=float).T @ np.asarray(wrench_leader, dtype=float)
+
+
+class LeaderTorque:
+    """Per-tick leader torque: haptic wrench + joint damping (+ extra), finite, clamped, rate limited."""
+
+    def __init__(self, gains: HapticGains | None = None) -> None:
+        self.gains = gains or HapticGains()
+        self.tau = np.zeros(7)  # the last command
+        self.rendered = np.zeros(6)  # the filtered wrench rendered at the leader TCP (leader TCP frame)
+        self._wrench: np.ndarray | None = None
+        self._R_follower = np.eye(3)
+        self._wrench_ns = -(2**62)
+        self._last_ns: int | None = None
+        self.clamps = {"tau_max": 0, "tau_rate": 0, "nonfinite": 0, "bad_wrench": 0, "stale": 0}
+        self._stale = True
+
+    def set_wrench(self, wrench_tcp, R_follower, t_ns: int) -> bool:
+        """The follower's newest wrench (its TCP frame) and TCP orientation, received at t_ns."""
+        w = np.asarray(wrench_tcp, dtype=float)
+        R = np.asarray(R_follower, dtype=float)
+        if w.shape != (6,) or R.shape != (3, 3) or not (np.isfinite(w).all() and np.isfinite(R).all()):
+            self.clamps["bad_wrench"] += 1
+            return False
+        self._wrench, self._R_follower, self._wrench_ns = w, R, int(t_ns)
+        return True
+
+    def wrench_age_s(self, t_ns: int) -> float:
+        return (t_ns - self._wrench_ns) * 1e-9
+
+    def step(self, J, R_leader, dq, t_ns: int, extra: np.ndarray | None = None) -> np.ndarray:
+        """The torque to command this tick (gravity excluded: the robot compensates it)."""
+        g = self.gains
+        dt = 1e-3 if self._last_ns is None else min(max((t_ns - self._last_ns) * 1e-9, 0.0), 0.1)
+        self._last_ns = t_ns
+        stale = self._wrench is None or self.wrench_age_s(t_ns) > g.stale_s
+        if stale:
+            if not self._stale:
+                self.clamps["stale"] += 1
+            self.rendered = np.zeros(6)
+        else:
+            w = haptic_wrench(self._wrench, self._R_follower, R_leader, g)
+            a = 1.0 if g.filter_s <= 0 else min(1.0, dt / g.filter_s)
+            self.rendered = self.rendered + a * (w - self.rendered)
+        self._stale = stale
+        dq = np.asarray(dq, dtype=float)
+        target = haptic_torque(J, self.rendered) - g.damping * dq
+        if extra is not None:
+            target = target + extra
+        if not np.isfinite(target).all():
+            self.clamps["nonfinite"] += 1
+            target = np.zeros(7)
+            self.rendered = np.zeros(6)
+        clipped = np.clip(target, -g.tau_max, g.tau_max)
+        if not np.array_equal(clipped, target):
+            self.clamps["tau_max"] += 1
+        step = np.clip(clipped - self.tau, -g.tau_step, g.tau_step)
+        if not np.array_equal(step, clipped - self.tau):
+            self.clamps["tau_rate"] += 1
+        self.tau = self.tau + step
+        return self.tau
+
+    def ramp_out(self) -> np.ndarray:
+        """One rate-limited step towards zero torque (shutdown)."""
+        self.tau = self.tau - np.clip(self.tau, -self.gains.tau_step, self.gains.tau_step)
+        return self.tau
+
+
+# --- the emulated hand (tests and demos only) -----------------------------------------------------
+def _smoothstep(s: float) -> float:
+    s = min(max(s, 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+@dataclass(frozen=True)
+class HandPath:
+    """A scripted TCP path for the emulated hand, from the leader's start pose (base frame)."""
+
+    kind: str  # "line" | "circle"
+    delay_s: float = 1.0  # hold where the leader starts first
+    line_m: float = 0.05  # line: distance along base +y
+    line_s: float = 3.0  # line: duration (smoothstep)
+    radius_m: float = 0.03  # circle: radius in the base x-y plane (starts at the start pose)
+    period_s: float = 6.0  # circle: one turn
+    ramp_s: float = 1.0  # circle: angular speed ramps up over this
+
+    def offset(self, t_s: float) -> np.ndarray:
+        """Displacement of the path from the start position at t_s after the start (base frame)."""
+        t = t_s - self.delay_s
+        if t <= 0.0:
+            return np.zeros(3)
+        if self.kind == "line":
+            return np.array([0.0, self.line_m * _smoothstep(t / self.line_s), 0.0])
+        w = 2.0 * math.pi / self.period_s
+        phi = w * t * t / (2.0 * self.ramp_s) if t < self.ramp_s else w * (t - 0.5 * self.ramp_s)
+        r = self.radius_m
+        return np.array([r * (math.cos(phi) - 1.0), r * math.sin(phi), 0.0])
+
+
+@dataclass(frozen=True)
+class HandGains:
+    k_pos: float = 400.0  # N/m
+    d_pos: float = 40.0  # N s/m
+    k_rot: float = 20.0  # Nm/rad
+    d_rot: float = 1.0  # Nm s/rad
+
+
+class EmulatedHand:
+    """A virtual spring from the leader's TCP to a point moving along `path` (orientation held)."""
+
+    def __init__(self, path: HandPath, T0: np.ndarray, t0_s: float, gains: HandGains | None = None):
+        self.path, self.gains = path, gains or HandGains()
+        self.p0 = np.asarray(T0, dtype=float)[:3, 3].copy()
+        self.R0 = np.asarray(T0, dtype=float)[:3, :3].copy()
+        self.t0_s = t0_s
+        self.error_m = 0.0
+
+    def target(self, t_s: float) -> np.ndarray:
+        return self.p0 + self.path.offset(t_s - self.t0_s)
+
+    def wrench(self, T: np.ndarray, V: np.ndarray, t_s: float) -> np.ndarray:
+        """The hand's wrench on the TCP, in the TCP frame (torque, force); V is the TCP body twist."""
+        g = self.gains
+        R, p = T[:3, :3], T[:3, 3]
+        e = self.target(t_s) - p
+        self.error_m = math.sqrt(float(e @ e))
+        force = g.k_pos * (R.T @ e) - g.d_pos * V[3:]
+        moment = g.k_rot * se3.log_so3(R.T @ self.R0) - g.d_rot * V[:3]
+        return np.concatenate([moment, force])
+
+
+# --- shared memory between the loop and the parent ------------------------------------------------
+class PoseSlot:
+    """The loop's newest sample (tick, stamp, TCP pose) behind a sequence lock: the writer never waits."""
+
+    def __init__(self, ints=None, doubles=None) -> None:
+        ctx = mp.get_context("spawn")
+        self._ints = ints if ints is not None else ctx.RawArray("q", 3)  # lock sequence, tick, stamp_ns
+        self._doubles = doubles if doubles is not None else ctx.RawArray("d", 7)
+        self._i = np.frombuffer(self._ints, dtype=np.int64)
+        self._d = np.frombuffer(self._doubles, dtype=np.float64)
+
+    def __reduce__(self):
+        return (PoseSlot, (self._ints, self._doubles))
+
+    def write(self, tick: int, stamp_ns: int, pose: np.ndarray) -> None:
+        i = self._i
+        i[0] += 1  # odd: being written
+        i[1], i[2] = tick, stamp_ns
+        self._d[:] = pose
+        i[0] += 1
+
+    def read(self) -> tuple[int, int, np.ndarray] | None:
+        """(tick, stamp_ns, pose) or None before the first sample (retries while a write is under way)."""
+        i = self._i
+        for _ in range(1000):
+            s0 = int(i[0])
+            if s0 & 1:
+                continue
+            tick, stamp, pose = int(i[1]), int(i[2]), self._d.copy()
+            if int(i[0]) == s0:
+                return None if s0 == 0 else (tick, stamp, pose)
+        return None
+
+
+# --- the loop process -------------------------------------------------------------------------------
+@dataclass
+class LeaderLoopConfig:
+    leader_ip: str
+    enforce_realtime: bool = False
+    gains: HapticGains = field(default_factory=HapticGains)
+    hand_path: str | None = None  # tests and demos only
+    max_ticks: int | None = None
+
+
+def _put(q, item, counter: list[int]) -> None:
+    try:
+        q.put_nowait(item)
+    except queue.Full:
+        counter[0] += 1
+
+
+def _pct(a: np.ndarray, p: float) -> float:
+    return float(np.percentile(a, p)) if len(a) else 0.0
+
+
+def leader_loop_main(cfg: LeaderLoopConfig, slot: PoseSlot, wrenches, telemetry, stop) -> None:
+    """Body of the loop process: connect, 1 kHz haptic torque control until stopped or faulted."""
+    stopping = [False]
+
+    def on_signal(*_):
+        stopping[0] = True
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+    dropped = [0]
+    parent = os.getppid()
+    try:
+        import pylibfranka as pf
+
+        from shared.kinematics import FR3Kinematics
+
+        config = pf.RealtimeConfig.kEnforce if cfg.enforce_realtime else pf.RealtimeConfig.kIgnore
+        robot = pf.Robot(cfg.leader_ip, config)
+        state = robot.read_once()
+        kin = FR3Kinematics()
+    except Exception as exc:
+        _put(telemetry, ("ended", {"fault": f"leader: cannot connect to {cfg.leader_ip}: {exc}"}), dropped)
+        return
+    time0_ms = int(round(state.time.to_sec() * 1000.0))
+    wall0_ns = time.time_ns()
+    kin.update(np.array(state.q), np.zeros(7))
+    O_T_EE = np.asarray(state.O_T_EE, dtype=float).reshape((4, 4), order="F")  # column-major
+    disagreement = float(np.linalg.norm(kin.T[:3, 3] - O_T_EE[:3, 3]))
+    law = LeaderTorque(cfg.gains)
+    hand = None
+    if cfg.hand_path:
+        hand = EmulatedHand(HandPath(cfg.hand_path), kin.T, state.time.to_sec())
+    window = 1000
+    periods = np.zeros(window)
+    computes = np.zeros(window)
+    ticks, late_reads, wrenches_in, max_step = 0, 0, 0, 0.0
+    last_start = None
+    last_tau = np.zeros(7)
+    fault = None
+
+    def status(stamp_ns: int) -> dict:
+        n = min(ticks, window)
+        return {
+            "stamp_ns": stamp_ns,
+            "ticks": ticks,
+            "period_p50_us": _pct(periods[:n], 50) / 1e3,
+            "period_p99_us": _pct(periods[:n], 99) / 1e3,
+            "compute_p50_us": _pct(computes[:n], 50) / 1e3,
+            "compute_p99_us": _pct(computes[:n], 99) / 1e3,
+            "late_reads": late_reads,
+            "wrenches": wrenches_in,
+            "wrench_age_ms": min(law.wrench_age_s(time.monotonic_ns()) * 1e3, 1e9),
+            "haptic_force_n": float(np.linalg.norm(law.rendered[3:])),
+            "haptic_moment_nm": float(np.linalg.norm(law.rendered[:3])),
+            "tau": law.tau.copy(),
+            "max_tau_step": max_step,
+            "clamps": dict(law.clamps),
+            "hand_error_m": hand.error_m if hand is not None else 0.0,
+            "telemetry_dropped": dropped[0],
+        }
+
+    try:
+        ctl = robot.start_torque_control()
+        _put(telemetry, ("ready", {"ee_disagreement_m": disagreement, "q": np.array(state.q)}), dropped)
+        stamp_ns = wall0_ns
+        while not stopping[0]:
+            state, duration = ctl.readOnce()
+            start = time.perf_counter_ns()
+            if duration.to_sec() > 1.5e-3:
+                late_reads += 1
+            t_s = state.time.to_sec()
+            stamp_ns = wall0_ns + (int(round(t_s * 1000.0)) - time0_ms) * 1_000_000
+            kin.update(state.q, state.dq)
+            now = time.monotonic_ns()
+            while True:
+                try:
+                    t_rx, w, quat = wrenches.get_nowait()
+                except queue.Empty:
+                    break
+                except (OSError, ValueError, EOFError):  # the parent is gone
+                    stopping[0] = True
+                    break
+                if law.set_wrench(w, se3.quat_to_rot(np.asarray(quat)), t_rx):
+                    wrenches_in += 1
+            extra = None
+            if hand is not None:
+                extra = kin.J.T @ hand.wrench(kin.T, kin.V, t_s)
+            tau = law.step(kin.J, kin.T[:3, :3], kin.dq, now, extra)
+            ctl.writeOnce(pf.Torques(tau.tolist()))
+            slot.write(ticks, stamp_ns, se3.matrix_to_pose(kin.T))
+            d = float(np.abs(tau - last_tau).max())
+            max_step = d if d > max_step else max_step
+            last_tau = tau
+            end = time.perf_counter_ns()
+            i = ticks % window
+            computes[i] = end - start
+            if last_start is not None:
+                periods[i] = start - last_start
+            last_start = start
+            ticks += 1
+            if ticks % STATUS_EVERY == 0:
+                _put(telemetry, ("status", status(stamp_ns)), dropped)
+                if stop.is_set() or os.getppid() != parent:
+                    stopping[0] = True
+            if cfg.max_ticks is not None and ticks >= cfg.max_ticks:
+                break
+        # Ramp the torque to zero at the rate limit, then end the motion.
+        for _ in range(STOP_RAMP_TICKS):
+            if not law.tau.any():
+                break
+            ctl.readOnce()
+            ctl.writeOnce(pf.Torques(law.ramp_out().tolist()))
+        ctl.readOnce()
+        last = pf.Torques([0.0] * 7)
+        last.motion_finished = True
+        ctl.writeOnce(last)
+    except Exception as exc:  # libfranka: reflex, network; the motion is over
+        fault = f"leader: {type(exc).__name__}: {exc}"
+    finally:
+        summary = status(stamp_ns if ticks else wall0_ns)
+        summary["fault"] = fault
+        summary["final_tau"] = law.tau.copy()
+        robot = None
+        try:
+            telemetry.put(("ended", summary), timeout=5.0)
+        except Exception:
+            pass
+
+
+def gripper_main(ip: str, width, stop) -> None:
+    """Reads the leader's Franka hand into `width` (m; -1 when it cannot be read)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        import pylibfranka as pf
+
+        gripper = pf.Gripper(ip)
+        while not stop.is_set() and os.getppid() > 1:
+            width.value = float(gripper.read_once().width)
+            time.sleep(0.02)
+    except Exception:
+        width.value = -1.0
+
+
+class LeaderLoopProcess:
+    """Parent-side handle: start the loop, feed follower wrenches, read the pose and the status."""
+
+    def __init__(self, cfg: LeaderLoopConfig, read_gripper: bool = False) -> None:
+        self.cfg = cfg
+        ctx = mp.get_context("spawn")
+        self.slot = PoseSlot()
+        self.wrenches = ctx.Queue(maxsize=8)
+        self.telemetry = ctx.Queue(maxsize=64)
+        self._stop = ctx.Event()
+        self.proc = ctx.Process(
+            target=leader_loop_main,
+            args=(cfg, self.slot, self.wrenches, self.telemetry, self._stop),
+            name="compvla-leader-loop",
+            daemon=True,
+        )
+        self.gripper_width = ctx.RawValue("d", -1.0)
+        self.gripper_proc = (
+            ctx.Process(
+                target=gripper_main,
+                args=(cfg.leader_ip, self.gripper_width, self._stop),
+                name="compvla-leader-gripper",
+                daemon=True,
+            )
+            if read_gripper
+            else None
+        )
+        self.ready: dict | None = None
+        self.status: dict | None = None
+        self.ended: dict | None = None
+        self.wrenches_dropped = 0
+
+    def start(self, timeout_s: float = 30.0) -> dict:
+        self.proc.start()
+        if self.gripper_proc is not None:
+            self.gripper_proc.start()
+        deadline = time.monotonic() + timeout_s
+        while self.ready is None and self.ended is None and time.monotonic() < deadline:
+            self.poll(0.1)
+        if self.ready is None:
+            reason = (self.ended or {}).get("fault") or f"no answer from the leader's loop process in {timeout_s} s"
+            self.stop()
+            raise RuntimeError(reason)
+        return self.ready
+
+    def offer_wrench(self, wrench_tcp: np.ndarray, tcp_quat: np.ndarray) -> None:
+        """The follower's wrench and TCP orientation, stamped on arrival; never blocks (drops the oldest)."""
+        item = (time.monotonic_ns(), np.asarray(wrench_tcp, dtype=float), np.asarray(tcp_quat, dtype=float))
+        for _ in range(3):
+            try:
+                self.wrenches.put_nowait(item)
+                return
+            except queue.Full:
+                self.wrenches_dropped += 1
+                try:
+                    self.wrenches.get_nowait()
+                except queue.Empty:
+                    pass
+
+    def poll(self, timeout_s: float = 0.0) -> list[tuple[str, dict]]:
+        out = []
+        try:
+            out.append(self.telemetry.get(timeout=timeout_s) if timeout_s > 0 else self.telemetry.get_nowait())
+            while True:
+                out.append(self.telemetry.get_nowait())
+        except queue.Empty:
+            pass
+        for kind, body in out:
+            setattr(self, kind, body)
+        return out
+
+    def gripper(self) -> float | None:
+        w = self.gripper_width.value
+        return min(max(w, 0.0), 0.08) if w >= 0.0 else None
+
+    @property
+    def alive(self) -> bool:
+        return self.proc.is_alive() and self.ended is None
+
+    def stop(self, timeout_s: float = 10.0) -> dict | None:
+        """Stop the loop cleanly (torque ramps to zero, the motion ends); returns its summary."""
+        self._stop.set()
+        for p in (self.proc, self.gripper_proc):
+            if p is not None and p.pid is not None and p.is_alive():
+                os.kill(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + timeout_s
+        while self.ended is None and time.monotonic() < deadline and (self.proc.is_alive() or not self._empty()):
+            self.poll(0.1)
+        for p in (self.proc, self.gripper_proc):
+            if p is not None and p.pid is not None:
+                p.join(max(0.1, deadline - time.monotonic()))
+                if p.is_alive():
+                    p.kill()
+                    p.join(2.0)
+        return self.ended
+
+    def _empty(self) -> bool:
+        try:
+            return self.telemetry.empty()
+        except (OSError, ValueError):
+            return True
+
+
+# --- the service (parent process) -------------------------------------------------------------------
+class TeleopService:
+    """Publishes the leader's TCP as TeleopTargets and feeds the follower's wrench back to it."""
+
+    def __init__(
+        self,
+        cfg: LeaderLoopConfig,
+        rt,
+        rate_hz: float = 1000.0,
+        gripper_width: float = 0.08,
+        read_gripper: bool = False,
+    ) -> None:
+        from shared.messages import ControllerStatus, RobotState
+        from shared.pubsub import MessagePublisher, subscribe
+
+        self.cfg, self.rt = cfg, rt
+        self.period_s = 1.0 / rate_hz
+        self.default_gripper = gripper_width
+        self.source = f"leader:{cfg.leader_ip}"
+        self.proc = LeaderLoopProcess(cfg, read_gripper=read_gripper)
+        s = rt.session
+        self.pub = MessagePublisher(s, rt.keys.teleop_target, first_put_wait_s=0, express=True)
+        self.follower_reason = ""
+        self._reason_logged = 0.0
+        self.states_in = 0
+        self._subs = [
+            subscribe(s, rt.keys.robot_state, RobotState, self._on_state),
+            subscribe(s, rt.keys.controller_status, ControllerStatus, self._on_status),
+        ]
+
+    def _on_state(self, st, _sample) -> None:  # zenoh's thread: keep it tiny
+        self.states_in += 1
+        self.proc.offer_wrench(st.wrench_tcp, st.tcp_pose[3:7])
+
+    def _on_status(self, status, _sample) -> None:
+        reason = status.reason
+        self.follower_reason = reason
+        now = time.monotonic()
+        if "teleop target" in reason and "no teleop target" not in reason and now - self._reason_logged > 2.0:
+            self._reason_logged = now
+            log.warning("the follower refuses the leader's targets", extra={"reason": reason})
+
+    def run(self) -> int:
+        from shared.messages import TeleopTarget
+
+        info = self.proc.start()
+        log.info(
+            "leading",
+            extra={
+                "leader_ip": self.cfg.leader_ip,
+                "haptic_gain": self.cfg.gains.alpha,
+                "rate_hz": round(1.0 / self.period_s),
+                "emulated_hand": self.cfg.hand_path or "off",
+                "ee_disagreement_m": info["ee_disagreement_m"],
+            },
+        )
+        if self.cfg.hand_path:
+            log.warning("emulated hand on: a scripted spring moves the leader (tests and demos only)")
+        self.rt.set_health("ok", leader_ip=self.cfg.leader_ip)
+        last_tick, published = -1, 0
+        next_t = time.monotonic()
+        next_health = next_poll = next_t
+        while not self.rt.stop_event.is_set():
+            sample = self.proc.slot.read()
+            if sample is not None and sample[0] != last_tick:
+                last_tick, stamp_ns, pose = sample
+                gripper = self.proc.gripper()
+                self.pub.put(
+                    TeleopTarget(
+                        stamp_ns=stamp_ns,
+                        seq=last_tick,
+                        source=self.source,
+                        pose=pose,
+                        gripper=self.default_gripper if gripper is None else gripper,
+                    )
+                )
+                published += 1
+            now = time.monotonic()
+            if now >= next_poll:
+                next_poll = now + 0.1
+                self.proc.poll()
+                if self.proc.ended is not None or not self.proc.proc.is_alive():
+                    break
+            if now >= next_health:
+                next_health = now + 1.0
+                st = self.proc.status or {}
+                self.rt.set_health(
+                    "ok",
+                    published=published,
+                    follower_states=self.states_in,
+                    wrench_age_ms=round(float(st.get("wrench_age_ms", -1.0)), 1),
+                    haptic_force_n=round(float(st.get("haptic_force_n", 0.0)), 2),
+                    period_p99_us=round(float(st.get("period_p99_us", 0.0)), 1),
+                    follower=self.follower_reason[:200],
+                )
+            next_t += self.period_s
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -20 * self.period_s:
+                next_t = time.monotonic()  # far behind: drop the lost time, no burst
+        summary = self.proc.stop()
+        if summary is None:
+            self.rt.set_health("error", fault="the leader's loop process died")
+            log.error("the leader's loop process died")
+            return 1
+        fault = summary.get("fault")
+        extra = {
+            "published": published,
+            "ticks": summary.get("ticks", 0),
+            "period_p50_us": round(summary.get("period_p50_us", 0.0), 1),
+            "period_p99_us": round(summary.get("period_p99_us", 0.0), 1),
+            "late_reads": summary.get("late_reads", 0),
+            "max_tau_step": round(summary.get("max_tau_step", 0.0), 4),
+            "final_tau_max": float(np.abs(summary.get("final_tau", np.zeros(7))).max()),
+            "clamps": summary.get("clamps", {}),
+        }
+        if fault:
+            self.rt.set_health("error", fault=str(fault)[:200])
+            log.error("leader stopped", extra={"fault": fault, **extra})
+            return 1
+        log.info("leader stopped", extra=extra)
+        return 0
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+        if self.proc.ended is None:
+            self.proc.stop()
+        self.pub.close()
+
+
+# --- command line -------------------------------------------------------------------------------------
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """`compvla-recorder teleop` arguments (the caller adds the zenoh and logging groups)."""
+    p.add_argument("--leader-ip", required=True, help="the leader FR3's (or franky-sim's) address")
+    p.add_argument(
+        "--haptic-gain",
+        type=float,
+        default=HapticGains.alpha,
+        help="alpha: the leader renders alpha x the follower's contact wrench (0 disables haptics; default 0.5)",
+    )
+    p.add_argument(
+        "--rate-hz",
+        type=float,
+        default=1000.0,
+        help="TeleopTarget publishing rate, 200-1000 (the leader's torque loop always runs at 1 kHz)",
+    )
+    p.add_argument("--gripper-width", type=float, default=0.08, help="target gripper width, m (0-0.08)")
+    p.add_argument(
+        "--leader-gripper",
+        action="store_true",
+        help="publish the leader's Franka hand width instead of --gripper-width",
+    )
+    p.add_argument(
+        "--enforce-realtime",
+        action="store_true",
+        help="libfranka RealtimeConfig.kEnforce (needs a realtime kernel); default kIgnore",
+    )
+    p.add_argument(
+        "--emulate-hand-path",
+        choices=HAND_PATHS,
+        default=None,
+        help="TESTS AND DEMOS ONLY (off by default): a virtual spring pulls the leader's TCP along a scripted "
+        "path (line: 5 cm along base +y; circle: 3 cm radius), as an operator's hand would. Never with a "
+        "person at the leader.",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """`compvla-recorder teleop`."""
+    from shared.logs import setup_logging
+    from shared.service import ServiceRuntime
+    from shared.session import ConfigError, settings_from_args
+
+    setup_logging("teleop", args.log_level, args.log_format)
+    if not (200.0 <= args.rate_hz <= 1000.0):
+        print("compvla-recorder teleop: --rate-hz must lie in 200..1000", file=sys.stderr)
+        return 2
+    if not (0.0 <= args.haptic_gain <= 1.0):
+        print("compvla-recorder teleop: --haptic-gain must lie in 0..1", file=sys.stderr)
+        return 2
+    if not (0.0 <= args.gripper_width <= 0.08):
+        print("compvla-recorder teleop: --gripper-width must lie in 0..0.08 m", file=sys.stderr)
+        return 2
+    cfg = LeaderLoopConfig(
+        args.leader_ip,
+        enforce_realtime=args.enforce_realtime,
+        gains=HapticGains(alpha=args.haptic_gain),
+        hand_path=args.emulate_hand_path,
+    )
+    try:
+        with ServiceRuntime("teleop", settings_from_args(args)) as rt:
+            service = TeleopService(
+                cfg, rt, rate_hz=args.rate_hz, gripper_width=args.gripper_width, read_gripper=args.leader_gripper
+            )
+            try:
+                return service.run()
+            finally:
+                service.close()
+    except (ConfigError, RuntimeError) as exc:
+        log.error("cannot start", extra={"error": str(exc)})
+        print(f"compvla-recorder teleop: {exc}", file=sys.stderr)
+        return 2
