@@ -670,6 +670,8 @@ class TeleopService:
             "ticks": summary.get("ticks", 0),
             "period_p50_us": round(summary.get("period_p50_us", 0.0), 1),
             "period_p99_us": round(summary.get("period_p99_us", 0.0), 1),
+            "compute_p50_us": round(summary.get("compute_p50_us", 0.0), 1),
+            "compute_p99_us": round(summary.get("compute_p99_us", 0.0), 1),
             "late_reads": summary.get("late_reads", 0),
             "max_tau_step": round(summary.get("max_tau_step", 0.0), 4),
             "final_tau_max": float(np.abs(summary.get("final_tau", np.zeros(7))).max()),
