@@ -9,7 +9,10 @@ client mode behind routers (`compvla-router`, deploy/), since peers do not relay
 Precedence: explicit arguments > environment > config file > defaults.
 Environment: COMPVLA_ZENOH_CONFIG (json5 file), COMPVLA_ZENOH_MODE (peer|client|router),
 COMPVLA_ZENOH_CONNECT / COMPVLA_ZENOH_LISTEN (comma-separated endpoints),
-COMPVLA_ZENOH_PORT (loopback rendezvous port), COMPVLA_ROBOT, COMPVLA_PREFIX.
+COMPVLA_ZENOH_PORT (loopback rendezvous port), COMPVLA_ROBOT, COMPVLA_PREFIX,
+COMPVLA_ZENOH_USER + COMPVLA_ZENOH_PASSWORD_FILE (log in to a router with user/password
+authentication: the file holds the password, so that no secret sits in a config file or the
+environment; see deploy/README.md).
 """
 
 from __future__ import annotations
@@ -47,6 +50,8 @@ class ZenohSettings:
     prefix: str | None = None
     multicast: bool = False
     extra: Mapping[str, object] = field(default_factory=dict)  # json5 path -> value overrides
+    user: str | None = None  # transport/auth/usrpwd/user
+    password_file: str | None = None  # its password: the file's content without the final newline
 
     @property
     def keys(self) -> Keys:
@@ -79,6 +84,7 @@ class ZenohSettings:
         default_connect, default_listen = self.loopback_defaults()
         connect = self.connect or (() if self.config_file else default_connect)
         listen = self.listen or (() if self.config_file else default_listen)
+        credentials = self.credentials()
         try:
             if self.mode or not self.config_file:
                 conf.insert_json5("mode", json.dumps(self.mode or "peer"))
@@ -91,11 +97,27 @@ class ZenohSettings:
                 conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
                 # The rendezvous port may be taken by another peer: that is the normal case.
                 conf.insert_json5("listen/exit_on_failure", json.dumps(self.mode == "router"))
+            for path, value in credentials.items():
+                conf.insert_json5(path, json.dumps(value))
             for path, value in self.extra.items():
                 conf.insert_json5(path, json.dumps(value))
         except Exception as exc:
             raise ConfigError(f"invalid zenoh setting: {exc}") from None
         return conf
+
+    def credentials(self) -> dict[str, str]:
+        """The usrpwd settings for `user` and `password_file` (none if neither is set)."""
+        if not self.user and not self.password_file:
+            return {}
+        if not (self.user and self.password_file):
+            raise ConfigError("COMPVLA_ZENOH_USER and COMPVLA_ZENOH_PASSWORD_FILE go together: set both or neither")
+        try:
+            password = Path(self.password_file).read_text().rstrip("\r\n")
+        except OSError as exc:
+            raise ConfigError(f"zenoh password file {self.password_file}: {exc.strerror or exc}") from None
+        if not password:
+            raise ConfigError(f"zenoh password file {self.password_file} is empty")
+        return {"transport/auth/usrpwd/user": self.user, "transport/auth/usrpwd/password": password}
 
 
 def _split(value: str | None) -> tuple[str, ...]:
@@ -117,6 +139,8 @@ def settings_from_env(env: Mapping[str, str] | None = None, **overrides) -> Zeno
         port=port,
         robot=env.get("COMPVLA_ROBOT", DEFAULT_ROBOT),
         prefix=env.get("COMPVLA_PREFIX") or None,
+        user=env.get("COMPVLA_ZENOH_USER") or None,
+        password_file=env.get("COMPVLA_ZENOH_PASSWORD_FILE") or None,
     )
     return replace(base, **{k: v for k, v in overrides.items() if v not in (None, ())})
 

@@ -171,3 +171,27 @@ def test_encode_payload_over_session_is_bytes_exact():
         assert wait_until(lambda: got, 5)
         sub.undeclare()
     assert got[0] == encode(msg)
+
+
+def test_credentials_from_env(tmp_path):
+    secret = tmp_path / "policy.password"
+    secret.write_text("s3cret:with:colons\n")
+    env = {"COMPVLA_ZENOH_USER": "policy", "COMPVLA_ZENOH_PASSWORD_FILE": str(secret)}
+    s = settings_from_env(env)
+    assert (s.user, s.password_file) == ("policy", str(secret))
+    conf = s.to_config()
+    assert conf.get_json("transport/auth/usrpwd/user") == '"policy"'
+    assert conf.get_json("transport/auth/usrpwd/password") == '"s3cret:with:colons"'  # without the newline
+    # On top of a config file too; none of it without the variables.
+    with_file = settings_from_env({**env, "COMPVLA_ZENOH_CONFIG": str(ROOT / "deploy/zenoh/client-edge.json5")})
+    assert with_file.to_config().get_json("transport/auth/usrpwd/user") == '"policy"'
+    assert settings_from_env({}).to_config().get_json("transport/auth/usrpwd/user") == "null"
+    with pytest.raises(ConfigError, match="go together"):
+        settings_from_env({"COMPVLA_ZENOH_USER": "policy"}).to_config()
+    with pytest.raises(ConfigError, match="go together"):
+        settings_from_env({"COMPVLA_ZENOH_PASSWORD_FILE": str(secret)}).to_config()
+    with pytest.raises(ConfigError, match="missing.password"):
+        settings_from_env({**env, "COMPVLA_ZENOH_PASSWORD_FILE": str(tmp_path / "missing.password")}).to_config()
+    (tmp_path / "empty.password").write_text("\n")
+    with pytest.raises(ConfigError, match="is empty"):
+        settings_from_env({**env, "COMPVLA_ZENOH_PASSWORD_FILE": str(tmp_path / "empty.password")}).to_config()
