@@ -2,6 +2,7 @@
 
     compvla-policy serve --policy scripted --task erase
     compvla-policy serve --policy compvla:CHECKPOINT_DIR [--device cuda] [--instruction "erase the whiteboard"]
+    compvla-policy serve --policy replay:DATASET_DIR [--ablation none|no_virtual|position|fixed_k]
 
 The server itself is `services/policy/serve.py`; torch is imported only for model specs.
 """
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from services.policy.ablations import ABLATIONS
 from shared.logs import add_logging_arguments, setup_logging
 from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
 
@@ -32,7 +34,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         required=True,
         metavar="SPEC",
-        help="scripted (the task's scripted operator, no model), compvla:CHECKPOINT_DIR, pi0:CHECKPOINT_DIR",
+        help="scripted (the task's scripted operator, no model), replay:DATASET_DIR (a converted demonstration), "
+        "compvla:CHECKPOINT_DIR, pi0:CHECKPOINT_DIR",
+    )
+    s.add_argument(
+        "--ablation",
+        choices=ABLATIONS,
+        default="none",
+        help="serve-time ablation of the chunks' compliance (paper Sec. 5.3): no_virtual (d = 0), "
+        "fixed_k (k = 30 Nm/rad, 500 N/m), position (stiff position control: k at the FR3 limits, d = 0)",
     )
     s.add_argument("--device", default=None, help="torch device for model specs (default: cuda when present, else cpu)")
     s.add_argument("--task", default="", help="start serving this task at once (else wait for a TaskCommand start)")
@@ -75,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                 clock=args.clock,
                 task=args.task,
                 instruction=args.instruction,
+                ablation=args.ablation,
             )
     except (ConfigError, ValueError) as exc:
         log.error("cannot serve", extra={"error": str(exc)})

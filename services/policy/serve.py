@@ -26,8 +26,10 @@ the local time since its latest RobotState arrived: for a simulator stamping sim
 ROS's use_sim_time; a state stream that stops is then stale by its arrival time).
 
 Backends (`load_backend`): `scripted` (services/policy/scripted.py, no torch), `compvla:DIR`
-(services/policy/model_backend.py, a saved CompVLAPolicy with its processors). torch is
-imported only for model specs.
+(services/policy/model_backend.py, a saved CompVLAPolicy with its processors), `replay:DATASET`
+(services/policy/replay.py, a converted demonstration replayed). torch is imported only for
+model specs. An ablation (`--ablation`, services/policy/ablations.py: no_virtual, fixed_k,
+position) rewrites every inference's k and d before the chunk is built.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ from shared import chunks
 from shared.messages import CameraFrame, MotionChunk, RobotState, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
 from shared.service import ServiceRuntime
+
+from . import ablations
 
 log = logging.getLogger("compvla.policy")
 STATS_WINDOW = 200  # inferences kept for the latency / age percentiles
@@ -84,17 +88,23 @@ class PolicyBackend(Protocol):
 
 
 def load_backend(spec: str, device: str | None = None) -> PolicyBackend:
-    """`scripted`, `compvla:DIR` or `pi0:DIR` (a clear error until the pi0 baseline exists)."""
+    """`scripted`, `replay:DATASET`, `compvla:DIR` or `pi0:DIR` (a clear error until the pi0 baseline exists)."""
     kind, _, path = spec.partition(":")
     if kind == "scripted" and not path:
         from .scripted import ScriptedBackend
 
         return ScriptedBackend()
+    if kind == "replay" and path:
+        from .replay import ReplayBackend
+
+        return ReplayBackend(path)
     if kind in ("compvla", "pi0") and path:
         from .model_backend import load_model_backend
 
         return load_model_backend(kind, path, device)
-    raise ValueError(f"unknown policy spec {spec!r}: use scripted, compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR")
+    raise ValueError(
+        f"unknown policy spec {spec!r}: use scripted, replay:DATASET_DIR, compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR"
+    )
 
 
 # --- the newest observations -----------------------------------------------------------------
@@ -160,9 +170,11 @@ class PolicyServer:
         clock: str = "wall",
         task: str = "",
         instruction: str = "",
+        ablation: str = "none",
     ) -> None:
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.ablation = ablations.check(ablation)
         if max_age_s <= 0 or period_s < 0:
             raise ValueError("max_age_s must be > 0 and period_s >= 0")
         self.backend, self.rt, self.keys = backend, rt, rt.keys
@@ -331,7 +343,7 @@ class PolicyServer:
         if obs is not None:
             t0 = time.perf_counter()
             try:
-                out = self.backend.infer(obs)
+                out = ablations.apply(self.ablation, self.backend.infer(obs))
                 chunk = self.build_chunk(out, obs, ep)
             except Exception as exc:  # a model error must not take the service down
                 log.exception("inference failed")
@@ -400,6 +412,7 @@ class PolicyServer:
             "max_obs_age_s": self.max_age_s,
             "period_s": self.period_s,
             "clock": self.clock,
+            "ablation": self.ablation,
         }
 
     def update_health(self, warmup_ms: float) -> dict[str, Any]:
@@ -448,8 +461,10 @@ def serve(
     clock: str = "wall",
     task: str = "",
     instruction: str = "",
+    ablation: str = "none",
 ) -> None:
-    """Load the backend, warm it up, then serve until the runtime stops."""
+    """Load the backend, warm it up, then serve until the runtime stops (`ablation`: services/policy/ablations.py)."""
+    ablations.check(ablation)
     rt.set_health("starting", policy=spec, phase="loading")
     backend = load_backend(spec, device)
     rt.set_health("starting", policy=backend.name, device=backend.device, phase="warmup")
@@ -458,7 +473,14 @@ def serve(
     warmup_ms = (time.perf_counter() - t0) * 1e3
     log.info("ready", extra={"policy": backend.name, "device": backend.device, "warmup_ms": round(warmup_ms, 1)})
     server = PolicyServer(
-        backend, rt, max_age_s=max_age_s, period_s=period_s, clock=clock, task=task, instruction=instruction
+        backend,
+        rt,
+        max_age_s=max_age_s,
+        period_s=period_s,
+        clock=clock,
+        task=task,
+        instruction=instruction,
+        ablation=ablation,
     )
     try:
         server.run(warmup_ms)

@@ -1,0 +1,121 @@
+"""Serve-time ablations (issue 6/7; paper Sec. 5.3): the pure functions on a backend's chunk arrays, and
+`compvla-policy serve --ablation` publishing chunks with the ablated compliance over zenoh."""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+
+import numpy as np
+import pytest
+from compvla_test_support import script, wait_until
+
+from services.controller.safety import SafetyLimits
+from services.policy import ablations
+from services.policy.scripted import WipePlan
+from shared import se3
+from shared.messages import MotionChunk, RobotState
+from shared.pubsub import MessagePublisher, subscribe
+from shared.session import session_scope, settings_from_env
+
+DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+def plan_output(t_s: float = 3.0) -> dict:
+    T0 = np.eye(4)
+    T0[:3, :3], T0[:3, 3] = DOWN, [0.45, 0.0, 0.08]
+    return WipePlan(T0, 0).chunk_arrays(int(t_s * 1e9))  # pressing: d > 0 along TCP z
+
+
+def test_each_ablation_replaces_only_the_compliance_channels():
+    out = plan_output()
+    assert np.abs(out["displacement"]).max() > 0.01
+    frozen = {k: np.array(v, copy=True) for k, v in out.items()}
+    none = ablations.apply("none", out)
+    np.testing.assert_array_equal(none["stiffness"], out["stiffness"])
+    np.testing.assert_array_equal(none["displacement"], out["displacement"])
+
+    nv = ablations.apply("no_virtual", out)
+    np.testing.assert_array_equal(nv["stiffness"], out["stiffness"])
+    assert nv["displacement"].shape == (25, 6) and not nv["displacement"].any()
+
+    fk = ablations.apply("fixed_k", out)
+    np.testing.assert_array_equal(fk["stiffness"], np.tile([30.0, 30.0, 30.0, 500.0, 500.0, 500.0], (25, 1)))
+    np.testing.assert_array_equal(fk["displacement"], out["displacement"])
+
+    pos = ablations.apply("position", out)
+    assert not pos["displacement"].any()
+    np.testing.assert_array_equal(pos["stiffness"], np.tile(ablations.POSITION_K, (25, 1)))
+
+    for res in (none, nv, fk, pos):
+        for key in ("start", "twists", "gripper"):
+            np.testing.assert_array_equal(res[key], out[key])  # the motion is never touched
+        assert res["dt"] == out["dt"]
+    for key, value in frozen.items():  # and the backend's own dict is left as it was
+        np.testing.assert_array_equal(out[key], value)
+
+
+def test_position_stiffness_is_the_stiffest_the_safety_layer_passes():
+    limits = SafetyLimits()
+    np.testing.assert_array_equal(ablations.POSITION_K, limits.k_max)
+    assert (ablations.POSITION_K > 5 * ablations.FIXED_K).all()
+
+
+def test_unknown_ablation_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown ablation 'stiff'; valid ablations: none, no_virtual, position"):
+        ablations.apply("stiff", plan_output())
+    r = subprocess.run(
+        [script("compvla-policy"), "serve", "--policy", "scripted", "--ablation", "stiff"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "invalid choice: 'stiff'" in r.stderr, r.stderr
+
+
+def test_served_chunks_carry_the_ablation(procs):
+    """`compvla-policy serve --policy scripted --task erase --ablation position`: stiff, no virtual displacement."""
+    settings = settings_from_env()
+    keys = settings.keys
+    service = procs.start(
+        script("compvla-policy"), "serve", "--policy", "scripted", "--task", "erase", "--ablation", "position"
+    )
+    chunks: list[MotionChunk] = []
+    stop = threading.Event()
+    with session_scope(settings) as session:
+        sub = subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m))
+        pub = MessagePublisher(session, keys.robot_state, first_put_wait_s=0)
+        pose = se3.matrix_to_pose(np.block([[DOWN, np.array([[0.45], [0.0], [0.08]])], [np.zeros((1, 3)), 1.0]]))
+
+        def states():
+            while not stop.wait(0.02):
+                pub.put(
+                    RobotState(
+                        stamp_ns=time.time_ns(),
+                        q=np.zeros(7),
+                        dq=np.zeros(7),
+                        tau_measured=np.zeros(7),
+                        tcp_pose=pose,
+                        tcp_twist=np.zeros(6),
+                        wrench_tcp=np.zeros(6),
+                        gripper_width=0.04,
+                        mode="test",
+                    )
+                )
+
+        thread = threading.Thread(target=states, daemon=True)
+        thread.start()
+        try:
+            ok = wait_until(lambda: len(chunks) >= 3 or service.poll() is not None, timeout=30)
+            assert ok and len(chunks) >= 3, service.stderr.read() if service.poll() is not None else "no chunks"
+        finally:
+            stop.set()
+            thread.join(2)
+            sub.undeclare()
+            pub.close()
+    for c in chunks:
+        np.testing.assert_array_equal(c.stiffness, np.tile(ablations.POSITION_K, (c.T, 1)))
+        assert not c.displacement.any()
+        assert c.policy == "scripted:erase"
+    assert service.poll() is None, service.stderr.read()
