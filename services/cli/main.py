@@ -1,4 +1,4 @@
-"""compvla: the umbrella command (topic monitor now; the whole stack and evaluation later)."""
+"""compvla: the umbrella command: topic monitor, the whole stack (up, run, demo) and evaluation (eval)."""
 
 from __future__ import annotations
 
@@ -50,8 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--gateway", default="http://127.0.0.1:8080", help="gateway URL")
     run.add_argument("--token", default=None, help="bearer token (default: $COMPVLA_GATEWAY_TOKEN)")
     run.add_argument("--max-duration", type=float, default=120.0, help="stop the task after this long (s)")
-    ev = sub.add_parser("eval", help="evaluate a policy on a sim task (issue 7: not available yet)")
-    ev.add_argument("--task", default="erase")
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate policies on the sim tasks in-process (lockstep): success table, JSON, profiles, plots",
+        description="Run episodes of a policy on a sim task with the controller's code in one process, in "
+        "lockstep at 1 kHz of sim time; print a table, and with --out write results.json, 10 Hz profiles and plots. "
+        "--table runs the paper's Table 1 grid (tasks x the policies given) and its two ablations.",
+    )
+    from services.cli.eval import add_arguments as add_eval_arguments
+
+    add_eval_arguments(ev)
 
     demo = sub.add_parser("demo", help="one erase episode end to end: compvla up, then compvla run (scripted policy)")
     demo.add_argument("--seconds", type=float, default=60.0, help="stop the task after this long")
@@ -70,8 +78,10 @@ def main(argv: list[str] | None = None) -> int:
         client = GatewayClient(args.gateway, args.token or token_from_env())
         return run_task(client, args.instruction, args.task, args.seed, args.max_duration, stop)
     if args.command == "eval":
-        print(f"compvla {args.command}: not available yet (tracked in issue 7); nothing was started.", file=sys.stderr)
-        return 2
+        from services.cli.eval import run_eval
+
+        args.argv = ["compvla", *(sys.argv[1:] if argv is None else argv)]
+        return run_eval(args)
     setup_logging("compvla", args.log_level, args.log_format)
     try:
         settings = settings_from_args(args)

@@ -1,0 +1,638 @@
+"""`compvla eval`: evaluate policies on the sim tasks, in-process and in lockstep (issue 7).
+
+    compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--out DIR] [--json]
+    compvla eval --table --policy scripted --policy compvla:CKPT --episodes 20 --out DIR
+
+One process, sim time only: the MuJoCo scene (services/sim/env.py `SimEnv`), the controller's
+`EdgeController` (GIC + scheduler + safety layer, the code `compvla-controller` runs) stepped
+by its `ControlLoop` in lockstep at 1 kHz of sim time through the in-process sim backend, and
+the policy backend (services/policy: `scripted`, `replay:DATASET`, `compvla:DIR`, `pi0:DIR`)
+called in the same process every chunk period (0.1 s of sim time) with an observation built
+from the sim (RobotState, the camera frames the policy needs, the task's instruction). A
+chunk is stamped with the sim time of its observation; inference takes no sim time (the
+latency the streaming service adds is not modelled here). An ablation
+(services/policy/ablations.py) rewrites the chunk's k and d as `compvla-policy serve --ablation` does.
+
+An episode ends when the sim decides it (success, the task's own failure, its time limit, the
+emulated FR3 safety stop), when the controller faults (its faults latch: nothing moves after),
+when a replayed demonstration is over, after `--max-seconds` of sim time, or on a policy error.
+Per episode: success, the task metric (erased fraction for erase), safety stop, the reason,
+peak TCP force (100 Hz), the largest torque step between two ticks, and a 10 Hz profile of
+force, stiffness and displacement (the references the law tracked, after the safety layer; k
+as the diagonal in the compliance frames, first axis along d; d in the TCP frame).
+
+Replayed demonstrations: evaluation episode i of a task replays the dataset's demonstration
+i mod N of that task in its own scene seed (services/policy/replay.py).
+
+`--table` runs every task for every policy given (the paper's Table 1, success rate; erase
+reports the erased fraction) and its two ablations (Table 2: erase with the CompVLA outputs,
+without the virtual displacement, as stiff position control; Table 3: pivot with variable
+vs fixed K). A policy that has no plan for a task (the scripted operator) shows n/a there.
+
+With `--out DIR`: results.json (every run and episode), profiles/*.csv (10 Hz, one per
+episode) and plots/*.png (success per method and task; force, stiffness and displacement of
+each run's first episode) when matplotlib is installed (`pip install matplotlib`, in the
+`dev` and `all` extras). With `--json` the last stdout line is one JSON object of the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CHUNK_PERIOD_TICKS = 100  # 0.1 s at 1 kHz: a new chunk every chunk step, as `compvla-policy serve`
+PEAK_EVERY_TICKS = 10  # peak force at 100 Hz, the rate of RobotState (what the gateway's peak sees)
+CONTACT_RICH = ("erase", "pivot", "cup_dispense")
+ERASE_ABLATIONS = ("none", "no_virtual", "position")
+PIVOT_ABLATIONS = ("none", "fixed_k")
+ABLATION_TITLES = {
+    "none": "CompVLA (none)",
+    "no_virtual": "w/o virtual (no_virtual)",
+    "position": "position control (position)",
+    "fixed_k": "fixed K (fixed_k)",
+}
+PROFILE_COLUMNS = (
+    ["t_s"]
+    + [f"{n}" for n in ("tx", "ty", "tz", "fx", "fy", "fz")]
+    + ["f_norm"]
+    + ["kR_1", "kR_2", "kR_3", "kp_1", "kp_2", "kp_3"]  # diagonal k in the compliance frames (axis 1 along d)
+    + [f"d_{a}" for a in ("rx", "ry", "rz", "x", "y", "z")]
+    + ["x", "y", "z", "metric"]
+)
+
+
+class EvalError(ValueError):
+    """A clear, user-facing reason the evaluation cannot run."""
+
+
+# --- results ----------------------------------------------------------------------------------
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    metric: float
+    safety_stop: bool
+    reason: str
+    peak_force_n: float
+    max_torque_step_nm: float
+    sim_s: float
+    wall_s: float
+    chunks: int
+    demonstration: int | None = None  # dataset episode_index of a replay
+    profile: list[list[float]] = field(default_factory=list, repr=False)  # rows of PROFILE_COLUMNS at 10 Hz
+
+    def record(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("profile")
+        return d
+
+
+@dataclass
+class RunResult:
+    task: str
+    policy: str
+    ablation: str
+    episodes: list[EpisodeResult] = field(default_factory=list)
+    unsupported: str = ""  # why the policy did not run this task (n/a)
+
+    @property
+    def n(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def success_rate(self) -> float:
+        return sum(e.success for e in self.episodes) / self.n if self.n else float("nan")
+
+    @property
+    def metric_mean(self) -> float:
+        """The erased fraction for erase, the success rate elsewhere (the paper's Table 1 figure)."""
+        if not self.n:
+            return float("nan")
+        if self.task == "erase":
+            return float(np.mean([e.metric for e in self.episodes]))
+        return self.success_rate
+
+    @property
+    def safety_stops(self) -> int:
+        return sum(e.safety_stop for e in self.episodes)
+
+    def summary(self) -> dict[str, Any]:
+        """The figures of `--json`: exactly these keys."""
+        return {
+            "task": self.task,
+            "policy": self.policy,
+            "ablation": self.ablation,
+            "episodes": self.n,
+            "success_rate": _num(self.success_rate),
+            "metric_mean": _num(self.metric_mean),
+            "safety_stops": self.safety_stops,
+        }
+
+    def record(self) -> dict[str, Any]:
+        reasons = Counter(e.reason for e in self.episodes if not e.success)
+        peaks = [e.peak_force_n for e in self.episodes]
+        return {
+            **self.summary(),
+            "unsupported": self.unsupported,
+            "failure_reasons": dict(reasons),
+            "peak_force_mean_n": _num(float(np.mean(peaks))) if peaks else None,
+            "peak_force_max_n": _num(float(np.max(peaks))) if peaks else None,
+            "max_torque_step_nm": _num(max((e.max_torque_step_nm for e in self.episodes), default=0.0)),
+            "per_episode": [e.record() for e in self.episodes],
+        }
+
+
+def _num(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), 4)
+
+
+# --- policies ---------------------------------------------------------------------------------
+
+POLICY_KINDS = ("scripted", "replay", "compvla", "pi0")
+
+
+def load_policy(spec: str, device: str | None = None):
+    """The policy backend of `spec`, or an EvalError saying what is wrong with it."""
+    kind, sep, path = spec.partition(":")
+    if kind not in POLICY_KINDS or (kind == "scripted") == bool(sep):
+        raise EvalError(
+            f"unknown policy spec {spec!r}: use scripted, replay:DATASET_DIR, compvla:CHECKPOINT_DIR "
+            "or pi0:CHECKPOINT_DIR"
+        )
+    if kind != "scripted":
+        if not path:
+            raise EvalError(f"policy spec {spec!r}: give the directory, {kind}:DIR")
+        if not Path(path).is_dir():
+            what = "dataset" if kind == "replay" else "checkpoint"
+            raise EvalError(f"policy {spec}: no such {what} directory {path!r}")
+    from services.policy.serve import load_backend
+
+    try:
+        return load_backend(spec, device)
+    except ImportError as exc:
+        raise EvalError(f"policy {spec} needs the policy stack (pip install 'compvla[policy]'): {exc}") from exc
+    except ValueError as exc:
+        raise EvalError(str(exc)) from exc
+
+
+# --- one episode ------------------------------------------------------------------------------
+
+
+class EpisodeRunner:
+    """Runs episodes of one policy backend; the EdgeController (and its kinematics) is built once."""
+
+    def __init__(self, backend, spec: str, *, max_seconds: float | None = None) -> None:
+        from services.controller.core import EdgeController
+
+        self.backend, self.spec = backend, spec
+        self.max_seconds = max_seconds
+        self.controller = EdgeController()
+
+    def run(
+        self,
+        task: str,
+        seed: int,
+        ablation: str = "none",
+        *,
+        episode: int = 0,
+        on_tick=None,
+    ) -> EpisodeResult:
+        """One episode; `on_tick(env, loop, out)` is called after every tick (recording helpers)."""
+        from services.controller.backends import SimInprocBackend
+        from services.controller.loop import ControlLoop
+        from services.policy import ablations
+        from services.policy.serve import Observation
+        from services.sim.env import SimEnv
+        from shared import chunks
+
+        backend, ctrl = self.backend, self.controller
+        demo = backend.select(episode, task) if hasattr(backend, "select") else None
+        demo_index = None
+        if demo is not None:
+            demo_index = demo.index
+            if demo.seed is not None:
+                seed = demo.seed
+        env = SimEnv(task, seed, cameras=tuple(backend.cameras))
+        t_wall = time.perf_counter()
+        try:
+            ctrl.restart()
+            loop = ControlLoop(SimInprocBackend(env=env), ctrl, clock="lockstep")
+            instruction = env.task.instruction
+            backend.start_episode(task, instruction)
+            limit = min(env.task.time_limit_s, self.max_seconds or math.inf)
+            exhausted = getattr(backend, "exhausted", None)
+            reason, seq, peak, max_step = "", 0, 0.0, 0.0
+            prev_tau = np.zeros(7)
+            profile: list[list[float]] = []
+            while env.task.outcome.state == "running":
+                if ctrl.safety.faults:
+                    reason = f"controller fault: {ctrl.safety.faults[0]}"
+                    break
+                if env.time_s >= limit - 1e-9:
+                    reason = f"timeout: eval limit {limit:g} s"
+                    break
+                if loop.ticks % CHUNK_PERIOD_TICKS == 0:
+                    state = env.state()
+                    if exhausted is not None and exhausted(state.stamp_ns):
+                        reason = "replay ended: the demonstration is over"
+                        break
+                    images = {cam: env.render(cam).data for cam in backend.cameras}
+                    obs = Observation(state, images, instruction, task, 0.0)
+                    try:
+                        out = ablations.apply(ablation, backend.infer(obs))
+                        chunk = chunks.from_twists(
+                            np.asarray(out["start"], dtype=float),
+                            out["twists"],
+                            float(out["dt"]),
+                            seq=seq,
+                            stamp_ns=state.stamp_ns,
+                            obs_stamp_ns=state.stamp_ns,
+                            task_id=f"eval-{episode}",
+                            policy=backend.policy_name(),
+                            gripper=out["gripper"],
+                            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
+                            displacement=out["displacement"],
+                        )
+                    except Exception as exc:  # a policy error ends this episode, not the evaluation
+                        reason = f"policy error: {type(exc).__name__}: {str(exc)[:300]}"
+                        break
+                    seq += 1
+                    loop.offer_chunk(chunk)
+                out_tick = loop.tick()
+                step = float(np.abs(out_tick.tau - prev_tau).max())
+                if step > max_step:
+                    max_step = step
+                prev_tau = out_tick.tau
+                if loop.ticks % PEAK_EVERY_TICKS == 0:
+                    w = env.robot.wrench_tcp()
+                    f = math.sqrt(float(w[3] ** 2 + w[4] ** 2 + w[5] ** 2))
+                    peak = max(peak, f)
+                    if loop.ticks % CHUNK_PERIOD_TICKS == 0:
+                        profile.append(_profile_row(env, out_tick, w, f))
+                if on_tick is not None:
+                    on_tick(env, loop, out_tick)
+            o = env.task.outcome
+            if o.state != "running":
+                reason = o.reason or o.state
+            success = o.state == "succeeded"
+            return EpisodeResult(
+                episode=episode,
+                seed=int(seed),
+                success=success,
+                metric=float(o.metric),
+                safety_stop=bool(env.robot.reflex) or reason.startswith("safety_stop"),
+                reason=reason,
+                peak_force_n=round(peak, 3),
+                max_torque_step_nm=round(max_step, 4),
+                sim_s=round(env.time_s, 3),
+                wall_s=round(time.perf_counter() - t_wall, 3),
+                chunks=seq,
+                demonstration=demo_index,
+                profile=profile,
+            )
+        finally:
+            env.close()
+
+
+def _profile_row(env, out, wrench: np.ndarray, f_norm: float) -> list[float]:
+    ref = out.reference
+    nan6 = [math.nan] * 6
+    k = ref.stiffness.tolist() if ref is not None else nan6
+    d = ref.displacement.tolist() if ref is not None else nan6
+    p = env.robot.tcp_pose()[:3, 3]
+    return [env.time_s, *wrench.tolist(), f_norm, *k, *d, *p.tolist(), float(env.task.outcome.metric)]
+
+
+# --- runs, tables -----------------------------------------------------------------------------
+
+
+def run_policy(
+    runner: EpisodeRunner, task: str, ablation: str, episodes: int, seed: int, *, progress=None
+) -> RunResult:
+    progress = progress or sys.stderr
+    run = RunResult(task, runner.spec, ablation)
+    reason = runner.backend.check_task(task)
+    if reason:
+        run.unsupported = reason
+        print(f"[{runner.spec} {task} {ablation}] n/a: {reason}", file=progress, flush=True)
+        return run
+    for i in range(episodes):
+        ep = runner.run(task, seed + i, ablation, episode=i)
+        run.episodes.append(ep)
+        outcome = "succeeded" if ep.success else "failed"
+        demo = f" demo {ep.demonstration}" if ep.demonstration is not None else ""
+        print(
+            f"[{runner.spec} {task} {ablation}] episode {i + 1}/{episodes} seed {ep.seed}{demo}: {outcome}, "
+            f"metric {ep.metric:.2f}, peak force {ep.peak_force_n:.1f} N, {ep.sim_s:.1f} s sim in "
+            f"{ep.wall_s:.1f} s ({ep.reason})",
+            file=progress,
+            flush=True,
+        )
+    return run
+
+
+def _cell(run: RunResult | None, figure: str = "metric_mean") -> str:
+    if run is None or run.unsupported:
+        return "n/a"
+    value = getattr(run, figure)
+    return f"{100 * value:.1f}%" if math.isfinite(value) else "-"
+
+
+def format_run(run: RunResult) -> str:
+    if run.unsupported:
+        return f"{run.policy} on {run.task} ({run.ablation}): n/a: {run.unsupported}"
+    lines = [
+        f"policy {run.policy}, task {run.task}, ablation {run.ablation}: {run.n} episode(s)",
+        f"{'ep':>3} {'seed':>5} {'outcome':<10} {'metric':>6} {'peak F':>8} {'sim s':>6}  reason",
+    ]
+    for e in run.episodes:
+        outcome = "succeeded" if e.success else ("stopped" if e.safety_stop else "failed")
+        lines.append(
+            f"{e.episode:>3} {e.seed:>5} {outcome:<10} {e.metric:>6.2f} {e.peak_force_n:>6.1f} N {e.sim_s:>6.1f}  "
+            f"{e.reason}"
+        )
+    metric = "erased fraction" if run.task == "erase" else "metric"
+    lines.append(
+        f"success {100 * run.success_rate:.1f}% ({sum(e.success for e in run.episodes)}/{run.n}), "
+        f"{metric} {run.metric_mean:.3f}, safety stops {run.safety_stops}"
+    )
+    return "\n".join(lines)
+
+
+def _table(title: str, header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+
+    def fmt(row: list[str]) -> str:
+        cells = zip(row, widths, strict=True)
+        return " | ".join(str(c).ljust(w) if i == 0 else str(c).rjust(w) for i, (c, w) in enumerate(cells))
+
+    sep = "-+-".join("-" * w for w in widths)
+    return "\n".join([title, fmt(header), sep, *(fmt(r) for r in rows)])
+
+
+def format_tables(runs: dict[tuple[str, str, str], RunResult], policies: list[str], tasks: list[str]) -> str:
+    parts = []
+    rows = []
+    for p in policies:
+        row = [p] + [_cell(runs.get((p, t, "none"))) for t in tasks if t in CONTACT_RICH]
+        vals = [runs.get((p, t, "none")) for t in CONTACT_RICH if t in tasks]
+        ok = [r.metric_mean for r in vals if r is not None and not r.unsupported]
+        row.append(f"{100 * float(np.mean(ok)):.1f}%" if ok and len(ok) == len(vals) else "n/a")
+        row += [_cell(runs.get((p, t, "none"))) for t in tasks if t not in CONTACT_RICH]
+        rows.append(row)
+    header = (
+        ["method"] + [t for t in tasks if t in CONTACT_RICH] + ["average"] + [t for t in tasks if t not in CONTACT_RICH]
+    )
+    parts.append(
+        _table(
+            "Table 1: success rate per task (erase: erased fraction); average over the contact-rich tasks", header, rows
+        )
+    )
+    if "erase" in tasks:
+        rows = [[p] + [_cell(runs.get((p, "erase", a))) for a in ERASE_ABLATIONS] for p in policies]
+        parts.append(
+            _table(
+                "Table 2: erase, components of the compliance expert (erased fraction)",
+                ["method"] + [ABLATION_TITLES[a] for a in ERASE_ABLATIONS],
+                rows,
+            )
+        )
+    if "pivot" in tasks:
+        rows = [[p] + [_cell(runs.get((p, "pivot", a))) for a in PIVOT_ABLATIONS] for p in policies]
+        parts.append(
+            _table(
+                "Table 3: pivot, variable vs fixed stiffness (success rate)",
+                ["method"] + ["variable K (none)", ABLATION_TITLES["fixed_k"]],
+                rows,
+            )
+        )
+    notes = sorted({f"n/a {r.policy} on {r.task}: {r.unsupported}" for r in runs.values() if r.unsupported})
+    if notes:
+        parts.append("\n".join(notes))
+    return "\n\n".join(parts)
+
+
+def table_plan(tasks: list[str]) -> list[tuple[str, str]]:
+    """(task, ablation) cells of --table: every task without ablation, then Table 2 and 3's."""
+    cells = [(t, "none") for t in tasks]
+    if "erase" in tasks:
+        cells += [("erase", a) for a in ERASE_ABLATIONS if a != "none"]
+    if "pivot" in tasks:
+        cells += [("pivot", a) for a in PIVOT_ABLATIONS if a != "none"]
+    return cells
+
+
+# --- outputs ----------------------------------------------------------------------------------
+
+
+def _slug(spec: str) -> str:
+    kind, _, path = spec.partition(":")
+    name = Path(path.rstrip("/")).name if path else ""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in (f"{kind}_{name}" if name else kind))
+
+
+def write_outputs(out: Path, runs: list[RunResult], meta: dict[str, Any], progress=None) -> list[Path]:
+    """results.json, profiles/*.csv and (with matplotlib) plots/*.png under `out`; returns the files."""
+    progress = progress or sys.stderr
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    results = {**meta, "runs": [r.record() for r in runs], "profile_columns": PROFILE_COLUMNS}
+    path = out / "results.json"
+    path.write_text(json.dumps(results, indent=2) + "\n")
+    written.append(path)
+    prof = out / "profiles"
+    for r in runs:
+        for e in r.episodes:
+            prof.mkdir(exist_ok=True)
+            p = prof / f"{_slug(r.policy)}_{r.task}_{r.ablation}_ep{e.episode:03d}.csv"
+            rows = [",".join(PROFILE_COLUMNS)] + [",".join(f"{v:.6g}" for v in row) for row in e.profile]
+            p.write_text("\n".join(rows) + "\n")
+            written.append(p)
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print(
+            "compvla eval: matplotlib is not installed: no plots written (pip install matplotlib, "
+            "or the compvla[dev] extra); results.json and profiles/ are complete",
+            file=progress,
+        )
+        return written
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    written.append(_plot_success(plt, plots / "success.png", runs))
+    for r in runs:
+        if r.episodes:
+            written.append(_plot_profile(plt, plots / f"profile_{_slug(r.policy)}_{r.task}_{r.ablation}_ep000.png", r))
+    return written
+
+
+def _plot_success(plt, path: Path, runs: list[RunResult]) -> Path:
+    ran = [r for r in runs if not r.unsupported and r.n]
+    groups = list(dict.fromkeys((r.task, r.ablation) for r in ran))
+    policies = list(dict.fromkeys(r.policy for r in ran))
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(groups) + 1.5), 3.6))
+    width = 0.8 / max(1, len(policies))
+    for j, p in enumerate(policies):
+        xs, ys = [], []
+        for i, (t, a) in enumerate(groups):
+            r = next((r for r in ran if (r.policy, r.task, r.ablation) == (p, t, a)), None)
+            if r is not None:
+                xs.append(i + (j - (len(policies) - 1) / 2) * width)
+                ys.append(100 * r.metric_mean)
+        ax.bar(xs, ys, width=width, label=p)
+    ax.set_xticks(range(len(groups)))
+    ax.set_xticklabels([t if a == "none" else f"{t}\n{a}" for t, a in groups])
+    ax.set_ylabel("success % (erase: erased fraction)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title("success per method and task")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _plot_profile(plt, path: Path, run: RunResult) -> Path:
+    e = run.episodes[0]
+    a = np.array(e.profile, dtype=float).reshape(-1, len(PROFILE_COLUMNS))
+    col = {c: i for i, c in enumerate(PROFILE_COLUMNS)}
+    t = a[:, col["t_s"]]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for c in ("fx", "fy", "fz", "f_norm"):
+        axes[0].plot(t, a[:, col[c]], label=c)
+    axes[0].set_ylabel("TCP force [N]")
+    for c in ("kp_1", "kp_2", "kp_3"):
+        axes[1].plot(t, a[:, col[c]], label=c + " [N/m]" + (" (along d)" if c == "kp_1" else ""))
+    ax_r = axes[1].twinx()
+    for c in ("kR_1", "kR_2", "kR_3"):
+        ax_r.plot(t, a[:, col[c]], ":", label=c + " [Nm/rad]")
+    axes[1].set_ylabel("stiffness k_p [N/m]")
+    ax_r.set_ylabel("k_R [Nm/rad] (dotted)")
+    ax_r.legend(fontsize=7, loc="upper right")
+    for c in ("d_x", "d_y", "d_z"):
+        axes[2].plot(t, 100 * a[:, col[c]], label=c + " [cm]")
+    axes[2].set_ylabel("displacement d_p [cm]")
+    axes[2].set_xlabel("sim time [s]")
+    for ax in axes:
+        ax.legend(fontsize=7, loc="upper left")
+        ax.grid(alpha=0.3)
+    outcome = "succeeded" if e.success else f"failed: {e.reason}"
+    fig.suptitle(f"{run.policy} {run.task} ({run.ablation}), episode 0 seed {e.seed}: {outcome}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# --- the command ------------------------------------------------------------------------------
+
+
+def add_arguments(ev) -> None:
+    from services.policy.ablations import ABLATIONS
+
+    ev.add_argument("--task", default=None, help="sim task (erase, pivot, cup_dispense, pick_place)")
+    ev.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="scripted (default), replay:DATASET_DIR, compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR "
+        "(repeat it with --table)",
+    )
+    ev.add_argument("--episodes", type=int, default=10, metavar="N", help="episodes per task and method (default 10)")
+    ev.add_argument("--seed", type=int, default=0, metavar="S", help="episode i runs scene seed S + i (default 0)")
+    ev.add_argument("--ablation", choices=ABLATIONS, default="none", help="serve-time ablation (paper Sec. 5.3)")
+    ev.add_argument("--table", action="store_true", help="run the paper's Table 1 grid and its two ablations")
+    ev.add_argument("--out", metavar="DIR", default=None, help="write results.json, profiles/ and plots/ here")
+    ev.add_argument("--json", action="store_true", help="print one JSON object of the figures as the last line")
+    ev.add_argument(
+        "--max-seconds",
+        type=float,
+        default=None,
+        metavar="S",
+        help="end an episode after S s of sim time (default: the task's own time limit)",
+    )
+    ev.add_argument("--device", default=None, help="torch device for model policies (default: cuda when present)")
+
+
+def run_eval(args, out=None, progress=None) -> int:
+    """`compvla eval` with parsed `args`; tables to `out` (stdout), progress to `progress` (stderr)."""
+    from services.sim.tasks import TASKS
+
+    out, progress = out or sys.stdout, progress or sys.stderr
+
+    try:
+        policies = args.policy or ["scripted"]
+        if args.episodes < 1:
+            raise EvalError(f"--episodes must be at least 1, got {args.episodes}")
+        if args.max_seconds is not None and not args.max_seconds > 0:
+            raise EvalError(f"--max-seconds must be positive, got {args.max_seconds}")
+        if args.table:
+            if args.ablation != "none":
+                raise EvalError("--table runs its own ablations (Tables 2 and 3): leave out --ablation")
+            tasks = [args.task] if args.task else list(TASKS)
+        else:
+            if not args.task:
+                raise EvalError("give --task TASK (or --table for the whole grid)")
+            if len(policies) != 1:
+                raise EvalError("give one --policy for a single run (several only with --table)")
+            tasks = [args.task]
+        for t in tasks:
+            if t not in TASKS:
+                raise EvalError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+        runners = {}
+        for spec in policies:
+            backend = load_policy(spec, args.device)
+            backend.warmup()
+            if not args.table:
+                reason = backend.check_task(args.task)
+                if reason:
+                    raise EvalError(f"policy {spec} cannot run task {args.task!r}: {reason}")
+            runners[spec] = EpisodeRunner(backend, spec, max_seconds=args.max_seconds)
+    except EvalError as exc:
+        print(f"compvla eval: {exc}", file=progress)
+        return 2
+    cells = table_plan(tasks) if args.table else [(args.task, args.ablation)]
+    t0 = time.perf_counter()
+    runs: dict[tuple[str, str, str], RunResult] = {}
+    for spec, runner in runners.items():
+        for task, ablation in cells:
+            runs[(spec, task, ablation)] = run_policy(
+                runner, task, ablation, args.episodes, args.seed, progress=progress
+            )
+    ordered = list(runs.values())
+    if args.table:
+        print(format_tables(runs, policies, tasks), file=out)
+    else:
+        print(format_run(ordered[0]), file=out)
+    if args.out:
+        meta = {
+            "command": getattr(args, "argv", None),
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "max_seconds": args.max_seconds,
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        files = write_outputs(Path(args.out), ordered, meta, progress=progress)
+        print(f"wrote {len(files)} file(s) under {args.out}", file=progress)
+    if args.json:
+        if args.table:
+            print(json.dumps({"table": [r.summary() for r in ordered]}), file=out)
+        else:
+            print(json.dumps(ordered[0].summary()), file=out)
+    return 0

@@ -1,0 +1,236 @@
+"""`replay:DATASET`: replay converted demonstrations as MotionChunks (the ablations' and the eval's
+reference policy, no model).
+
+The dataset is a LeRobot dataset in the `shared.dataset` layout (what `compvla-recorder convert`
+writes). Per episode the backend takes the 10 Hz reference trajectory of the demonstration:
+the TCP poses of ``observation.state``, the gripper width and the compliance labels k and d of
+``action`` (`shared.dataset.unpack_action`). A chunk is that trajectory sampled at the
+observation time plus i dt, time-indexed from the episode's first observation (like the
+scripted operator: an absolute reference, so tracking lag does not accumulate); poses between
+frames are interpolated along the screw between them, k and d linearly. After the last frame
+it holds the last pose, k and d.
+
+Which demonstration: `select(i, task)` picks the task's demonstration i mod N (N: those of the
+task; all of them when the metadata names no task) for the i-th evaluation episode and returns
+it with its scene (the ``seed`` and ``task`` of `shared.dataset.EPISODES_META`), so the sim is
+reset to the scene the demonstration was recorded in. Served over zenoh (`compvla-policy serve
+--policy replay:DIR`), each started episode takes the next demonstration of its task; start
+the task with that demonstration's seed (`compvla-policy serve` logs it).
+
+Reads the parquet files with pyarrow (no torch): data/**/*.parquet, the columns
+``episode_index``, ``frame_index``, ``observation.state`` and ``action``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shared import chunks, se3
+from shared.dataset import (
+    ACTION_DIM,
+    ACTION_KEY,
+    DT,
+    FPS,
+    STATE_DIM,
+    STATE_KEY,
+    pose_from_state,
+    read_episodes_meta,
+    unpack_action,
+)
+
+log = logging.getLogger("compvla.policy")
+HORIZON = 25
+SETTLE_S = 1.0  # after the last frame, `exhausted` waits this long (the last pose is held)
+
+
+@dataclass
+class Demonstration:
+    index: int  # episode_index in the dataset
+    task: str  # sim task name ("" when the metadata does not say)
+    seed: int | None  # scene seed of the recording
+    poses: np.ndarray  # (N, 4, 4) TCP poses at FPS
+    gripper: np.ndarray  # (N,) commanded gripper width of each step's pose
+    stiffness: np.ndarray  # (N, 6)
+    displacement: np.ndarray  # (N, 6)
+
+    @property
+    def duration_s(self) -> float:
+        return (len(self.poses) - 1) * DT
+
+    def _at(self, t: float) -> tuple[int, float]:
+        """Frame index i and fraction s of time t: between frame i and i + 1 (clamped to the ends)."""
+        x = min(max(t / DT, 0.0), len(self.poses) - 1.0)
+        i = min(int(x), len(self.poses) - 2) if len(self.poses) > 1 else 0
+        return i, x - i
+
+    def pose(self, t: float) -> np.ndarray:
+        if len(self.poses) == 1:
+            return self.poses[0].copy()
+        i, s = self._at(t)
+        return se3.interpolate_pose(self.poses[i], self.poses[i + 1], s)
+
+    def values(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(k, d, gripper) at t, linear between frames."""
+        if len(self.poses) == 1:
+            return self.stiffness[0], self.displacement[0], float(self.gripper[0])
+        i, s = self._at(t)
+        lerp = lambda a: (1.0 - s) * a[i] + s * a[i + 1]  # noqa: E731
+        return lerp(self.stiffness), lerp(self.displacement), float(lerp(self.gripper))
+
+
+def _read_frames(root: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """episode_index -> (states (N, 13), actions (N, 26)) in frame order."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError as exc:  # pragma: no cover - pyarrow comes with lerobot[dataset]
+        raise ValueError(f"replay:{root}: reading a dataset needs pyarrow (pip install 'compvla[policy]')") from exc
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise ValueError(f"replay:{root}: no data/**/*.parquet files: not a converted LeRobot dataset")
+    columns = ["episode_index", "frame_index", STATE_KEY, ACTION_KEY]
+    per_episode: dict[int, list] = {}
+    for f in files:
+        table = pq.read_table(f)
+        missing = [c for c in columns if c not in table.column_names]
+        if missing:
+            raise ValueError(f"replay:{root}: {f.relative_to(root)} has no column(s) {missing} (shared/dataset.py)")
+        ep = table.column("episode_index").to_numpy()
+        fr = table.column("frame_index").to_numpy()
+        states = np.stack(table.column(STATE_KEY).to_numpy(zero_copy_only=False)).astype(float)
+        actions = np.stack(table.column(ACTION_KEY).to_numpy(zero_copy_only=False)).astype(float)
+        if states.shape[1:] != (STATE_DIM,) or actions.shape[1:] != (ACTION_DIM,):
+            raise ValueError(
+                f"replay:{root}: {STATE_KEY} {states.shape[1:]} / {ACTION_KEY} {actions.shape[1:]}, expected "
+                f"({STATE_DIM},) / ({ACTION_DIM},) as in shared/dataset.py"
+            )
+        for e in np.unique(ep):
+            m = ep == e
+            per_episode.setdefault(int(e), []).append((fr[m], states[m], actions[m]))
+    out = {}
+    for e, parts in per_episode.items():
+        fr = np.concatenate([p[0] for p in parts])
+        order = np.argsort(fr, kind="stable")
+        out[e] = (np.concatenate([p[1] for p in parts])[order], np.concatenate([p[2] for p in parts])[order])
+    return out
+
+
+def load_demonstrations(path: str | Path) -> list[Demonstration]:
+    """Every episode of the dataset at `path`, in episode order (a clear ValueError when it is not one)."""
+    root = Path(path)
+    if not root.is_dir():
+        raise ValueError(f"replay:{path}: no such dataset directory")
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        raise ValueError(f"replay:{path}: no meta/info.json: not a LeRobot dataset")
+    fps = json.loads(info_path.read_text()).get("fps")
+    if fps != FPS:
+        raise ValueError(f"replay:{path}: recorded at {fps} fps; the replay expects {FPS} (shared/dataset.py)")
+    meta = {int(m["episode_index"]): m for m in read_episodes_meta(root) if "episode_index" in m}
+    demos = []
+    for e, (states, actions) in sorted(_read_frames(root).items()):
+        poses, _ = pose_from_state(states)
+        a = unpack_action(actions)
+        # action t holds the gripper of step t + 1; the pose of frame t goes with the gripper of frame t
+        gripper = np.concatenate([states[:1, 12], a["gripper"][:-1]])
+        m = meta.get(e, {})
+        seed = m.get("seed")
+        demos.append(
+            Demonstration(
+                e,
+                str(m.get("task", "")),
+                None if seed is None else int(seed),
+                poses,
+                gripper,
+                a["stiffness"],
+                a["displacement"],
+            )
+        )
+    if not demos:
+        raise ValueError(f"replay:{path}: the dataset has no episodes")
+    return demos
+
+
+class ReplayBackend:
+    """The serve backend of `--policy replay:DATASET` (the interface of ScriptedBackend)."""
+
+    device = "cpu"
+    cameras: tuple[str, ...] = ()  # the demonstration is the plan: no images needed
+    needs_instruction = False
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.demos = load_demonstrations(path)
+        self.name = "replay"
+        self._task = ""
+        self._selected: int | None = None
+        self._next: dict[str, int] = {}  # task -> how many episodes of it were started (serve mode)
+        self.demo: Demonstration | None = None
+        self._t0_ns: int | None = None
+
+    # -- choosing the demonstration ----------------------------------------------------------
+    def _of_task(self, task: str) -> list[Demonstration]:
+        return [d for d in self.demos if not d.task or not task or d.task == task]
+
+    def select(self, episode: int, task: str = "") -> Demonstration:
+        """The demonstration the `episode`-th evaluation episode of `task` replays (its demonstration
+        number `episode` mod N, N those of the task), taken by the next `start_episode`; reset the
+        sim to its `seed`."""
+        candidates = self._of_task(task) or self.demos
+        self._selected = self.demos.index(candidates[episode % len(candidates)])
+        return self.demos[self._selected]
+
+    # -- the backend interface ---------------------------------------------------------------
+    def check_task(self, task: str) -> str | None:
+        if not self._of_task(task):
+            have = ", ".join(sorted({d.task for d in self.demos})) or "(none)"
+            return f"replay:{self.path} has no demonstration of task {task or '(none)'!r} (it has: {have})"
+        return None
+
+    def start_episode(self, task: str, instruction: str) -> None:
+        if self._selected is not None:
+            self.demo, self._selected = self.demos[self._selected], None
+        else:
+            candidates = self._of_task(task) or self.demos
+            n = self._next.get(task, 0)
+            self._next[task] = n + 1
+            self.demo = candidates[n % len(candidates)]
+            log.info(
+                "replaying",
+                extra={"episode_index": self.demo.index, "task": self.demo.task, "seed": self.demo.seed},
+            )
+        self._task, self._t0_ns = task, None
+
+    def warmup(self) -> None:
+        return None
+
+    def policy_name(self) -> str:
+        return f"replay:{self.path.name}" + (f"/{self.demo.index}" if self.demo is not None else "")
+
+    def exhausted(self, t_ns: int) -> bool:
+        """True once the demonstration is over (plus SETTLE_S): nothing more will happen."""
+        if self.demo is None or self._t0_ns is None:
+            return False
+        return (t_ns - self._t0_ns) / 1e9 > self.demo.duration_s + SETTLE_S
+
+    def infer(self, obs) -> dict[str, np.ndarray]:
+        if self.demo is None:
+            self.start_episode(obs.task, obs.instruction)
+        if self._t0_ns is None:
+            self._t0_ns = obs.state.stamp_ns
+        t = (obs.state.stamp_ns - self._t0_ns) / 1e9
+        demo = self.demo
+        knots = [demo.pose(t + i * DT) for i in range(HORIZON + 1)]
+        values = [demo.values(t + i * DT) for i in range(1, HORIZON + 1)]
+        return {
+            "start": knots[0],
+            "twists": chunks.twists_through(knots, DT),
+            "gripper": np.array([v[2] for v in values]),
+            "stiffness": np.stack([v[0] for v in values]),
+            "displacement": np.stack([v[1] for v in values]),
+            "dt": DT,
+        }

@@ -1,0 +1,188 @@
+"""`compvla eval` (issue 7, item 4): the in-process lockstep evaluation, its JSON figures, outputs
+and errors; the replay policy on recorded demonstrations; the ablation `position` against the
+demonstrations' own compliance on erase."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+
+import numpy as np
+import pytest
+from compvla_test_support import script
+
+from services.cli.main import main
+from services.policy.ablations import POSITION_K
+from services.policy.scripted import SCRIPTS
+from shared.dataset import DT
+
+FIGURES = {"task", "policy", "ablation", "episodes", "success_rate", "metric_mean", "safety_stops"}
+
+
+def run_json(capsys, *args: str) -> tuple[int, dict, str]:
+    rc = main(["eval", *args, "--json"])
+    captured = capsys.readouterr()
+    lines = captured.out.strip().splitlines()
+    return rc, json.loads(lines[-1]) if rc == 0 else {}, captured.out + captured.err
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Two scripted erase episodes (seeds 3 and 4) recorded at 10 Hz with labels, as a LeRobot dataset."""
+    from eval_dataset_support import scripted_demonstrations
+
+    return scripted_demonstrations(tmp_path_factory.mktemp("replay") / "erase_demos", "erase", seeds=(3, 4))
+
+
+@pytest.mark.parametrize("task", sorted(SCRIPTS))
+def test_scripted_policy_succeeds_on_most_seeds(task, capsys):
+    rc, fig, text = run_json(capsys, "--task", task, "--policy", "scripted", "--episodes", "3", "--seed", "0")
+    assert rc == 0, text
+    assert set(fig) == FIGURES, fig
+    assert fig["task"] == task and fig["policy"] == "scripted" and fig["ablation"] == "none"
+    assert fig["episodes"] == 3
+    assert fig["success_rate"] >= 2 / 3, text
+    assert fig["safety_stops"] == 0, text
+    if task != "erase":
+        assert fig["metric_mean"] == fig["success_rate"]
+    assert "success" in text and "episode 3/3 seed 2" in text  # the table and the per-episode progress
+
+
+def test_replay_reproduces_the_demonstrations_and_position_control_does_markedly_worse(demos, tmp_path, capsys):
+    figs, results = {}, {}
+    for ablation in ("none", "position"):
+        out = tmp_path / ablation
+        # --seed is overridden by the demonstrations' own scene seeds (3 and 4)
+        args = ["--task", "erase", "--policy", f"replay:{demos}", "--episodes", "2", "--seed", "100"]
+        rc, figs[ablation], text = run_json(capsys, *args, "--ablation", ablation, "--out", str(out))
+        assert rc == 0, text
+        assert set(figs[ablation]) == FIGURES and figs[ablation]["ablation"] == ablation
+        results[ablation] = json.loads((out / "results.json").read_text())
+    none, position = figs["none"], figs["position"]
+    print("replay erase none:", none, "position:", position)
+    assert none["metric_mean"] >= 0.8, results["none"]
+    assert position["metric_mean"] <= none["metric_mean"] - 0.4, (none, position)
+    assert position["success_rate"] < none["success_rate"]
+
+    (run,) = results["position"]["runs"]
+    episodes = run["per_episode"]
+    assert [e["seed"] for e in episodes] == [3, 4] and [e["demonstration"] for e in episodes] == [0, 1]
+    # Stiff tracking stays stable: no controller fault, no safety stop, no torque step above the FCI's 1 Nm/ms.
+    assert not any(e["reason"].startswith("controller fault") for e in episodes), episodes
+    assert run["safety_stops"] == 0 and run["max_torque_step_nm"] <= 1.0 + 1e-9
+
+    # 10 Hz profiles: the position run tracked k at the FR3 limits with d = 0 once the filter settled.
+    with open(tmp_path / "position" / "profiles" / f"replay_{demos.name}_erase_position_ep000.csv") as f:
+        rows = list(csv.DictReader(f))
+    t = np.array([float(r["t_s"]) for r in rows])
+    assert np.allclose(np.diff(t), DT, atol=2e-3) and len(rows) >= 40
+    late = rows[5:]
+    assert all(float(r["kp_1"]) == pytest.approx(POSITION_K[3]) for r in late)
+    assert all(float(r["d_z"]) == 0.0 for r in late)
+    with open(tmp_path / "none" / "profiles" / f"replay_{demos.name}_erase_none_ep000.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert max(float(r["d_z"]) for r in rows) > 0.005  # the demonstrations' labels press into the board
+    assert min(float(r["kp_1"]) for r in rows) < 450.0  # and soften along the contact (axis 1 along d)
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return
+    plots = tmp_path / "position" / "plots"
+    assert (plots / "success.png").stat().st_size > 1000
+    assert (plots / f"profile_replay_{demos.name}_erase_position_ep000.png").stat().st_size > 1000
+
+
+def test_replay_backend_chunks_follow_the_demonstration(demos):
+    from services.policy.replay import HORIZON, ReplayBackend
+    from services.policy.serve import Observation
+    from shared import se3
+    from shared.messages import RobotState
+
+    backend = ReplayBackend(demos)
+    assert [d.seed for d in backend.demos] == [3, 4] and {d.task for d in backend.demos} == {"erase"}
+    assert "no demonstration of task 'pivot'" in backend.check_task("pivot")
+    assert backend.check_task("erase") is None
+    demo = backend.select(3, "erase")  # the 4th evaluation episode replays demonstration 3 mod 2
+    assert demo.index == 1 and demo.seed == 4
+    backend.start_episode("erase", "")
+
+    def obs(t_s: float) -> Observation:
+        state = RobotState(
+            stamp_ns=10**12 + int(round(t_s * 1e9)),
+            q=np.zeros(7),
+            dq=np.zeros(7),
+            tau_measured=np.zeros(7),
+            tcp_pose=[0.5, 0, 0.2, 1, 0, 0, 0],  # ignored: the reference is the demonstration's
+            tcp_twist=np.zeros(6),
+            wrench_tcp=np.zeros(6),
+            gripper_width=0.04,
+            mode="test",
+        )
+        return Observation(state, {}, "", "erase", 0.0)
+
+    first = backend.infer(obs(0.0))
+    np.testing.assert_allclose(first["start"], demo.poses[0], atol=1e-9)
+    later = backend.infer(obs(2.0))  # frame 20; step i of the chunk belongs to frame 21 + i
+    np.testing.assert_allclose(later["start"], demo.poses[20], atol=1e-9)
+    assert later["twists"].shape == (HORIZON, 6) and later["stiffness"].shape == (HORIZON, 6)
+    np.testing.assert_allclose(later["stiffness"][0], demo.stiffness[21], atol=1e-6)
+    np.testing.assert_allclose(later["displacement"][4], demo.displacement[25], atol=1e-6)
+    poses = se3.integrate_body_twists(later["start"], later["twists"], later["dt"])
+    np.testing.assert_allclose(poses[9], demo.poses[30], atol=1e-6)
+    assert not backend.exhausted(10**12 + int(demo.duration_s * 1e9))
+    assert backend.exhausted(10**12 + int((demo.duration_s + 1.5) * 1e9))
+    end = backend.infer(obs(demo.duration_s + 5.0))  # past the end: hold the last pose
+    np.testing.assert_allclose(end["twists"], 0.0, atol=1e-9)
+
+
+def test_table_runs_the_grid_and_both_ablations(capsys):
+    rc = main(["eval", "--table", "--policy", "scripted", "--episodes", "1", "--max-seconds", "8", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.out + captured.err
+    out = captured.out
+    for title in ("Table 1", "Table 2: erase", "Table 3: pivot", "position control (position)", "fixed K (fixed_k)"):
+        assert title in out, out
+    table = json.loads(out.strip().splitlines()[-1])["table"]
+    cells = {(c["task"], c["ablation"]): c for c in table}
+    assert set(cells) >= {("erase", "none"), ("erase", "no_virtual"), ("erase", "position"), ("pivot", "fixed_k")}
+    assert all(set(c) == FIGURES for c in table)
+    assert cells[("erase", "none")]["metric_mean"] == 1.0
+    assert cells[("erase", "position")]["metric_mean"] < 1.0  # the script's plan with no press erases nothing
+    for task in {"pivot", "cup_dispense", "pick_place"} - set(SCRIPTS):
+        assert cells[(task, "none")]["episodes"] == 0  # n/a: no scripted operator yet
+        assert f"n/a scripted on {task}: no scripted policy" in out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--task", "bogus"], "unknown task 'bogus'; valid tasks: erase, pivot, cup_dispense, pick_place"),
+        (["--task", "erase", "--policy", "magic"], "unknown policy spec 'magic'"),
+        (["--task", "erase", "--policy", "replay:/no/such/dataset"], "no such dataset directory '/no/such/dataset'"),
+        (["--task", "erase", "--policy", "compvla:/no/such/ckpt"], "no such checkpoint directory '/no/such/ckpt'"),
+        (["--task", "erase", "--policy", "scripted", "--policy", "scripted"], "give one --policy"),
+        (["--policy", "scripted"], "give --task TASK (or --table"),
+        (["--task", "erase", "--episodes", "0"], "--episodes must be at least 1"),
+    ],
+)
+def test_clear_errors(args, message, capsys):
+    assert main(["eval", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+
+
+def test_clear_errors_for_datasets_and_tasks_a_policy_cannot_run(tmp_path, demos, capsys):
+    assert main(["eval", "--task", "erase", "--policy", f"replay:{tmp_path}"]) == 2
+    assert "no meta/info.json: not a LeRobot dataset" in capsys.readouterr().err
+    assert main(["eval", "--task", "pivot", "--policy", f"replay:{demos}"]) == 2
+    assert "has no demonstration of task 'pivot'" in capsys.readouterr().err
+    unscripted = [t for t in ("pivot", "cup_dispense", "pick_place") if t not in SCRIPTS]
+    if unscripted:
+        assert main(["eval", "--task", unscripted[0], "--policy", "scripted"]) == 2
+        assert f"no scripted policy for task '{unscripted[0]}'" in capsys.readouterr().err
+
+
+def test_console_script_reports_errors():
+    r = subprocess.run([script("compvla"), "eval", "--task", "nope"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "compvla eval: unknown task 'nope'" in r.stderr, r.stderr
