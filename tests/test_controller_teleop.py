@@ -31,14 +31,24 @@ def test_first_order_hold_between_targets():
     f = TeleopFollower()
     assert f.sample(0) is None and f.offer(target(T0, 1), 0) is None
     assert np.allclose(f.sample(1 * MS).pose, T0)
-    assert f.offer(target(shifted(T0, dx=0.01), 2), 10 * MS) is None  # 10 ms later, 1 cm further
+    assert f.offer(target(shifted(T0, dx=0.002), 2), 10 * MS) is None  # 10 ms later, 2 mm further
     mid = f.sample(15 * MS)
-    assert mid.pose[0, 3] == pytest.approx(T0[0, 3] + 0.005, abs=1e-6)
-    assert np.linalg.norm(mid.twist[3:]) == pytest.approx(1.0, rel=1e-3)  # 1 cm in 10 ms
+    assert mid.pose[0, 3] == pytest.approx(T0[0, 3] + 0.001, abs=1e-6)
+    assert np.linalg.norm(mid.twist[3:]) == pytest.approx(0.2, rel=1e-3)  # 2 mm in 10 ms
     end = f.sample(25 * MS)
-    assert end.pose[0, 3] == pytest.approx(T0[0, 3] + 0.01) and not end.twist.any()
+    assert end.pose[0, 3] == pytest.approx(T0[0, 3] + 0.002) and not end.twist.any()
     assert np.allclose(end.stiffness, TeleopGains().stiffness) and not end.displacement.any()
     assert end.gripper == 0.04
+
+
+def test_a_leaping_target_is_approached_at_the_speed_limit():
+    f = TeleopFollower()
+    f.offer(target(T0, 1), 0)
+    f.offer(target(shifted(T0, dz=-0.02), 2), 10 * MS)  # a stalled source leaps 2 cm
+    g = TeleopGains()
+    assert f.sample(50 * MS).pose[2, 3] == pytest.approx(T0[2, 3] - g.max_speed * 0.04, abs=1e-6)
+    assert np.linalg.norm(f.sample(50 * MS).twist[3:]) == pytest.approx(g.max_speed)
+    assert f.sample(10 * MS + int(0.02 / g.max_speed * 1e9)).pose[2, 3] == pytest.approx(T0[2, 3] - 0.02)
 
 
 def test_refuses_old_and_far_targets_and_times_out():

@@ -8,7 +8,8 @@ operator presses by moving the leader past the surface, and the measured wrench 
 
 Targets arrive at 100 Hz to 1 kHz; between two the reference moves along the geodesic from the
 previous one to the newest over the measured arrival interval (a first-order hold), so the
-target's steps never reach the torque. A target that jumps too far from the reference is
+target's steps never reach the torque, and never faster than `max_speed` / `max_rot_speed`
+(a source that stalled and leaps ahead is approached, not jumped to). A target that jumps too far from the reference is
 refused (a leader that is not aligned with the follower must not yank it), and when targets
 stop coming the reference is dropped: the safety layer holds where the arm is.
 """
@@ -39,6 +40,8 @@ class TeleopGains:
     max_jump_m: float = 0.05  # a target farther than this from the reference is refused
     max_jump_rad: float = 0.5
     max_interval_s: float = 0.05  # longest first-order hold between two targets
+    max_speed: float = 0.25  # m/s: a target that leaps ahead (a stalled source) is approached at this speed
+    max_rot_speed: float = 1.0  # rad/s
 
 
 class TeleopFollower:
@@ -73,11 +76,20 @@ class TeleopFollower:
                     f"{math.degrees(self.gains.max_jump_rad):.0f} deg): align the leader first"
                 )
                 return self.reason
-        if self._to is not None and ref is not None:
-            self._interval_ns = min(max(now_ns - self._t_ns, 0), self.gains.max_interval_s * 1e9)
+        if ref is not None:
+            arrival = min(max(now_ns - self._t_ns, 0), self.gains.max_interval_s * 1e9)
             self._from = ref.pose
+        elif base is not None:  # the first target: from where the arm is held
+            arrival, self._from = 0.0, base
         else:
-            self._interval_ns, self._from = 0.0, T
+            arrival, self._from = 0.0, T
+        # Never faster than the speed limits, however far the target leapt.
+        g = self.gains
+        travel = se3.log_se3(se3.inverse(self._from) @ T)
+        limit_s = max(
+            np.linalg.norm(self._from[:3, 3] - T[:3, 3]) / g.max_speed, np.linalg.norm(travel[:3]) / g.max_rot_speed
+        )
+        self._interval_ns = max(arrival, limit_s * 1e9)
         self._to, self._t_ns = T, now_ns
         self._gripper = float(target.gripper)
         self.seq, self.obs_stamp_ns, self.source, self.reason = target.seq, target.stamp_ns, target.source, ""

@@ -51,7 +51,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_zenoh_arguments(dm)
     add_logging_arguments(dm)
-    sub.add_parser("convert", help="(issue 5: not available yet)")
+    cv = sub.add_parser(
+        "convert",
+        help="convert MCAP episodes into a LeRobot dataset with compliance labels (paper App. B)",
+        description="Each finished episode: the F/T pipeline (load compensation, sensor -> TCP, low-pass, "
+        "clipping), synchronisation to 10 Hz, TCP poses and twists by forward kinematics, stiffness and virtual "
+        "displacement labels; written with lerobot's dataset writer (videos, statistics). Only succeeded "
+        "episodes unless --include-failed.",
+    )
+    cv.add_argument("mcap_dir", type=Path, help="directory of *.mcap episodes (compvla-recorder record/demos)")
+    cv.add_argument("dataset_dir", type=Path, help="new dataset directory (must not exist or be empty)")
+    cv.add_argument("--repo-id", help="dataset repo id in its metadata (default local/<dataset_dir name>)")
+    cv.add_argument("--cameras", help="comma list of cameras (default: every camera of the first episode)")
+    cv.add_argument("--include-failed", action="store_true", help="also convert failed or interrupted episodes")
+    cv.add_argument("--images", action="store_true", help="store PNG images instead of videos")
+    add_logging_arguments(cv)
     from services.recorder.leader import add_arguments as add_teleop_arguments
 
     tp = sub.add_parser(
@@ -81,6 +95,32 @@ def cmd_list(directory: Path) -> int:
         )
     for path in sorted(directory.glob("*.mcap.partial")):
         print(f"{path.name}  PARTIAL (run: compvla-recorder repair {directory})")
+    return 0
+
+
+def cmd_convert(args) -> int:
+    setup_logging("recorder", args.log_level, args.log_format)
+    from services.recorder.convert import ConvertError, convert
+
+    cameras = [c.strip() for c in args.cameras.split(",") if c.strip()] if args.cameras else None
+    try:
+        report = convert(
+            args.mcap_dir,
+            args.dataset_dir,
+            repo_id=args.repo_id,
+            cameras=cameras,
+            include_failed=args.include_failed,
+            use_videos=not args.images,
+        )
+    except (ConvertError, OSError) as exc:
+        print(f"compvla-recorder convert: {exc}", file=sys.stderr)
+        return 2
+    for line in report.skipped:
+        print(f"skipped {line}", file=sys.stderr)
+    print(
+        f"{report.episodes} episodes, {report.frames} frames ({report.demo_s:.1f} s of demonstration) -> "
+        f"{args.dataset_dir} in {report.wall_s:.1f} s ({report.speedup:.1f}x real time)"
+    )
     return 0
 
 
@@ -135,9 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         return run_teleop(args)
     if args.command == "demos":
         return cmd_demos(args)
-    if args.command in ("convert",):
-        print(f"compvla-recorder {args.command}: not available yet (tracked in issue 5)", file=sys.stderr)
-        return 2
+    if args.command == "convert":
+        return cmd_convert(args)
     if args.command == "list":
         return cmd_list(args.dir)
     from services.recorder.capture import Recorder, repair

@@ -120,17 +120,30 @@ class DemoRunner:
             time.sleep(0.005)
         first = self.latest.state
         operator = make_operator(self.task, first, np.random.default_rng(seed))
-        t0 = time.monotonic()
+        # The operator acts on the robot's clock: a sim that runs slower than real time (a loaded
+        # machine) gets the same demonstration, only slower.
         period = 1.0 / TARGET_HZ
-        next_t = t0
+        next_t = time.monotonic()
         while not stop.is_set():
-            t = time.monotonic() - t0
+            t = (self.latest.state.stamp_ns - first.stamp_ns) * 1e-9
             st = self.latest.status
             if st is not None and st.task_id == task_id and st.state != "running":
                 break  # the sim decided the episode
-            T = operator.target(t, self.latest.state)
+            state = self.latest.state
+            T = operator.target(t, state)
             if T is None or t > max_s:
                 break
+            if self.seq % 100 == 0:
+                log.debug(
+                    "operator",
+                    extra={
+                        "t": round(t, 2),
+                        "phase": getattr(operator, "phase", ""),
+                        "felt_n": float(state.wrench_tcp[5]),
+                        "z": round(float(T[2, 3]), 4),
+                        "state_age_ms": round((time.time_ns() - state.stamp_ns) / 1e6, 1),
+                    },
+                )
             self.seq += 1
             self.targets.put(
                 TeleopTarget(

@@ -32,8 +32,11 @@ class EraseOperator:
     """
 
     task = "erase"
-    CONTACT_N = 1.0  # felt force that says "touching"
+    CONTACT_N = 1.5  # felt force that says "touching"...
+    CONTACT_STATES = 3  # ...over this many consecutive states (30 ms at 100 Hz)
     DESCENT_SPEED = 0.025  # m/s
+    TOUCH_SPEED = 0.008  # m/s, the last centimetres: touch, don't hit
+    SLOW_AFTER_M = 0.035  # the board is about 5 cm below the start
     FORCE_GAIN = 0.004  # m of overshoot per N of force error per second
     MAX_OVERSHOOT = 0.03  # m past the surface
 
@@ -51,17 +54,28 @@ class EraseOperator:
         self.overshoot = 0.0
         self._t_phase = 0.0
         self._t_last = 0.0
+        self._last_stamp = -1
+        self._touching = 0  # consecutive states with a felt force above CONTACT_N
 
     def target(self, t: float, state: RobotState) -> np.ndarray | None:
         """The leader's TCP target (4x4) at t seconds into the episode, or None when done."""
-        dt, self._t_last = max(0.0, t - self._t_last), t
+        # A stalled operator resumes where it was: no leap of the target after a pause.
+        dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
         felt = float(state.wrench_tcp[5])  # force along TCP z (pointing down, into the board)
+        if state.stamp_ns != self._last_stamp:  # a new state: count how long the touch lasts
+            self._last_stamp = state.stamp_ns
+            self._touching = self._touching + 1 if felt > self.CONTACT_N else 0
         T = self.T0.copy()
         if self.phase == "descend":
-            self.z -= self.DESCENT_SPEED * dt
-            if felt > self.CONTACT_N or self.z < self.T0[2, 3] - 0.08:
-                self.contact_z = float(state.tcp_pose[2]) if felt > self.CONTACT_N else self.z
+            near = self.T0[2, 3] - self.z > self.SLOW_AFTER_M  # slow down where the board should be
+            self.z -= (self.TOUCH_SPEED if near else self.DESCENT_SPEED) * dt
+            # A touch is a force that lasts (a jolt of the hand is not), and not below the reach.
+            if self._touching >= self.CONTACT_STATES or self.z < self.T0[2, 3] - 0.08:
+                self.contact_z = float(state.tcp_pose[2]) if self._touching else self.z
                 self.phase, self._t_phase = "wipe", t
+        elif self.phase == "wipe" and self.overshoot >= self.MAX_OVERSHOOT - 1e-4 and felt < 0.3:
+            self.phase, self.overshoot = "descend", 0.0  # pressed through to the limit and felt nothing: no board
+            self.z, self._touching = self.contact_z - self.MAX_OVERSHOOT, 0
         if self.phase in ("wipe", "lift"):
             s = (t - self._t_phase) / 0.6  # the force ramps in over 0.6 s
             goal = self.force * smooth(s)

@@ -1,0 +1,174 @@
+"""Scripted demonstrations -> MCAP -> LeRobot dataset: the round trip of issue 5.
+
+A real run: `compvla-recorder demos` (scripted operator -> teleop follower in the MuJoCo sim,
+recorded over zenoh), then `compvla-recorder convert` (lerobot's writer), then the dataset is
+read back with LeRobotDataset.
+"""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from compvla_test_support import ROOT, script
+
+from services.recorder.convert import ConvertError, contact_wrench, convert, interp, nearest, read_episode
+from services.recorder.ft_pipeline import FTConfig
+from services.recorder.labels import ROTATIONAL, TRANSLATIONAL
+from shared import dataset as ds
+from shared.kinematics import FR3Kinematics
+
+CAMERAS = ["front", "wrist"]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    import subprocess
+
+    from compvla_test_support import free_port
+
+    out = tmp_path_factory.mktemp("mcap")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPVLA_")}
+    env.update(COMPVLA_ZENOH_PORT=str(free_port()), PYTHONUNBUFFERED="1")
+    cmd = [script("compvla-recorder"), "demos", "--task", "erase", "--episodes", "1", "--seed", "3"]
+    cmd += ["--out", str(out), "--cameras", ",".join(CAMERAS), "--camera-hz", "10", "--log-level", "warning"]
+    run = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=150)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "1/1 demonstrations succeeded" in run.stdout, run.stdout + run.stderr[-2000:]
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(demos, tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "erase_demos"
+    report = convert(demos, root, progress=False)
+    assert report.episodes == 1 and report.frames > 40 and report.speedup > 0
+    return root
+
+
+def test_demonstration_is_recorded_with_every_stream_and_its_seed(demos):
+    (path,) = sorted(demos.glob("*.mcap"))
+    ep = read_episode(path)
+    assert ep.metadata["outcome"] == "succeeded" and ep.metadata["seed"] == "3"
+    assert ep.metadata["task"] == "erase"
+    assert len(ep.state_t) > 300 and len(ep.ft) > 300  # ~100 Hz over several seconds
+    assert set(CAMERAS) <= set(ep.frames)
+
+
+def test_dataset_loads_with_the_contract_features(dataset_dir):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    d = LeRobotDataset("local/erase_demos", root=dataset_dir)
+    assert d.fps == ds.FPS and d.num_episodes == 1
+    assert d.features[ds.STATE_KEY]["shape"] == (ds.STATE_DIM,)
+    assert d.features[ds.ACTION_KEY]["shape"] == (ds.ACTION_DIM,)
+    assert d.features[ds.ACTION_KEY]["names"] == ds.ACTION_NAMES
+    item = d[5]
+    for c in CAMERAS:
+        assert d.features[ds.image_key(c)]["dtype"] == "video"
+        assert tuple(item[ds.image_key(c)].shape) == (3, 224, 224)
+    assert item["task"] == "erase the whiteboard"
+    stats = d.meta.stats
+    assert stats[ds.ACTION_KEY]["mean"].shape == (ds.ACTION_DIM,)  # normalisation statistics
+    (meta,) = ds.read_episodes_meta(dataset_dir)
+    assert meta["seed"] == 3 and meta["outcome"] == "succeeded" and meta["wrench_source"] == "ft_raw"
+
+
+def _frames(dataset_dir):
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(sorted((dataset_dir / "data").rglob("*.parquet"))[0]).to_pandas()
+    return np.stack(table[ds.STATE_KEY].to_numpy()), np.stack(table[ds.ACTION_KEY].to_numpy())
+
+
+def test_labels_soft_along_the_board_normal_while_wiping_and_stiff_in_free_space(dataset_dir):
+    state, action = _frames(dataset_dir)
+    a = ds.unpack_action(action)
+    k, d = a["stiffness"], a["displacement"]
+    force = np.linalg.norm(d[:, 3:], axis=1) * k[:, 3]  # |f| = k_low |d|
+    free, wiping = force < 0.5, force > 4.0
+    assert free[:5].all(), "the episode starts in free space"
+    assert np.allclose(k[free], [ROTATIONAL.k_max] * 3 + [TRANSLATIONAL.k_max] * 3, atol=1e-3)
+    assert np.abs(d[free]).max() < 0.002
+    assert wiping.sum() >= 15, "most of the episode wipes with force"
+    assert (k[wiping, 3] < TRANSLATIONAL.k_max - 50).all() and (k[wiping, 4:] == TRANSLATIONAL.k_max).all()
+    # The contact axis is the board normal: TCP z points down into the board, so d_p is mostly +z.
+    dp = d[wiping, 3:]
+    assert (dp[:, 2] > 0).all() and np.median(np.abs(dp[:, 2]) / np.linalg.norm(dp, axis=1)) > 0.9
+    # The state is the TCP pose by FK; the action's twists integrate it to the next frame.
+    T, _ = ds.pose_from_state(state)
+    assert np.allclose(T[:, :3, 2] @ [0, 0, 1], -1, atol=0.05)  # TCP z down throughout
+    from shared import se3
+
+    nxt = T[0] @ se3.exp_se3(a["twist"][0] * ds.DT)
+    assert np.allclose(nxt, T[1], atol=1e-4)
+
+
+def test_ft_pipeline_on_the_raw_readings_agrees_with_the_sims_compensated_wrench(demos):
+    (path,) = sorted(demos.glob("*.mcap"))
+    ep = read_episode(path)
+    kin = FR3Kinematics()
+    t_raw, from_raw, source = contact_wrench(ep, kin, FTConfig())
+    assert source == "ft_raw"
+    ep.ft, ep.ft_t = [], None  # the fallback: the robot's own (statically) compensated wrench
+    t_robot, from_robot, source = contact_wrench(ep, kin, FTConfig())
+    assert source == "robot_state"
+    common = t_robot[(t_robot >= t_raw[0]) & (t_robot <= t_raw[-1])]
+    err = np.abs(interp(common, t_raw, from_raw)[:, 3:] - interp(common, t_robot, from_robot)[:, 3:]).max()
+    assert err < 1.0, f"forces differ by {err:.2f} N (the inertial term is the only difference)"
+    assert np.abs(from_raw[:, 3:]).max() > 4.0  # and there was contact to compare
+
+
+def test_interpolation_is_time_aware_and_images_take_the_nearest_frame():
+    t = np.array([0.0, 0.1, 0.3, 0.3, 0.4])  # uneven, with a duplicate stamp
+    v = np.array([[0.0], [1.0], [3.0], [3.0], [4.0]])
+    assert np.allclose(interp(np.array([0.05, 0.2, 0.35]), t, v)[:, 0], [0.5, 2.0, 3.5])
+    assert list(nearest(np.array([0.0, 0.04, 0.06, 0.26, 0.5]), np.array([0.0, 0.1, 0.3]))) == [0, 0, 1, 2, 2]
+
+
+def test_clear_errors(tmp_path, demos):
+    with pytest.raises(ConvertError, match="not a directory"):
+        convert(tmp_path / "missing", tmp_path / "out", progress=False)
+    with pytest.raises(ConvertError, match="no episodes"):
+        convert(tmp_path, tmp_path / "out", progress=False)
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "x").write_text("keep me")
+    with pytest.raises(ConvertError, match="not empty"):
+        convert(demos, busy, progress=False)
+    assert (busy / "x").read_text() == "keep me"
+
+
+def test_cli_convert_reports_and_refuses_bad_input(tmp_path, demos):
+    import subprocess
+
+    bad = subprocess.run(
+        [script("compvla-recorder"), "convert", str(tmp_path / "nope"), str(tmp_path / "ds")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "not a directory" in bad.stderr
+    ok = subprocess.run(
+        [script("compvla-recorder"), "convert", str(demos), str(tmp_path / "ds"), "--images"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    assert "1 episodes" in ok.stdout and "real time" in ok.stdout
+    info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
+    assert info["fps"] == ds.FPS and info["features"][ds.image_key("front")]["dtype"] == "image"
+
+
+def test_demos_refuse_a_task_without_an_operator():
+    import subprocess
+
+    run = subprocess.run(
+        [script("compvla-recorder"), "demos", "--task", "juggle", "--out", "/tmp/never"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 2 and "no scripted operator for task 'juggle'" in run.stderr
