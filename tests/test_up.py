@@ -10,6 +10,10 @@ import urllib.request
 
 from compvla_test_support import free_port, script, wait_until
 
+from shared.messages import ControllerStatus
+from shared.pubsub import subscribe
+from shared.session import session_scope, settings_from_env
+
 TOKEN = "up-test-token"
 
 
@@ -68,15 +72,29 @@ def test_rest_episode_through_the_whole_stack(procs):
     )
     assert run.returncode == 0, run.stdout + run.stderr
     assert "episode: erase -> succeeded" in run.stdout and "metric 100%" in run.stdout
-    # Kill the policy mid-task: the task fails saying why, the stack restarts the policy,
-    # and the next task runs.
-    _, third = http("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 4})
-    url = f"{base}/v1/tasks/{third['task_id']}"
-    assert wait_until(lambda: http("GET", url)[1]["state"] == "running", 30, step=0.2)
-    time.sleep(1.5)
-    os.kill(http("GET", f"{base}/v1/health")[1]["services"]["policy"]["pid"], signal.SIGKILL)
-    assert wait_until(lambda: http("GET", url)[1]["state"] == "failed", 30, step=0.2)
-    assert "policy service went away" in http("GET", url)[1]["reason"]
+    # Kill the policy mid-task, while the eraser presses on the board: the task fails saying why,
+    # the controller holds without a torque step above the FCI's 1 Nm per 1 ms tick (its status
+    # reports the largest step of the episode), the stack restarts the policy, and the next task runs.
+    statuses: list[ControllerStatus] = []
+    settings = settings_from_env()
+    with session_scope(settings) as session:
+        sub = subscribe(session, settings.keys.controller_status, ControllerStatus, lambda m, _: statuses.append(m))
+        _, third = http("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 4})
+        url = f"{base}/v1/tasks/{third['task_id']}"
+        assert wait_until(lambda: http("GET", url)[1]["state"] == "running", 30, step=0.2)
+        time.sleep(3.5)
+        os.kill(http("GET", f"{base}/v1/health")[1]["services"]["policy"]["pid"], signal.SIGKILL)
+        assert wait_until(lambda: http("GET", url)[1]["state"] == "failed", 30, step=0.2)
+        assert "policy service went away" in http("GET", url)[1]["reason"]
+        n = len(statuses)
+        assert wait_until(lambda: len(statuses) >= n + 5, 10, step=0.1), "no controller status"
+        sub.undeclare()
+    final = http("GET", url)[1]
+    assert final["peak_force_n"] > 2.0, final  # it was pressing when the policy died
+    status = statuses[-1]
+    print("controller after the policy was killed:", status.mode, status.clamps)
+    assert status.mode == "hold" and not status.faults, status
+    assert status.clamps["max_torque_step_mNm_per_ms"] <= 1000, status.clamps
     assert wait_until(healthy, 90, step=0.5), "the policy was not restarted"
     time.sleep(1.0)
     run = subprocess.run(

@@ -14,8 +14,11 @@ services/sim/server.py does), outside the 1 kHz path.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
+
+import numpy as np
 
 from shared import se3
 from shared.messages import ControllerStatus, FTReading, MotionChunk, RobotState, TaskCommand, TaskStatus, TeleopTarget
@@ -51,6 +54,10 @@ class ControllerService:
         self.dropped = 0  # undecodable or invalid chunk payloads
         self._last_task: tuple | None = None
         self._next_task_wall = 0.0
+        # The largest per-joint torque change between two ticks, per ms of robot time, since the
+        # episode started (the FCI's limit is 1 Nm per 1 ms tick): ControllerStatus.clamps.
+        self._tau_prev: tuple | None = None
+        self.max_torque_step = 0.0  # Nm per ms
         self.frames = None
         if self.camera_pubs:
             from services.sim.frames import FrameRenderer  # the in-process sim's API
@@ -103,16 +110,26 @@ class ControllerService:
             if cmd.instruction:
                 env.task.instruction = cmd.instruction
             self.loop.controller.restart()
+            self._tau_prev, self.max_torque_step = None, 0.0  # the scene reset moved the arm: a new episode
             log.info(
                 "episode",
                 extra={"command": cmd.command, "task": env.task.name, "seed": env.seed, "task_id": cmd.task_id},
             )
         elif cmd.command == "stop" and env.task.outcome.state == "running":
             env.task.outcome.state, env.task.outcome.reason = "stopped", "stopped by command"
-            self.loop.controller.restart()  # drop the episode's chunks: hold where the arm is
+            ctrl = self.loop.controller
+            tau = ctrl.safety.tau.copy()
+            ctrl.restart()  # drop the episode's chunks: hold where the arm is,
+            ctrl.safety.tau = tau  # ramping from the last command (a fresh safety layer starts at 0 Nm: a step)
         self._publish_task(force=True)
 
     def _on_tick(self, loop: ControlLoop, reading: JointReading, out: TickOutput) -> None:
+        prev = self._tau_prev
+        if prev is not None:
+            step = float(np.abs(out.tau - prev[0]).max()) / max((reading.t_ns - prev[1]) * 1e-6, 1.0)
+            if step > self.max_torque_step:
+                self.max_torque_step = step
+        self._tau_prev = (out.tau, reading.t_ns)
         while self._task_commands:
             self._apply_task_command(self._task_commands.popleft())
         n = loop.ticks
@@ -165,6 +182,7 @@ class ControllerService:
                 **ctrl.safety.clamps,
                 "chunks_rejected": st.chunks_rejected,
                 "payloads_dropped": self.dropped,
+                "max_torque_step_mNm_per_ms": int(math.ceil(self.max_torque_step * 1e3 - 1e-6)),
                 **({"network_misses": self.backend.misses} if hasattr(self.backend, "misses") else {}),
             },
             faults=list(ctrl.safety.faults),
