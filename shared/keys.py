@@ -80,6 +80,10 @@ class Keys:
         return self.key("teleop", "target")
 
     @property
+    def scene_objects(self) -> str:
+        return self.key("scene", "objects")
+
+    @property
     def ft_raw(self) -> str:
         return self.key("ft", "raw")
 

@@ -278,6 +278,34 @@ class FTReading(Message):
         return self
 
 
+class SceneObjects(Message):
+    """The task objects as a perception system sees them (`…/scene/objects`, 10 Hz): what an
+    operator sees of the scene, not the sim's hidden state (no masses, springs or frictions).
+    Object i is `names[i]`, its pose in the base frame `poses[i]` and its box half-extents
+    `sizes[i]` (m; a cylinder: radius, radius, half-height)."""
+
+    stamp_ns: int = Field(ge=0)
+    count: int = Field(ge=0, le=64)
+    names: list[Annotated[str, Field(max_length=256)]] = Field(default_factory=list, max_length=64)
+    poses: Array("<f8", "count", 7)
+    sizes: Array("<f8", "count", 3)
+
+    @model_validator(mode="after")
+    def _check(self) -> SceneObjects:
+        if len(self.names) != self.count:
+            raise ValueError(f"names: {len(self.names)} names for {self.count} objects")
+        _check_quaternions("poses", self.poses)
+        return self
+
+    def pose(self, name: str) -> np.ndarray:
+        """The 4x4 pose of object `name` (KeyError naming the known objects)."""
+        if name not in self.names:
+            raise KeyError(f"no object {name!r} in the scene (objects: {', '.join(self.names)})")
+        from shared.se3 import pose_to_matrix
+
+        return pose_to_matrix(self.poses[self.names.index(name)])
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.__name__: cls
     for cls in (
@@ -291,5 +319,6 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         ServiceHealth,
         TeleopTarget,
         FTReading,
+        SceneObjects,
     )
 }

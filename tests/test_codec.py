@@ -15,6 +15,7 @@ from shared.messages import (
     JointTorqueCommand,
     MotionChunk,
     RobotState,
+    SceneObjects,
     ServiceHealth,
     TaskCommand,
     TaskStatus,
@@ -75,6 +76,13 @@ def examples():
         TaskStatus(stamp_ns=2, task="erase", state="running", metric=0.25, source="sim"),
         ServiceHealth(stamp_ns=3, service="sim", state="ok", detail={"task": "erase", "rate": 1.5}),
         JointTorqueCommand(stamp_ns=4, seq=2, tau=np.arange(7.0), gripper=0.04, steps=5),
+        SceneObjects(
+            stamp_ns=7,
+            count=2,
+            names=["cube", "target"],
+            poses=[[0.5, 0, 0.02, 1, 0, 0, 0]] * 2,
+            sizes=[[0.02] * 3] * 2,
+        ),
         TeleopTarget(stamp_ns=5, seq=1, source="scripted:erase", pose=[0.4, 0, 0.3, 0, 1, 0, 0], gripper=0.02),
         FTReading(
             stamp_ns=6,
@@ -252,3 +260,12 @@ def test_construction_rejects_nan_and_shapes():
         chunk(twists=np.full((T, 6), np.inf))
     with pytest.raises(ValidationError):
         chunk(gripper=np.zeros(T + 1))
+
+
+def test_scene_objects_name_their_count_and_look_up_by_name():
+    with pytest.raises(ValueError, match="names"):
+        SceneObjects(stamp_ns=1, count=2, names=["cube"], poses=[[0, 0, 0, 1, 0, 0, 0]] * 2, sizes=[[0.1] * 3] * 2)
+    sc = SceneObjects(stamp_ns=1, count=1, names=["cube"], poses=[[0.5, 0.1, 0.02, 1, 0, 0, 0]], sizes=[[0.02] * 3])
+    assert np.allclose(sc.pose("cube")[:3, 3], [0.5, 0.1, 0.02])
+    with pytest.raises(KeyError, match="objects: cube"):
+        sc.pose("target")

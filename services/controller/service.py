@@ -47,6 +47,7 @@ class ControllerService:
         self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True) if env else None
         self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
         self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0) if env else None
+        self.scene_pub = MessagePublisher(s, self.keys.scene_objects, first_put_wait_s=0) if env else None
         has_ft = env is not None and hasattr(backend, "ft_reading")
         self.ft_pub = MessagePublisher(s, self.keys.ft_raw, first_put_wait_s=0) if has_ft else None
         cameras = env.cameras if env is not None else ()
@@ -140,6 +141,8 @@ class ControllerService:
         if n % STATUS_EVERY == 0:
             self.status_pub.put(self.status())
             self._publish_task()
+            if self.scene_pub is not None:
+                self.scene_pub.put(self.env.scene())
         if self.frames is not None:
             self.frames.maybe_snapshot()
 
@@ -219,7 +222,8 @@ class ControllerService:
             self._teleop_sub.undeclare()
         if self._task_sub is not None:
             self._task_sub.undeclare()
-        for pub in (self.state_pub, self.status_pub, self.task_pub, self.ft_pub, *self.camera_pubs.values()):
+        pubs = (self.state_pub, self.status_pub, self.task_pub, self.ft_pub, self.scene_pub)
+        for pub in (*pubs, *self.camera_pubs.values()):
             if pub is not None:
                 pub.close()
         self.backend.close()

@@ -15,7 +15,7 @@ from services.sim.model import CAMERAS, READY_Q, SceneOptions, fr3_spec
 from services.sim.robot import RobotInterface, SafetyThresholds
 from services.sim.tasks import TASKS, Task, task_class
 from shared import se3
-from shared.messages import CameraFrame, RobotState, TaskStatus
+from shared.messages import CameraFrame, RobotState, SceneObjects, TaskStatus
 
 
 class SimEnv:
@@ -138,6 +138,29 @@ class SimEnv:
             reason=o.reason,
             elapsed_s=self.time_s,
             source="sim",
+        )
+
+    def scene(self) -> SceneObjects:
+        """The task's visible objects (`Task.visible` geoms): poses and sizes, as a camera sees them."""
+        m, d = self.model, self.data
+        names, poses, sizes = [], [], []
+        for name in self.task.visible:
+            g = m.geom(name).id
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g]
+            size = m.geom_size[g].copy()
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                size = np.array([size[0], size[0], size[1]])
+            names.append(name)
+            poses.append(se3.matrix_to_pose(T))
+            sizes.append(size)
+        n = len(names)
+        return SceneObjects(
+            stamp_ns=self.stamp_ns,
+            count=n,
+            names=names,
+            poses=np.array(poses).reshape(n, 7),
+            sizes=np.array(sizes).reshape(n, 3),
         )
 
     def render(self, camera: str) -> CameraFrame:

@@ -31,6 +31,7 @@ from shared.service import ServiceRuntime
 
 log = logging.getLogger("compvla.sim")
 MAX_CATCH_UP_STEPS = 20  # realtime: beyond this the sim drops time instead of racing to catch up
+SCENE_EVERY = 100  # steps: the scene objects at 10 Hz
 
 
 class SimServer:
@@ -43,6 +44,7 @@ class SimServer:
         s = rt.session
         self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True)
         self.status_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0)
+        self.scene_pub = MessagePublisher(s, self.keys.scene_objects, first_put_wait_s=0)
         self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in env.cameras}
         self.state_every = max(1, int(round(1.0 / (state_hz * env.model.opt.timestep))))
         # Per-step state for a controller closing the loop in realtime (checked for a match every 100 steps).
@@ -156,6 +158,8 @@ class SimServer:
         env = self.env
         if env.steps % self.state_every == 0:
             self.state_pub.put(env.state())
+        if env.steps % SCENE_EVERY == 0:
+            self.scene_pub.put(env.scene())
         if self.clock == "realtime":
             if env.steps % 100 == 0:
                 self._step_state_matched = self.step_state_pub.matched

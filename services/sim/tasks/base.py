@@ -23,6 +23,8 @@ class Task(ABC):
     name: str = ""
     instruction: str = ""
     time_limit_s: float = 60.0
+    # Geoms a camera (and an operator) sees, reported on …/scene/objects: poses and sizes only.
+    visible: tuple[str, ...] = ()
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng

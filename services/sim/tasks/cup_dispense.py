@@ -42,6 +42,7 @@ class CupDispenseTask(Task):
     name = "cup_dispense"
     instruction = "press the dispenser button to dispense a cup"
     time_limit_s = 20.0
+    visible = ("dispenser_button",)
     band_min = 0.012  # m
     band_max = 0.018  # m
     jam_depth = 0.022  # m

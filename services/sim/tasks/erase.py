@@ -38,6 +38,7 @@ class EraseTask(Task):
     name = "erase"
     instruction = "erase the whiteboard"
     time_limit_s = 60.0
+    visible = ("board",)
     force_min = 2.0  # N
     force_max = 40.0  # N
     letter_done = 0.9

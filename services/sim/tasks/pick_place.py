@@ -38,6 +38,7 @@ class PickPlaceTask(Task):
     name = "pick_place"
     instruction = "put the cube on the target square"
     time_limit_s = 40.0
+    visible = ("cube", "target")
     settle_s = 0.3
 
     def __init__(self, rng: np.random.Generator) -> None:

@@ -27,6 +27,7 @@ class PivotTask(Task):
     name = "pivot"
     instruction = "pivot the box up against the fixture"
     time_limit_s = 30.0
+    visible = ("pivot_box", "pivot_lip")
     success_angle = math.radians(80.0)
     hold_s = 0.5
     slip_limit = 0.02  # m
