@@ -7,15 +7,21 @@ from __future__ import annotations
 import csv
 import json
 import subprocess
+import threading
+import time
 
 import numpy as np
 import pytest
-from compvla_test_support import script
+from compvla_test_support import script, wait_until
 
 from services.cli.main import main
 from services.policy.ablations import POSITION_K
+from services.policy.replay import load_demonstrations
 from services.policy.scripted import SCRIPTS
 from shared.dataset import DT
+from shared.messages import MotionChunk, RobotState
+from shared.pubsub import MessagePublisher, subscribe
+from shared.session import session_scope, settings_from_env
 
 FIGURES = {"task", "policy", "ablation", "episodes", "success_rate", "metric_mean", "safety_stops"}
 
@@ -186,3 +192,48 @@ def test_clear_errors_for_datasets_and_tasks_a_policy_cannot_run(tmp_path, demos
 def test_console_script_reports_errors():
     r = subprocess.run([script("compvla"), "eval", "--task", "nope"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "compvla eval: unknown task 'nope'" in r.stderr, r.stderr
+
+
+def test_served_replay_publishes_the_demonstration(procs, demos):
+    """`compvla-policy serve --policy replay:DIR --task erase`: chunks from the first demonstration."""
+    settings = settings_from_env()
+    service = procs.start(script("compvla-policy"), "serve", "--policy", f"replay:{demos}", "--task", "erase")
+    received: list[MotionChunk] = []
+    stop = threading.Event()
+    with session_scope(settings) as session:
+        sub = subscribe(session, settings.keys.policy_chunk, MotionChunk, lambda m, _: received.append(m))
+        pub = MessagePublisher(session, settings.keys.robot_state, first_put_wait_s=0)
+
+        def states():
+            while not stop.wait(0.02):
+                z = np.zeros(7)
+                pose = [0.5, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]
+                pub.put(
+                    RobotState(
+                        stamp_ns=time.time_ns(),
+                        q=z,
+                        dq=z,
+                        tau_measured=z,
+                        tcp_pose=pose,
+                        tcp_twist=np.zeros(6),
+                        wrench_tcp=np.zeros(6),
+                        gripper_width=0.04,
+                        mode="test",
+                    )
+                )
+
+        thread = threading.Thread(target=states, daemon=True)
+        thread.start()
+        try:
+            ok = wait_until(lambda: len(received) >= 2 or service.poll() is not None, timeout=30)
+            assert ok and received, service.stderr.read() if service.poll() is not None else "no chunks"
+        finally:
+            stop.set()
+            thread.join(2)
+            sub.undeclare()
+            pub.close()
+    first = load_demonstrations(demos)[0]
+    c = received[0]
+    assert c.policy == f"replay:{demos.name}/0" and c.T == 25
+    np.testing.assert_allclose(c.start_pose[:3], first.poses[0][:3, 3], atol=1e-3)  # the demonstration's, not ours
+    assert service.poll() is None, service.stderr.read()

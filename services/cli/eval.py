@@ -54,7 +54,7 @@ CONTACT_RICH = ("erase", "pivot", "cup_dispense")
 ERASE_ABLATIONS = ("none", "no_virtual", "position")
 PIVOT_ABLATIONS = ("none", "fixed_k")
 ABLATION_TITLES = {
-    "none": "CompVLA (none)",
+    "none": "predicted k, d (none)",
     "no_virtual": "w/o virtual (no_virtual)",
     "position": "position control (position)",
     "fixed_k": "fixed K (fixed_k)",
@@ -282,6 +282,8 @@ class EpisodeRunner:
                         profile.append(_profile_row(env, out_tick, w, f))
                 if on_tick is not None:
                     on_tick(env, loop, out_tick)
+            w = env.robot.wrench_tcp()  # the last state too: a safety stop ends the episode between samples
+            peak = max(peak, math.sqrt(float(w[3] ** 2 + w[4] ** 2 + w[5] ** 2)))
             o = env.task.outcome
             if o.state != "running":
                 reason = o.reason or o.state
@@ -493,7 +495,8 @@ def _plot_success(plt, path: Path, runs: list[RunResult]) -> Path:
             if r is not None:
                 xs.append(i + (j - (len(policies) - 1) / 2) * width)
                 ys.append(100 * r.metric_mean)
-        ax.bar(xs, ys, width=width, label=p)
+        bars = ax.bar(xs, ys, width=width, label=p)
+        ax.bar_label(bars, fmt="%.0f", fontsize=7)
     ax.set_xticks(range(len(groups)))
     ax.set_xticklabels([t if a == "none" else f"{t}\n{a}" for t, a in groups])
     ax.set_ylabel("success % (erase: erased fraction)")
