@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         "wrench on …/robot/state; every stream is recorded into one MCAP file per episode. Episode i uses scene "
         "seed SEED + i. Then: compvla-recorder convert OUT DATASET.",
     )
-    dm.add_argument("--task", required=True, help="sim task with a scripted operator (erase)")
+    dm.add_argument("--task", required=True, help="sim task: erase, pivot, cup_dispense or pick_place")
     dm.add_argument("--episodes", type=int, default=10, help="number of demonstrations")
     dm.add_argument("--out", required=True, type=Path, help="directory for the MCAP episodes")
     dm.add_argument("--seed", type=int, default=0, help="scene seed of the first episode")

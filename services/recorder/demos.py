@@ -22,7 +22,7 @@ import numpy as np
 
 from shared import se3
 from shared.keys import Keys
-from shared.messages import RobotState, TaskCommand, TaskStatus, TeleopTarget
+from shared.messages import RobotState, SceneObjects, TaskCommand, TaskStatus, TeleopTarget
 from shared.pubsub import MessagePublisher, subscribe
 
 from .capture import Recorder
@@ -46,6 +46,7 @@ class DemoResult:
 class _Latest:
     state: RobotState | None = None
     status: TaskStatus | None = None
+    scene: SceneObjects | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -80,6 +81,7 @@ class DemoRunner:
         self._subs = [
             subscribe(session, keys.robot_state, RobotState, self._on_state),
             subscribe(session, keys.task_status, TaskStatus, self._on_status),
+            subscribe(session, keys.scene_objects, SceneObjects, self._on_scene),
         ]
         self.seq = 0
 
@@ -88,6 +90,9 @@ class DemoRunner:
 
     def _on_status(self, msg: TaskStatus, _sample) -> None:
         self.latest.status = msg
+
+    def _on_scene(self, msg: SceneObjects, _sample) -> None:
+        self.latest.scene = msg
 
     def wait_follower(self, timeout_s: float, stop: threading.Event) -> None:
         """Until the follower publishes state and listens to teleop targets and task commands."""
@@ -116,10 +121,15 @@ class DemoRunner:
                 raise TimeoutError(f"the follower did not start episode {task_id}")
             time.sleep(0.01)
         reset_ns = self.latest.status.stamp_ns
-        while not stop.is_set() and (self.latest.state is None or self.latest.state.stamp_ns < reset_ns):
+        def fresh(msg) -> bool:
+            return msg is not None and msg.stamp_ns >= reset_ns
+
+        while not stop.is_set() and not (fresh(self.latest.state) and fresh(self.latest.scene)):
+            if time.monotonic() - t_start > 20.0:
+                raise TimeoutError(f"no robot state and scene of episode {task_id} from the follower")
             time.sleep(0.005)
         first = self.latest.state
-        operator = make_operator(self.task, first, np.random.default_rng(seed))
+        operator = make_operator(self.task, first, np.random.default_rng(seed), self.latest.scene)
         # The operator acts on the robot's clock: a sim that runs slower than real time (a loaded
         # machine) gets the same demonstration, only slower.
         period = 1.0 / TARGET_HZ
@@ -130,7 +140,7 @@ class DemoRunner:
             if st is not None and st.task_id == task_id and st.state != "running":
                 break  # the sim decided the episode
             state = self.latest.state
-            T = operator.target(t, state)
+            T = operator.target(t, state, self.latest.scene)
             if T is None or t > max_s:
                 break
             if self.seq % 100 == 0:

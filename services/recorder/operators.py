@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared import se3
-from shared.messages import RobotState
+from shared.messages import RobotState, SceneObjects
 
 
 def smooth(s: float) -> float:
@@ -40,7 +40,7 @@ class EraseOperator:
     FORCE_GAIN = 0.004  # m of overshoot per N of force error per second
     MAX_OVERSHOOT = 0.03  # m past the surface
 
-    def __init__(self, T0: np.ndarray, rng: np.random.Generator) -> None:
+    def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
         self.T0 = np.array(T0, dtype=float)
         self.force = float(rng.uniform(6.0, 10.0))  # N
         self.sweep_m = float(0.24 + rng.uniform(0.0, 0.02))
@@ -57,7 +57,7 @@ class EraseOperator:
         self._last_stamp = -1
         self._touching = 0  # consecutive states with a felt force above CONTACT_N
 
-    def target(self, t: float, state: RobotState) -> np.ndarray | None:
+    def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
         """The leader's TCP target (4x4) at t seconds into the episode, or None when done."""
         # A stalled operator resumes where it was: no leap of the target after a pause.
         dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
@@ -98,11 +98,216 @@ class EraseOperator:
         return T
 
 
-OPERATORS = {"erase": EraseOperator}
+class Touch:
+    """Feeling for a contact: a felt force above `newtons` over `states` consecutive states."""
+
+    def __init__(self, newtons: float = 1.5, states: int = 3) -> None:
+        self.newtons, self.states = newtons, states
+        self._stamp, self._count = -1, 0
+
+    def update(self, state: RobotState, felt: float) -> bool:
+        if state.stamp_ns != self._stamp:
+            self._stamp = state.stamp_ns
+            self._count = self._count + 1 if felt > self.newtons else 0
+        return self._count >= self.states
 
 
-def make_operator(task: str, first_state: RobotState, rng: np.random.Generator):
+class Waypoints:
+    """A sequence of (duration, pose, gripper) segments, each a smooth geodesic move from the last."""
+
+    def __init__(self, T0: np.ndarray, gripper0: float) -> None:
+        self.segments: list[tuple[float, float, np.ndarray, np.ndarray, float]] = []
+        self._end, self._T, self._g = 0.0, np.array(T0, dtype=float), gripper0
+
+    def add(self, seconds: float, T: np.ndarray | None = None, gripper: float | None = None) -> Waypoints:
+        T = self._T if T is None else np.array(T, dtype=float)
+        self.segments.append((self._end, self._end + seconds, self._T, T, self._g if gripper is None else gripper))
+        self._end, self._T = self._end + seconds, T
+        self._g = self._g if gripper is None else gripper
+        return self
+
+    @property
+    def duration(self) -> float:
+        return self._end
+
+    def at(self, t: float) -> tuple[np.ndarray, float] | None:
+        for start, end, A, B, g in self.segments:
+            if t <= end:
+                return se3.interpolate_pose(A, B, smooth((t - start) / (end - start))), g
+        return None
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class CupDispenseOperator:
+    """Cup dispense: over the button, touch it, press it to the middle of the band, hold.
+
+    The button's depth is what the operator watches (here: how far the fingertips went past the
+    touch point); the force it takes depends on the dispenser's spring, so the press is
+    regulated on depth, slowly, with the felt force kept well below the task's limit.
+    """
+
+    task = "cup_dispense"
+    DEPTH = 0.015  # m: the middle of the band
+    DEPTH_GAIN = 3.0  # 1/s: overshoot grows by this times the depth error per second
+    FORCE_LIMIT = 24.0  # N: never press harder (the task fails above 30 N)
+
+    def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
+        if scene is None or "dispenser_button" not in scene.names:
+            raise ValueError("cup_dispense: the operator needs to see the dispenser button (…/scene/objects)")
+        self.T0 = np.array(T0, dtype=float)
+        button = scene.pose("dispenser_button")
+        self.xy = button[:2, 3] + rng.uniform(-0.002, 0.002, 2)
+        self.depth_goal = float(self.DEPTH + rng.uniform(-0.0015, 0.0015))
+        self.ramp_s = float(rng.uniform(1.2, 2.0))
+        self.gripper = 0.0  # closed fingertips press like one
+        self.phase, self.touch = "align", Touch()
+        self.z, self.contact_z, self.overshoot = self.T0[2, 3], 0.0, 0.0
+        self._t_last = self._t_phase = 0.0
+
+    def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
+        dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
+        felt = float(state.wrench_tcp[5])
+        touching = self.touch.update(state, felt)
+        T = self.T0.copy()
+        s_align = smooth(t / 0.5)
+        T[:2, 3] = (1 - s_align) * self.T0[:2, 3] + s_align * self.xy
+        if self.phase == "align" and t >= 0.5:
+            self.phase = "descend"
+        elif self.phase == "descend":
+            near = self.T0[2, 3] - self.z > 0.025  # the fingertips start 4-5 cm above the button
+            self.z -= (0.008 if near else 0.025) * dt
+            if touching or self.T0[2, 3] - self.z > 0.09:
+                self.contact_z, self.phase, self._t_phase = float(state.tcp_pose[2]), "press", t
+        elif self.phase == "press":
+            goal = self.depth_goal * smooth((t - self._t_phase) / self.ramp_s)
+            depth = self.contact_z - float(state.tcp_pose[2])
+            if felt < self.FORCE_LIMIT or depth > goal:
+                self.overshoot = float(np.clip(self.overshoot + self.DEPTH_GAIN * (goal - depth) * dt, 0.0, 0.05))
+            self.z = self.contact_z - goal - self.overshoot
+            if t - self._t_phase > 12.0:
+                self.phase, self._t_phase = "lift", t
+        elif self.phase == "lift":
+            s = smooth((t - self._t_phase) / 1.0)
+            self.z = self.contact_z + 0.04 * s
+            if s >= 1.0:
+                return None
+        T[2, 3] = self.z
+        return T
+
+
+class PickPlaceOperator:
+    """Pick and place: over the cube with the fingers turned to its faces, down, close, lift,
+    carry over the target square, set it down, open, lift away. Positions from what the
+    operator sees (…/scene/objects)."""
+
+    task = "pick_place"
+
+    def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
+        if scene is None or not {"cube", "target"} <= set(scene.names):
+            raise ValueError("pick_place: the operator needs to see the cube and the target (…/scene/objects)")
+        self.T0 = np.array(T0, dtype=float)
+        cube, target = scene.pose("cube"), scene.pose("target")
+        half = float(scene.sizes[scene.names.index("cube")][2])
+        yaw = float(np.arctan2(cube[1, 0], cube[0, 0]))
+        yaw = (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4  # the cube is 90-degree symmetric
+        R = _rot_z(yaw) @ self.T0[:3, :3]
+        hover = 0.1
+
+        def pose(xy, z, rot=R):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = rot, [xy[0], xy[1], z]
+            return T
+
+        c, g = cube[:2, 3], target[:2, 3] + rng.uniform(-0.015, 0.015, 2)
+        table = float(cube[2, 3]) - half
+        speed = float(rng.uniform(0.8, 1.2))  # operators differ in pace
+        self.plan = (
+            Waypoints(self.T0, 0.08)
+            .add(1.0 * speed, pose(c, table + hover))
+            .add(1.0 * speed, pose(c, table + half))
+            .add(0.8, gripper=0.0)
+            .add(1.0 * speed, pose(c, table + hover))
+            .add(1.5 * speed, pose(g, table + hover))
+            .add(0.8 * speed, pose(g, table + half + 0.005))
+            .add(0.6, gripper=0.08)
+            .add(0.8 * speed, pose(g, table + hover))
+        )
+        self.gripper = 0.08
+
+    def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
+        at = self.plan.at(t)
+        if at is None:
+            return None
+        T, self.gripper = at
+        return T
+
+
+class PivotOperator:
+    """Pivot: push the box's far end face toward the fixture at mid height, following the face
+    as the box turns about its bottom edge at the lip. The push force comes from leading the
+    follower past the face (its compliance turns that into force)."""
+
+    task = "pivot"
+    HEIGHT = 0.035  # m above the table: above the box's middle, for a lever about the bottom edge
+    FINGER_OFFSET = 0.012  # m from the TCP to the closed fingers' pushing face
+    FOLLOWER_K = 800.0  # N/m: what leading the follower by 1 mm is worth
+
+    def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
+        if scene is None or not {"pivot_box", "pivot_lip"} <= set(scene.names):
+            raise ValueError("pivot: the operator needs to see the box and the fixture (…/scene/objects)")
+        self.T0 = np.array(T0, dtype=float)
+        box, lip = scene.pose("pivot_box"), scene.pose("pivot_lip")
+        lip_size = scene.sizes[scene.names.index("pivot_lip")]
+        self.length = 2.0 * float(scene.sizes[scene.names.index("pivot_box")][0])
+        self.edge = np.array([lip[0, 3] + lip_size[0], lip[2, 3] - lip_size[2]])  # lip's +x face, on the table
+        self.y = float(box[1, 3])
+        self.force = float(rng.uniform(5.0, 7.0))
+        self.push_s = float(rng.uniform(7.0, 9.0))
+        self.height = self.HEIGHT + float(rng.uniform(-0.003, 0.003))
+        self.gripper = 0.0
+        r, phi0 = np.hypot(self.length, self.height), np.arctan2(self.height, self.length)
+        self._r, self._phi0 = r, phi0
+        start = self._tcp_at(0.0, lead=-0.01)
+        above = start.copy()
+        above[2, 3] = self.T0[2, 3]
+        self.approach = Waypoints(self.T0, 0.0).add(0.6, above).add(1.0, start)
+
+    def _tcp_at(self, th: float, lead: float) -> np.ndarray:
+        """The TCP for the face turned by th, `lead` m past the face along its inward normal."""
+        normal = np.array([np.cos(th), 0.0, np.sin(th)])
+        contact = np.array(
+            [self.edge[0] + self._r * np.cos(self._phi0 + th), self.y, self.edge[1] + self._r * np.sin(self._phi0 + th)]
+        )
+        T = self.T0.copy()
+        T[:3, 3] = contact + normal * (self.FINGER_OFFSET - lead)
+        return T
+
+    def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
+        if t <= self.approach.duration:
+            return self.approach.at(t)[0]
+        u = (t - self.approach.duration) / self.push_s
+        if u > 1.15:
+            return None
+        th = np.radians(95.0) * min(1.0, u * 1.1)
+        lead = 0.004 + self.force / self.FOLLOWER_K * smooth(u * 8.0)  # the force ramps in
+        return self._tcp_at(th, lead)
+
+
+OPERATORS = {
+    "erase": EraseOperator,
+    "cup_dispense": CupDispenseOperator,
+    "pick_place": PickPlaceOperator,
+    "pivot": PivotOperator,
+}
+
+
+def make_operator(task: str, first_state: RobotState, rng: np.random.Generator, scene: SceneObjects | None = None):
+    """The task's operator, starting from the follower's first state and the scene it sees."""
     if task not in OPERATORS:
         known = ", ".join(sorted(OPERATORS))
         raise ValueError(f"no scripted operator for task {task!r} yet (scripted operators: {known})")
-    return OPERATORS[task](se3.pose_to_matrix(first_state.tcp_pose), rng)
+    return OPERATORS[task](se3.pose_to_matrix(first_state.tcp_pose), rng, scene)
