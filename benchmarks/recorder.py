@@ -5,8 +5,11 @@
 A second process publishes the paper's streams (three rgb8 cameras at 30 fps, RobotState at
 100 Hz) for a fixed time; this process records them as one episode with the real recorder
 (`services.recorder.capture.Recorder`) and counts what reached the MCAP file against what
-was published. `convert_speedup` (seconds of demonstration converted per second) is null
-until the converter exists (issue 5). The last line printed is a JSON object.
+was published. Then the recorded episode is converted into a LeRobot dataset by the real
+converter (`services.recorder.convert`: F/T pipeline, 10 Hz sync, FK, labels, three videos
+encoded by lerobot's writer): `convert_speedup` is seconds of demonstration converted per second
+of wall time (the frames are noise, the worst case for the video encoder). The last line
+printed is a JSON object.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -121,6 +125,9 @@ def main() -> int:
     [path] = list(out.glob("*.mcap"))
     with open(path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
+    from services.recorder.convert import convert
+
+    report = convert(out, out / "dataset", include_failed=True, progress=False)
     total_published = published["camera"] + published["state"]
     captured = int(stats.message_count)
     size_mb = path.stat().st_size / 1e6
@@ -133,6 +140,10 @@ def main() -> int:
         f"file {size_mb:.1f} MB ({size_mb / seconds:.1f} MB/s)"
     )
     print(
+        f"converted {report.demo_s:.1f} s of demonstration ({report.frames} frames at 10 Hz, 3 videos) "
+        f"in {report.wall_s:.1f} s: {report.speedup:.1f}x real time"
+    )
+    print(
         json.dumps(
             {
                 "captured": captured,
@@ -140,14 +151,12 @@ def main() -> int:
                 "dropped": total_published - captured,
                 "queue_dropped": rec.stats.dropped,
                 "mb_per_s": round(size_mb / seconds, 2),
-                "convert_speedup": None,
+                "convert_speedup": round(report.speedup, 2),
                 "quick": args.quick,
             }
         )
     )
-    for f in out.iterdir():
-        f.unlink()
-    out.rmdir()
+    shutil.rmtree(out, ignore_errors=True)
     return 0
 
 
