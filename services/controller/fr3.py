@@ -44,7 +44,6 @@ import logging
 import math
 import multiprocessing as mp
 import os
-import queue
 import random
 import signal
 import socket
@@ -52,6 +51,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from shared.loopqueue import drain, newest, put_latest, put_or_drop
 
 from .backends import JointReading
 
@@ -176,9 +177,7 @@ class Fr3LoopConfig:
 
 
 def _put(q, item, counter: list[int]) -> None:
-    try:
-        q.put_nowait(item)
-    except queue.Full:
+    if not put_or_drop(q, item):
         counter[0] += 1
 
 
@@ -225,14 +224,9 @@ def loop_process_main(cfg: Fr3LoopConfig, chunks, telemetry, stop) -> None:
         if step > max_step[0]:
             max_step[0] = step
         last_tau[0] = out.tau
-        newest = None
-        while True:
-            try:
-                newest = chunks.get_nowait()
-            except queue.Empty:
-                break
-        if newest is not None:
-            loop.offer_chunk(newest)  # scheduled at the start of the next tick
+        latest = newest(chunks)
+        if latest is not None:
+            loop.offer_chunk(latest)  # scheduled at the start of the next tick
         n = loop.ticks
         if cfg.record:
             trace.append((reading.t_ns, out.tau, kin.T[:3, 3].copy()))
@@ -329,26 +323,11 @@ class Fr3LoopProcess:
 
     def offer_chunk(self, chunk) -> None:
         """Hand a chunk to the loop (never blocks: when the loop has not taken the last ones, drop the oldest)."""
-        while True:
-            try:
-                self.chunks.put_nowait(chunk)
-                return
-            except queue.Full:
-                self.chunks_dropped += 1
-                try:
-                    self.chunks.get_nowait()
-                except queue.Empty:
-                    pass
+        self.chunks_dropped += put_latest(self.chunks, chunk)
 
     def poll(self, timeout_s: float = 0.0) -> list[tuple[str, dict]]:
         """Telemetry received since the last call (waits up to timeout_s for the first item)."""
-        out = []
-        try:
-            out.append(self.telemetry.get(timeout=timeout_s) if timeout_s > 0 else self.telemetry.get_nowait())
-            while True:
-                out.append(self.telemetry.get_nowait())
-        except queue.Empty:
-            pass
+        out = drain(self.telemetry, timeout_s)
         for kind, body in out:
             if kind == "ready":
                 self.ready = body

@@ -68,6 +68,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared import se3
+from shared.loopqueue import drain, put_latest, put_or_drop
 
 log = logging.getLogger("compvla.teleop")
 STATUS_EVERY = 100  # ticks: 10 Hz
@@ -301,9 +302,7 @@ class LeaderLoopConfig:
 
 
 def _put(q, item, counter: list[int]) -> None:
-    try:
-        q.put_nowait(item)
-    except queue.Full:
+    if not put_or_drop(q, item):
         counter[0] += 1
 
 
@@ -503,25 +502,10 @@ class LeaderLoopProcess:
     def offer_wrench(self, wrench_tcp: np.ndarray, tcp_quat: np.ndarray) -> None:
         """The follower's wrench and TCP orientation, stamped on arrival; never blocks (drops the oldest)."""
         item = (time.monotonic_ns(), np.asarray(wrench_tcp, dtype=float), np.asarray(tcp_quat, dtype=float))
-        for _ in range(3):
-            try:
-                self.wrenches.put_nowait(item)
-                return
-            except queue.Full:
-                self.wrenches_dropped += 1
-                try:
-                    self.wrenches.get_nowait()
-                except queue.Empty:
-                    pass
+        self.wrenches_dropped += put_latest(self.wrenches, item)
 
     def poll(self, timeout_s: float = 0.0) -> list[tuple[str, dict]]:
-        out = []
-        try:
-            out.append(self.telemetry.get(timeout=timeout_s) if timeout_s > 0 else self.telemetry.get_nowait())
-            while True:
-                out.append(self.telemetry.get_nowait())
-        except queue.Empty:
-            pass
+        out = drain(self.telemetry, timeout_s)
         for kind, body in out:
             setattr(self, kind, body)
         return out
