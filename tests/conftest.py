@@ -61,3 +61,15 @@ def procs(zenoh_env):
     ps = Procs(zenoh_env)
     yield ps
     ps.stop_all()
+
+
+@pytest.fixture(scope="session")
+def erase_demos(tmp_path_factory):
+    """Two recorded erase demonstrations (seeds 3 and 4; cameras front and wrist at 10 Hz): (mcap_dir, dataset_dir).
+
+    Recorded once per test session through the real path (tests/demos_support.py) and shared
+    by the converter, replay/eval and training tests."""
+    from demos_support import convert_demos, record_demos
+
+    mcap = record_demos(tmp_path_factory.mktemp("erase_mcap"))
+    return mcap, convert_demos(mcap, tmp_path_factory.mktemp("erase_ds") / "erase_demos")

@@ -10,7 +10,7 @@ import os
 
 import numpy as np
 import pytest
-from compvla_test_support import ROOT, script
+from compvla_test_support import script
 
 from services.recorder.convert import ConvertError, contact_wrench, convert, interp, nearest, read_episode
 from services.recorder.ft_pipeline import FTConfig
@@ -22,32 +22,17 @@ CAMERAS = ["front", "wrist"]
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    import subprocess
-
-    from compvla_test_support import free_port
-
-    out = tmp_path_factory.mktemp("mcap")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("COMPVLA_")}
-    env.update(COMPVLA_ZENOH_PORT=str(free_port()), PYTHONUNBUFFERED="1")
-    cmd = [script("compvla-recorder"), "demos", "--task", "erase", "--episodes", "1", "--seed", "3"]
-    cmd += ["--out", str(out), "--cameras", ",".join(CAMERAS), "--camera-hz", "10", "--log-level", "warning"]
-    run = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, timeout=150)
-    assert run.returncode == 0, run.stderr[-3000:]
-    assert "1/1 demonstrations succeeded" in run.stdout, run.stdout + run.stderr[-2000:]
-    return out
+def demos(erase_demos):
+    return erase_demos[0]
 
 
 @pytest.fixture(scope="module")
-def dataset_dir(demos, tmp_path_factory):
-    root = tmp_path_factory.mktemp("ds") / "erase_demos"
-    report = convert(demos, root, progress=False)
-    assert report.episodes == 1 and report.frames > 40 and report.speedup > 0
-    return root
+def dataset_dir(erase_demos):
+    return erase_demos[1]
 
 
 def test_demonstration_is_recorded_with_every_stream_and_its_seed(demos):
-    (path,) = sorted(demos.glob("*.mcap"))
+    path = sorted(demos.glob("*.mcap"))[0]
     ep = read_episode(path)
     assert ep.metadata["outcome"] == "succeeded" and ep.metadata["seed"] == "3"
     assert ep.metadata["task"] == "erase"
@@ -59,7 +44,7 @@ def test_dataset_loads_with_the_contract_features(dataset_dir):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     d = LeRobotDataset("local/erase_demos", root=dataset_dir)
-    assert d.fps == ds.FPS and d.num_episodes == 1
+    assert d.fps == ds.FPS and d.num_episodes == 2
     assert d.features[ds.STATE_KEY]["shape"] == (ds.STATE_DIM,)
     assert d.features[ds.ACTION_KEY]["shape"] == (ds.ACTION_DIM,)
     assert d.features[ds.ACTION_KEY]["names"] == ds.ACTION_NAMES
@@ -70,14 +55,16 @@ def test_dataset_loads_with_the_contract_features(dataset_dir):
     assert item["task"] == "erase the whiteboard"
     stats = d.meta.stats
     assert stats[ds.ACTION_KEY]["mean"].shape == (ds.ACTION_DIM,)  # normalisation statistics
-    (meta,) = ds.read_episodes_meta(dataset_dir)
-    assert meta["seed"] == 3 and meta["outcome"] == "succeeded" and meta["wrench_source"] == "ft_raw"
+    metas = ds.read_episodes_meta(dataset_dir)
+    assert [m["seed"] for m in metas] == [3, 4] and [m["episode_index"] for m in metas] == [0, 1]
+    assert all(m["outcome"] == "succeeded" and m["wrench_source"] == "ft_raw" for m in metas)
 
 
 def _frames(dataset_dir):
     import pyarrow.parquet as pq
 
     table = pq.read_table(sorted((dataset_dir / "data").rglob("*.parquet"))[0]).to_pandas()
+    table = table[table["episode_index"] == 0]
     return np.stack(table[ds.STATE_KEY].to_numpy()), np.stack(table[ds.ACTION_KEY].to_numpy())
 
 
@@ -105,8 +92,7 @@ def test_labels_soft_along_the_board_normal_while_wiping_and_stiff_in_free_space
 
 
 def test_ft_pipeline_on_the_raw_readings_agrees_with_the_sims_compensated_wrench(demos):
-    (path,) = sorted(demos.glob("*.mcap"))
-    ep = read_episode(path)
+    ep = read_episode(sorted(demos.glob("*.mcap"))[0])
     kin = FR3Kinematics()
     t_raw, from_raw, source = contact_wrench(ep, kin, FTConfig())
     assert source == "ft_raw"
@@ -157,7 +143,7 @@ def test_cli_convert_reports_and_refuses_bad_input(tmp_path, demos):
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
     )
     assert ok.returncode == 0, ok.stderr[-2000:]
-    assert "1 episodes" in ok.stdout and "real time" in ok.stdout
+    assert "2 episodes" in ok.stdout and "real time" in ok.stdout
     info = json.loads((tmp_path / "ds" / "meta" / "info.json").read_text())
     assert info["fps"] == ds.FPS and info["features"][ds.image_key("front")]["dtype"] == "image"
 
