@@ -8,12 +8,16 @@ preset's resolution and cameras, a 13-value state, language tokens of the preset
 - `compvla`: `CompVLAPolicy.predict_action_chunk`: the prefix KV cache once, 10 Euler steps of
   the action expert, the twists integrated into the reference poses (the condition), 10 steps
   of the compliance expert against the same cache;
-- `pi0`: the same network's pi0 path: image preparation, the prefix KV cache and 10 Euler steps
-  of the action expert -- exactly what lerobot's `PI0Pytorch.sample_actions` computes (its
-  embedding code is pi0's own, its VLM and action expert are pi0's modules of the same
-  variants), with the same weights and attention implementation. lerobot's PI0Policy itself is
-  not built: it fixes SigLIP so400m and a 257k vocabulary, so it cannot be built at tiny sizes,
-  and one code path for both presets keeps the comparison exact (`pi0_impl` in the JSON says so);
+- `pi0`: the pi0 baseline that `compvla-policy serve --policy pi0:DIR` serves
+  (`CompVLAConfig(variant="pi0")`: the same backbone without the compliance expert), holding
+  the CompVLA's own weights (every one of its tensors loaded from it), timed through its
+  `predict_action_chunk`: image preparation, the prefix KV cache and 10 Euler steps of the
+  action expert (`CompVLAFlowMatching.sample_actions`, the method CompVLA runs before its
+  compliance expert) -- what lerobot's `PI0Pytorch.sample_actions` computes (pi0's embedding
+  code, pi0's modules of the same variants, the same attention implementation). lerobot's
+  PI0Policy itself is not built: it fixes SigLIP so400m and a 257k vocabulary, so it cannot be
+  built at tiny sizes, and one code path for both presets keeps the comparison exact (`pi0_impl`
+  in the JSON says so);
 - `pi0_prefix`: image preparation + images and language through the VLM, building the cache.
 
 `extra_over_expert` = (CompVLA - pi0) / (pi0 - prefix) on the p50s: CompVLA's extra time over
@@ -40,16 +44,27 @@ def percentile_ms(samples: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(samples) * 1e3, q))
 
 
-def build(preset: str, device: str):
+def build(preset: str, device: str, variant: str = "compvla"):
     import torch
 
     from services.policy.compvla import CompVLAConfig, CompVLAPolicy
 
-    cfg = CompVLAConfig(preset=preset, device=device).default_features()
+    cfg = CompVLAConfig(preset=preset, device=device, variant=variant).default_features()
     torch.manual_seed(0)
     with torch.device(device):
         policy = CompVLAPolicy(cfg)
     return policy.to(device).eval()
+
+
+def pi0_baseline_of(policy, preset: str, device: str):
+    """The pi0 baseline of `policy`'s sizes holding `policy`'s weights: all of its own tensors are
+    loaded, the compliance expert and projections are what is left over."""
+    pi0 = build(preset, device, variant="pi0")
+    result = pi0.load_state_dict(policy.state_dict(), strict=False)
+    extra = [k for k in result.unexpected_keys if "compliance" not in k]
+    if result.missing_keys or extra:
+        raise RuntimeError(f"pi0 baseline is not CompVLA minus its compliance expert: {result}")
+    return pi0.eval()
 
 
 def make_batch(cfg, device: str) -> dict:
@@ -84,7 +99,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     import torch
-    from lerobot.policies.common.flow_matching import euler_integrate
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     if args.preset == "paper" and not device.startswith("cuda"):
@@ -109,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     warmup = 2 if args.quick else 5
     t0 = time.perf_counter()
     policy = build(args.preset, device)
+    pi0 = pi0_baseline_of(policy, args.preset, device)
     cfg = policy.config
     batch = make_batch(cfg, device)
     model = policy.model
@@ -124,12 +139,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @torch.inference_mode()
     def run_pi0():
-        images, img_masks, lang_tokens, lang_masks, state = policy._inputs(batch)
-        noise = model.sample_noise((1, cfg.chunk_size, cfg.max_action_dim), state.device)
-        prefix_pad, kv = model.compute_prefix(images, img_masks, lang_tokens, lang_masks)
-        euler_integrate(
-            lambda x, t: model.denoise_action(state, prefix_pad, kv, x, t), noise, cfg.num_inference_steps
-        ).cpu()
+        pi0.predict_action_chunk(batch)
 
     @torch.inference_mode()
     def run_prefix():
@@ -167,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         "pi0_prefix_p50_ms": round(pre50, 3),
         "ratio_p50": round(c50 / p50, 4),
         "extra_over_expert": round((c50 - p50) / (p50 - pre50), 4) if p50 > pre50 else None,
-        "pi0_impl": "compvla action-expert-only path (pi0's modules and embedding code, same weights)",
+        "pi0_impl": "the pi0 baseline (CompVLAConfig variant=pi0: pi0's modules and embedding code), CompVLA's weights",
     }
     print(json.dumps(result))
     return 0

@@ -1,10 +1,13 @@
-"""compvla-policy: CompVLA policy: the streaming inference service (training: not available yet).
+"""compvla-policy: CompVLA policy: the streaming inference service and the training entry.
 
     compvla-policy serve --policy scripted --task erase
     compvla-policy serve --policy compvla:CHECKPOINT_DIR [--device cuda] [--instruction "erase the whiteboard"]
+    compvla-policy serve --policy pi0:CHECKPOINT_DIR  (the pi0 baseline, executed by stiff position control)
     compvla-policy serve --policy replay:DATASET_DIR [--ablation none|no_virtual|position|fixed_k]
+    compvla-policy train --dataset DATASET_DIR --out RUN_DIR [--preset paper|tiny] [--baseline pi0] ...
 
-The server itself is `services/policy/serve.py`; torch is imported only for model specs.
+The server itself is `services/policy/serve.py`, training is lerobot-train (`services/policy/train.py`);
+torch is imported only for model specs and training.
 """
 
 from __future__ import annotations
@@ -63,11 +66,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_zenoh_arguments(s)
     add_logging_arguments(s)
+
+    from .train import __doc__ as train_doc
+    from .train import add_train_arguments
+
+    t = sub.add_parser(
+        "train",
+        help="train CompVLA (or the pi0 baseline) with lerobot-train",
+        description=train_doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
+        epilog="Further lerobot-train options (--key=value, e.g. --policy.freeze_vision_encoder=true) are passed "
+        "through unchanged, after the wrapper's own: they win.",
+    )
+    add_train_arguments(t)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.command == "train":
+        from .train import TrainError, run
+
+        try:
+            return run(args, extra)
+        except (TrainError, FileExistsError, FileNotFoundError) as exc:
+            print(f"compvla-policy train: {exc}", file=sys.stderr)
+            return 2
+    if extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     log = setup_logging("policy", args.log_level, args.log_format)
     from shared.service import ServiceRuntime
 

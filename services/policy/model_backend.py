@@ -1,10 +1,16 @@
-"""Model backends of the inference service (torch): `compvla:DIR`, and `pi0:DIR` (not available yet).
+"""Model backends of the inference service (torch): `compvla:DIR` and `pi0:DIR`.
 
 `compvla:DIR` is a directory written by `CompVLAPolicy.save_pretrained` plus its processors
 (`policy_preprocessor.json` / `policy_postprocessor.json` and their statistics, as
 lerobot-train saves them under `checkpoints/<step>/pretrained_model`). The weights are loaded
 strictly (a missing or unexpected key is an error, never random weights). CUDA is used when
 present (`torch.cuda.is_available()`), else the CPU; `--device` overrides.
+
+`pi0:DIR` is the same kind of directory holding the pi0 baseline (`CompVLAConfig.variant ==
+"pi0"`, trained with `compvla-policy train --baseline pi0`): the same backbone without the
+compliance expert. Its chunks carry its motion and stiff position control's gains, k =
+`ablations.POSITION_K` and d = 0 (what `--ablation position` gives a CompVLA's chunks). Each
+spec refuses the other's checkpoints with the spec to use.
 
 Observation -> batch: the cameras the policy was trained with (`observation.images.<name>`)
 as [0, 1] floats, `observation.state` = TCP rotation row-major (9) + position (3) + gripper
@@ -32,6 +38,15 @@ def state_vector(tcp_pose: np.ndarray, gripper_width: float) -> np.ndarray:
     return np.concatenate([T[:3, :3].reshape(9), T[:3, 3], [gripper_width]]).astype(np.float32)
 
 
+def checkpoint_label(root: Path) -> str:
+    """The name in MotionChunk.policy: the directory's name, or RUN/STEP for a lerobot-train
+    checkpoint (RUN/checkpoints/STEP/pretrained_model, `last` resolved to its step)."""
+    resolved = root.resolve()
+    if resolved.name == "pretrained_model" and resolved.parent.parent.name == "checkpoints":
+        return f"{resolved.parent.parent.parent.name}/{resolved.parent.name}"
+    return root.name
+
+
 def pick_device(device: str | None) -> str:
     if device:
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -42,6 +57,8 @@ def pick_device(device: str | None) -> str:
 
 class CompVLABackend:
     needs_instruction = True
+    kind = "compvla"
+    variant = "compvla"  # CompVLAConfig.variant of the checkpoints this spec serves
 
     def __init__(self, path: str, device: str | None = None) -> None:
         from lerobot.configs import FeatureType, PreTrainedConfig
@@ -50,16 +67,23 @@ class CompVLABackend:
         from .compvla import CompVLAConfig, CompVLAPolicy
 
         root = Path(path)
+        spec = f"{self.kind}:{path}"
         for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
             if not (root / name).is_file():
                 raise ValueError(
-                    f"compvla:{path}: no {name} there; expected a directory saved with "
-                    "CompVLAPolicy.save_pretrained and its processors (pre/post .save_pretrained)"
+                    f"{spec}: no {name} there; expected a directory saved with CompVLAPolicy.save_pretrained "
+                    "and its processors (pre/post .save_pretrained), e.g. RUN/checkpoints/last/pretrained_model"
                 )
         self.device = pick_device(device)
         config = PreTrainedConfig.from_pretrained(root)
         if not isinstance(config, CompVLAConfig):
-            raise ValueError(f"compvla:{path}: config type is {config.type!r}, not 'compvla'")
+            raise ValueError(f"{spec}: config type is {config.type!r}, not 'compvla'")
+        if config.variant != self.variant:
+            use = "pi0" if config.variant == "pi0" else "compvla"
+            raise ValueError(
+                f"{spec}: this checkpoint is the {config.variant!r} variant (CompVLAConfig.variant); "
+                f"serve it as {use}:{path}"
+            )
         config.device = self.device
         self.policy = CompVLAPolicy.from_pretrained(root, config=config, strict=True).to(self.device).eval()
         self.config = config
@@ -73,8 +97,8 @@ class CompVLABackend:
             for key, feat in config.input_features.items()
             if feat.type is FeatureType.VISUAL and not key.removeprefix(IMAGE_PREFIX).startswith("empty_camera_")
         )
-        self.name = "compvla"
-        self._variant = f"compvla:{root.name}"
+        self.name = self.kind
+        self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
     def check_task(self, task: str) -> str | None:
         return None  # a language-conditioned policy takes any task with an instruction
@@ -120,10 +144,16 @@ class CompVLABackend:
         }
 
 
+class Pi0Backend(CompVLABackend):
+    """The pi0 baseline: motion from the action expert, executed by stiff position control (the
+    policy's `predict_motion_chunk` gives k = `ablations.POSITION_K`, d = 0)."""
+
+    kind = "pi0"
+    variant = "pi0"
+
+
 def load_model_backend(kind: str, path: str, device: str | None = None):
-    if kind == "compvla":
-        return CompVLABackend(path, device)
-    raise ValueError(
-        "pi0:CHECKPOINT_DIR is not available yet (issue 6, baselines): serving vanilla pi0 needs its action "
-        "layout on this dataset (motion only) and the stiff execution gains; use compvla:CHECKPOINT_DIR"
-    )
+    backends = {"compvla": CompVLABackend, "pi0": Pi0Backend}
+    if kind not in backends:
+        raise ValueError(f"unknown model spec {kind!r}: use compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR")
+    return backends[kind](path, device)

@@ -22,6 +22,17 @@ Data layout (the contract with the recorder's dataset converter, `shared.dataset
 The action expert's 32 padded channels carry (twist, gripper, q); the compliance expert's carry
 (k, d) in channels 0..11 and the 13-value pose condition (R flattened row-major, p, gripper) in
 channels 12..24, the unused padding channels of the noisy compliance input.
+
+``variant="pi0"`` is the paper's pi0 baseline of the same backbone: the same VLM and action
+expert (parameter for parameter lerobot's pi0 at the paper preset), no compliance expert, trained
+on the motion (and auxiliary joint) loss alone, on the same datasets; its motion chunks are
+executed by stiff position control, as the paper's position-only baselines are: k at the FR3's
+Cartesian impedance limits and d = 0 (`services.policy.ablations.POSITION_K`, the ``position``
+ablation's gains, "Comp w/o K & virtual ... identical to pure position control").
+
+Training: the optimiser and schedule presets are the paper's (AdamW, peak 2.5e-5, 1000 warmup
+steps, cosine decay to 2.5e-6 over 30000 steps); ``init_from_pi0`` loads a lerobot pi0 checkpoint
+(pi0_base) into a freshly built policy (`pi0_init`).
 """
 
 from __future__ import annotations
@@ -37,6 +48,8 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM, STATE_DIM  # noqa: E402
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
+
+VARIANTS = ("compvla", "pi0")
 
 # Sizes per preset. Gemma sizes of the paper preset come from lerobot's own variant table
 # (pi0's `get_gemma_config`), filled in __post_init__ through the *_variant fields.
@@ -106,6 +119,9 @@ _SIZE_FIELDS = (
 @dataclass
 class CompVLAConfig(PreTrainedConfig):
     preset: str = "paper"
+    # "compvla": pi0 + the compliance expert. "pi0": the pi0 baseline of the same backbone (no
+    # compliance expert, no compliance loss; its chunks are executed by stiff position control).
+    variant: str = "compvla"
 
     # Backbone variants: "gemma_2b" / "gemma_300m" take their sizes from lerobot's pi0 table,
     # "custom" uses the explicit size fields below. The VLM and both experts share depth, heads
@@ -173,8 +189,15 @@ class CompVLAConfig(PreTrainedConfig):
 
     gradient_checkpointing: bool = False
     device: str | None = None
+    # Offline first: lerobot's default (True) makes lerobot-train demand a hub repo_id.
+    push_to_hub: bool = False
     freeze_vision_encoder: bool = False
     train_expert_only: bool = False  # freeze the VLM, train both experts and projections
+
+    # A lerobot pi0 checkpoint directory (the pi0_base layout) to initialise a freshly built policy
+    # from (`pi0_init.init_from_pi0`; the compliance expert a copy of the action expert). Kept in
+    # the saved config as a record; loading a saved policy (from_pretrained) does not re-apply it.
+    init_from_pi0: str | None = None
 
     # Optimiser and schedule of the paper (Appendix A.1), as pi0's.
     optimizer_lr: float = 2.5e-5
@@ -226,6 +249,8 @@ class CompVLAConfig(PreTrainedConfig):
                     raise ValueError(f"{field_name}={variant} has {name}={value}, got {getattr(self, name)}")
 
     def _validate(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"Unknown CompVLA variant {self.variant!r}; choose one of {VARIANTS}")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps ({self.n_action_steps}) > chunk_size ({self.chunk_size})")
         if self.dtype not in ("bfloat16", "float32"):
@@ -254,6 +279,10 @@ class CompVLAConfig(PreTrainedConfig):
     @classmethod
     def tiny(cls, **overrides) -> CompVLAConfig:
         return cls(preset="tiny", **overrides)
+
+    @property
+    def has_compliance_expert(self) -> bool:
+        return self.variant == "compvla"
 
     @property
     def action_dim(self) -> int:

@@ -32,10 +32,19 @@ expert denoises 10 Euler steps against it; its twists are integrated from the cu
 Auxiliary joint angles: extra action channels. The action expert's 32 padded channels carry
 (twist 6, gripper 1, q 7); q is trained with weight `aux_joint_loss_weight` and dropped from
 the motion chunk at inference.
+
+The pi0 baseline (`CompVLAConfig.variant == "pi0"`) is this network without the compliance
+expert and its projections: the joint forward has two streams [prefix | state + actions] (pi0's
+own mask and positions), the loss is L_a, inference is `sample_actions` alone (pi0's
+`sample_actions`: the prefix cache, then the action expert's Euler steps; CompVLA runs the same
+method before its compliance expert), and its chunks are executed by stiff position control:
+k = `ablations.POSITION_K` (the FR3's Cartesian impedance limits, the ``position`` ablation's
+gains) and d = 0.
 """
 
 from __future__ import annotations
 
+import contextvars
 import copy
 from collections import deque
 
@@ -67,6 +76,7 @@ from transformers.models.gemma import modeling_gemma
 
 from shared import se3
 
+from ..ablations import POSITION_K
 from .configuration_compvla import CONDITION_DIM, STATE_DIM, CompVLAConfig
 
 # Parameters kept in float32 under bfloat16, as in lerobot's pi0 (plus the compliance expert's final norm).
@@ -139,17 +149,20 @@ class CompVLABackbone(nn.Module):
         self.train_expert_only = cfg.train_expert_only
         vlm_config = build_vlm_config(cfg)
         expert_config = build_expert_config(cfg)
-        # The compliance expert has no token embedding: build it with a 1-token vocabulary
-        # (the embedding is dropped right away) instead of allocating and freeing vocab x width.
-        compliance_config = copy.deepcopy(expert_config)
-        compliance_config.vocab_size = 1
 
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=vlm_config)
         self.gemma_expert = PiGemmaForCausalLM(config=expert_config)
         self.gemma_expert.model.embed_tokens = None
-        self.compliance_expert = PiGemmaModel(compliance_config)
-        self.compliance_expert.embed_tokens = None
-        for model in (self.paligemma.model.language_model, self.gemma_expert.model, self.compliance_expert):
+        if cfg.has_compliance_expert:
+            # The compliance expert has no token embedding: build it with a 1-token vocabulary
+            # (the embedding is dropped right away) instead of allocating and freeing vocab x width.
+            compliance_config = copy.deepcopy(expert_config)
+            compliance_config.vocab_size = 1
+            self.compliance_expert = PiGemmaModel(compliance_config)
+            self.compliance_expert.embed_tokens = None
+        else:
+            self.compliance_expert = None  # the pi0 baseline
+        for model in self.experts:
             model.config._attn_implementation = "eager"  # noqa: SLF001 (4D additive masks, as pi0)
 
         self._set_precision(cfg.dtype)
@@ -191,9 +204,11 @@ class CompVLABackbone(nn.Module):
         return self.paligemma.model.language_model.get_input_embeddings()(tokens)
 
     @property
-    def experts(self) -> tuple[nn.Module, nn.Module, nn.Module]:
-        """The three transformers of the joint forward: VLM language model, action, compliance."""
-        return self.paligemma.model.language_model, self.gemma_expert.model, self.compliance_expert
+    def experts(self) -> tuple[nn.Module, ...]:
+        """The transformers of the joint forward: VLM language model, action, compliance (none in
+        the pi0 baseline)."""
+        experts = (self.paligemma.model.language_model, self.gemma_expert.model)
+        return experts if self.compliance_expert is None else (*experts, self.compliance_expert)
 
 
 # --- attention -------------------------------------------------------------------------------
@@ -284,11 +299,13 @@ class CompVLAFlowMatching(nn.Module):
         self.state_proj = nn.Linear(config.max_state_dim, width)
         self.action_time_mlp_in = nn.Linear(2 * width, width)
         self.action_time_mlp_out = nn.Linear(width, width)
-        # The compliance path: the same structure, no state token.
-        self.compliance_in_proj = nn.Linear(config.max_compliance_dim, width)
-        self.compliance_out_proj = nn.Linear(width, config.max_compliance_dim)
-        self.compliance_time_mlp_in = nn.Linear(2 * width, width)
-        self.compliance_time_mlp_out = nn.Linear(width, width)
+        # The compliance path: the same structure, no state token (none in the pi0 baseline).
+        self.has_compliance = config.has_compliance_expert
+        if self.has_compliance:
+            self.compliance_in_proj = nn.Linear(config.max_compliance_dim, width)
+            self.compliance_out_proj = nn.Linear(width, config.max_compliance_dim)
+            self.compliance_time_mlp_in = nn.Linear(2 * width, width)
+            self.compliance_time_mlp_out = nn.Linear(width, width)
         self.gradient_checkpointing_enabled = False
 
     # -- utilities
@@ -362,12 +379,22 @@ class CompVLAFlowMatching(nn.Module):
         time_c,
         return_mask: bool = False,
     ):
-        """Velocities of both experts from one forward over [prefix | state + actions | compliance]."""
+        """Velocities of both experts from one forward over [prefix | state + actions | compliance].
+
+        The pi0 baseline (no compliance expert) takes ``x_c = None`` and returns ``(v_a, None)``:
+        with no compliance tokens the mask and positions are pi0's own."""
         prefix_embs, prefix_pad, prefix_att = self.embed_prefix(images, img_masks, lang_tokens, lang_masks)
         action_embs, action_pad, action_att, _ = self.embed_suffix(state, x_a, time_a)
-        comp_embs, comp_pad = self.embed_compliance(x_c, condition, time_c)
+        if (x_c is None) == self.has_compliance:
+            raise ValueError("x_c must be given exactly when the model has a compliance expert")
+        embs = [prefix_embs, action_embs]
+        if x_c is not None:
+            comp_embs, comp_pad = self.embed_compliance(x_c, condition, time_c)
+            embs.append(comp_embs)
+        else:
+            comp_pad = torch.zeros(action_pad.shape[0], 0, dtype=torch.bool, device=action_pad.device)
         if self._bf16:
-            prefix_embs, action_embs, comp_embs = (e.to(torch.bfloat16) for e in (prefix_embs, action_embs, comp_embs))
+            embs = [e.to(torch.bfloat16) for e in embs]
 
         mask = build_joint_attention_mask(prefix_pad, prefix_att, action_pad, action_att, comp_pad)
         prefix_pos = torch.cumsum(prefix_pad, dim=1) - 1
@@ -379,7 +406,7 @@ class CompVLAFlowMatching(nn.Module):
 
         experts = self.paligemma_with_expert.experts
         rotary_emb = experts[0].rotary_emb
-        streams = [prefix_embs, action_embs, comp_embs]
+        streams = embs
         checkpointing = self.gradient_checkpointing_enabled and self.training
         for layers in zip(*(m.layers for m in experts), strict=True):
             if checkpointing:
@@ -396,9 +423,11 @@ class CompVLAFlowMatching(nn.Module):
             else:
                 streams = _joint_layer(layers, streams, mask_4d, position_ids, rotary_emb)
         action_out, _ = layernorm_forward(experts[1].norm, streams[1], None)
-        comp_out, _ = layernorm_forward(experts[2].norm, streams[2], None)
         v_a = self.action_out_proj(action_out[:, -self.config.chunk_size :].to(torch.float32))
-        v_c = self.compliance_out_proj(comp_out.to(torch.float32))
+        v_c = None
+        if x_c is not None:
+            comp_out, _ = layernorm_forward(experts[2].norm, streams[2], None)
+            v_c = self.compliance_out_proj(comp_out.to(torch.float32))
         if return_mask:
             return v_a, v_c, mask
         return v_a, v_c
@@ -417,17 +446,21 @@ class CompVLAFlowMatching(nn.Module):
         time_a,
         noise_c,
         time_c,
-    ) -> tuple[Tensor, Tensor]:
+    ) -> tuple[Tensor, Tensor | None]:
         """Element-wise flow-matching losses (B, T, 32) of both experts (paper convention:
-        x = tau * eps + (1 - tau) * Y, target eps - Y)."""
-        ta, tc = time_a[:, None, None], time_c[:, None, None]
+        x = tau * eps + (1 - tau) * Y, target eps - Y). The pi0 baseline takes ``compliance =
+        None`` (and no condition, noise_c, time_c) and returns ``(loss_a, None)``."""
+        ta = time_a[:, None, None]
         x_a = ta * noise_a + (1 - ta) * actions
-        x_c = tc * noise_c + (1 - tc) * compliance
+        x_c = None
+        if compliance is not None:
+            tc = time_c[:, None, None]
+            x_c = tc * noise_c + (1 - tc) * compliance
         v_a, v_c = self.joint_forward(
             images, img_masks, lang_tokens, lang_masks, state, x_a, time_a, x_c, condition, time_c
         )
         loss_a = F.mse_loss(noise_a - actions, v_a, reduction="none")
-        loss_c = F.mse_loss(noise_c - compliance, v_c, reduction="none")
+        loss_c = F.mse_loss(noise_c - compliance, v_c, reduction="none") if v_c is not None else None
         return loss_a, loss_c
 
     # -- inference: the prefix once, then both experts against its KV cache
@@ -477,6 +510,20 @@ class CompVLAFlowMatching(nn.Module):
         return self.compliance_out_proj(out.to(torch.float32))
 
     @torch.no_grad()
+    def sample_actions(self, images, img_masks, lang_tokens, lang_masks, state, noise_a=None):
+        """pi0's inference (lerobot's `PI0Pytorch.sample_actions`): the prefix KV cache once, then
+        `num_inference_steps` Euler steps of the action expert against it. Actions (B, T, 32) and
+        the prefix (padding mask, cache) for the compliance expert. The pi0 baseline is this alone."""
+        c = self.config
+        if noise_a is None:
+            noise_a = self.sample_noise((state.shape[0], c.chunk_size, c.max_action_dim), state.device)
+        prefix_pad, kv = self.compute_prefix(images, img_masks, lang_tokens, lang_masks)
+        actions = euler_integrate(
+            lambda x, t: self.denoise_action(state, prefix_pad, kv, x, t), noise_a, c.num_inference_steps
+        )
+        return actions, prefix_pad, kv
+
+    @torch.no_grad()
     def sample_chunk(
         self,
         images,
@@ -494,15 +541,14 @@ class CompVLAFlowMatching(nn.Module):
         condition: the policy integrates the twists from the current TCP pose.
         """
         c = self.config
+        if not self.has_compliance:
+            raise ValueError("sample_chunk needs the compliance expert; the pi0 baseline uses sample_actions")
         bsize, device = state.shape[0], state.device
         if noise_a is None:
             noise_a = self.sample_noise((bsize, c.chunk_size, c.max_action_dim), device)
         if noise_c is None:
             noise_c = self.sample_noise((bsize, c.chunk_size, c.max_compliance_dim), device)
-        prefix_pad, kv = self.compute_prefix(images, img_masks, lang_tokens, lang_masks)
-        actions = euler_integrate(
-            lambda x, t: self.denoise_action(state, prefix_pad, kv, x, t), noise_a, c.num_inference_steps
-        )
+        actions, prefix_pad, kv = self.sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise_a)
         condition = condition_fn(actions)
         steps = c.num_compliance_inference_steps or c.num_inference_steps
         compliance = euler_integrate(
@@ -582,11 +628,19 @@ def state_to_pose_matrix(state: np.ndarray) -> np.ndarray:
 
 # --- the policy ------------------------------------------------------------------------------
 
+# Set while `CompVLAPolicy.from_pretrained` builds the instance it loads weights into: the
+# config's `init_from_pi0` applies to freshly built policies only.
+_LOADING_PRETRAINED: contextvars.ContextVar[bool] = contextvars.ContextVar("compvla_loading", default=False)
+
 
 class CompVLAPolicy(PreTrainedPolicy):
     """CompVLA for LeRobot: ``forward`` gives L = L_a + L_c, ``predict_action_chunk`` the packed
     normalised action (twist, gripper, k, d, q) for the postprocessor, ``predict_motion_chunk``
-    the unnormalised motion chunk with the integrated reference poses."""
+    the unnormalised motion chunk with the integrated reference poses.
+
+    With ``config.variant == "pi0"`` (the pi0 baseline) L = L_a, and the chunks' k and d are
+    stiff position control's, `POSITION_K` and zero (exactly so in `predict_motion_chunk`;
+    normalised with the dataset statistics in the packed `predict_action_chunk`)."""
 
     config_class = CompVLAConfig
     name = "compvla"
@@ -602,11 +656,25 @@ class CompVLAPolicy(PreTrainedPolicy):
         stats = dataset_stats or {}
         self.state_stats = FeatureStats(STATE_DIM, config.normalization_mapping["STATE"], stats.get(OBS_STATE))
         self.action_stats = FeatureStats(config.action_dim, config.normalization_mapping["ACTION"], stats.get(ACTION))
+        self.init_report = None
+        if config.init_from_pi0 and not _LOADING_PRETRAINED.get():
+            from .pi0_init import init_from_pi0
+
+            self.init_report = init_from_pi0(self, config.init_from_pi0, verbose=True)
         if config.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         if config.device is not None:
             self.to(config.device)
         self.reset()
+
+    @classmethod
+    def from_pretrained(cls, *args, **kwargs):
+        """lerobot's loader; the saved weights replace any initialisation (no pi0 init is re-run)."""
+        token = _LOADING_PRETRAINED.set(True)
+        try:
+            return super().from_pretrained(*args, **kwargs)
+        finally:
+            _LOADING_PRETRAINED.reset(token)
 
     def get_optim_params(self) -> dict:
         return self.parameters()
@@ -627,6 +695,26 @@ class CompVLAPolicy(PreTrainedPolicy):
             "joints": action[..., k : k + c.aux_joint_dim],
         }
 
+    def reference_poses(self, state: Tensor, motion: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Poses (B, T, 4, 4) of the (normalised) twists integrated from the (normalised) current
+        TCP pose, and the start poses (B, 4, 4), in SI units."""
+        c = self.config
+        state_si = self.state_stats.unnormalize(state.float()).double().cpu().numpy()
+        motion_si = self.action_stats.unnormalize(motion.float(), slice(0, c.motion_dim)).double().cpu().numpy()
+        starts = np.stack([state_to_pose_matrix(s) for s in state_si])
+        poses = np.stack(
+            [se3.integrate_body_twists(T0, tw[:, :6], c.chunk_dt) for T0, tw in zip(starts, motion_si, strict=True)]
+        )
+        return poses, starts
+
+    def stiff_compliance(self, like: Tensor) -> Tensor:
+        """The pi0 baseline's (k, d) = (`POSITION_K`, 0) for every step of `like` (B, T, ...),
+        normalised with the action statistics (B, T, 12)."""
+        c = self.config
+        si = torch.tensor([*POSITION_K, *([0.0] * 6)], dtype=torch.float32, device=like.device)
+        si = si.expand(*like.shape[:2], c.compliance_dim)
+        return self.action_stats.normalize(si, slice(c.motion_dim, c.motion_dim + c.compliance_dim))
+
     def reference_condition(self, state: Tensor, motion: Tensor) -> tuple[Tensor, np.ndarray, np.ndarray]:
         """Integrate (normalised) twists from the (normalised) current TCP pose.
 
@@ -636,11 +724,8 @@ class CompVLAPolicy(PreTrainedPolicy):
         the start poses (B, 4, 4) in SI units.
         """
         c = self.config
-        state_si = self.state_stats.unnormalize(state.float()).double().cpu().numpy()
-        motion_si = self.action_stats.unnormalize(motion.float(), slice(0, c.motion_dim)).double().cpu().numpy()
-        bsize, horizon = motion_si.shape[:2]
-        starts = np.stack([state_to_pose_matrix(s) for s in state_si])
-        poses = np.stack([se3.integrate_body_twists(starts[b], motion_si[b, :, :6], c.chunk_dt) for b in range(bsize)])
+        poses, starts = self.reference_poses(state, motion)
+        bsize, horizon = poses.shape[:2]
         rp = np.concatenate([poses[:, :, :3, :3].reshape(bsize, horizon, 9), poses[:, :, :3, 3]], axis=-1)
         rp = torch.as_tensor(rp, dtype=torch.float32, device=state.device)
         grip = motion[..., 6:7].float()  # already normalised with the action's gripper statistics
@@ -658,24 +743,30 @@ class CompVLAPolicy(PreTrainedPolicy):
     # -- training
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean", noise=None, time=None):
-        """L = L_a + L_c (+ the auxiliary joint term inside L_a). `noise`/`time`: optional
-        (noise_a, noise_c) / (time_a, time_c) for reproducible tests."""
+        """L = L_a + L_c (+ the auxiliary joint term inside L_a; L = L_a for the pi0 baseline).
+        `noise`/`time`: optional (noise_a, noise_c) / (time_a, time_c) for reproducible tests
+        (the second of each is ignored by the pi0 baseline)."""
         c = self.config
         images, img_masks, lang_tokens, lang_masks, state = self._inputs(batch)
         parts = self.split_action(batch[ACTION])
         actions = pad_vector(torch.cat([parts["motion"], parts["joints"]], dim=-1), c.max_action_dim)
-        compliance = pad_vector(parts["compliance"], c.max_compliance_dim)
-        with torch.no_grad():
-            condition, _, _ = self.reference_condition(batch[OBS_STATE], parts["motion"])
         bsize, device = actions.shape[0], actions.device
-        noise_a, noise_c = (
-            noise
-            if noise is not None
-            else (self.model.sample_noise(actions.shape, device), self.model.sample_noise(compliance.shape, device))
-        )
-        time_a, time_c = (
-            time if time is not None else (self.model.sample_time(bsize, device), self.model.sample_time(bsize, device))
-        )
+        has_c = self.model.has_compliance
+        compliance = condition = noise_c = time_c = None
+        if has_c:
+            compliance = pad_vector(parts["compliance"], c.max_compliance_dim)
+            with torch.no_grad():
+                condition, _, _ = self.reference_condition(batch[OBS_STATE], parts["motion"])
+        if noise is not None:
+            noise_a, noise_c = noise
+        else:
+            noise_a = self.model.sample_noise(actions.shape, device)
+            noise_c = self.model.sample_noise(compliance.shape, device) if has_c else None
+        if time is not None:
+            time_a, time_c = time
+        else:
+            time_a = self.model.sample_time(bsize, device)
+            time_c = self.model.sample_time(bsize, device) if has_c else None
         loss_a, loss_c = self.model(
             images,
             img_masks,
@@ -704,13 +795,12 @@ class CompVLAPolicy(PreTrainedPolicy):
             per_sample(loss_a, slice(m, m + c.aux_joint_dim)) if c.aux_joint_dim else torch.zeros_like(la_motion)
         )
         l_a = la_motion + c.aux_joint_loss_weight * la_joints
-        l_c = per_sample(loss_c, slice(0, c.compliance_dim))
-        per = l_a + l_c
-        info = {
-            "loss_action": la_motion.mean().item(),
-            "loss_joints_aux": la_joints.mean().item(),
-            "loss_compliance": l_c.mean().item(),
-        }
+        info = {"loss_action": la_motion.mean().item(), "loss_joints_aux": la_joints.mean().item()}
+        per = l_a
+        if loss_c is not None:
+            l_c = per_sample(loss_c, slice(0, c.compliance_dim))
+            per = l_a + l_c
+            info["loss_compliance"] = l_c.mean().item()
         if reduction == "none":
             info["loss"] = per.mean().item()
             return per, info
@@ -723,10 +813,19 @@ class CompVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise=None, **kwargs) -> Tensor:
         """Packed normalised action chunk (B, T, 26) = (twist, gripper, k, d, q) for the
-        postprocessor. The reference poses of the last call are in `self.last_reference`."""
+        postprocessor. The reference poses of the last call are in `self.last_reference` (empty
+        for the pi0 baseline, which integrates no condition: `predict_motion_chunk` does)."""
         self.eval()
         c = self.config
         images, img_masks, lang_tokens, lang_masks, state = self._inputs(batch)
+        m = c.motion_dim
+        if not self.model.has_compliance:
+            noise_a = noise[0] if isinstance(noise, (tuple, list)) else noise
+            actions, _, _ = self.model.sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise_a)
+            self.last_reference = {}
+            return torch.cat(
+                [actions[..., :m], self.stiff_compliance(actions), actions[..., m : m + c.aux_joint_dim]], dim=-1
+            )
         reference = {}
 
         def condition_fn(actions):
@@ -738,7 +837,6 @@ class CompVLAPolicy(PreTrainedPolicy):
         actions, compliance, _ = self.model.sample_chunk(
             images, img_masks, lang_tokens, lang_masks, state, condition_fn, noise_a=noise_a, noise_c=noise_c
         )
-        m = c.motion_dim
         self.last_reference = reference
         return torch.cat(
             [actions[..., :m], compliance[..., : c.compliance_dim], actions[..., m : m + c.aux_joint_dim]], dim=-1
@@ -758,12 +856,17 @@ class CompVLAPolicy(PreTrainedPolicy):
         stiffness (B, T, 6, clamped >= 0), displacement (B, T, 6), poses (B, T, 7) and
         start_pose (B, 7) as (x, y, z, qw, qx, qy, qz), poses_matrix (B, T, 4, 4). The action is
         unnormalised by `postprocessor` (the policy's own statistics when None, the same numbers);
-        the auxiliary joint angles are dropped."""
-        action = self.predict_action_chunk(batch, noise=noise)
-        action = postprocessor(action) if postprocessor is not None else self.action_stats.unnormalize(action)
+        the auxiliary joint angles are dropped. The pi0 baseline's stiffness and displacement are
+        exactly `POSITION_K` and zero."""
+        normalised = self.predict_action_chunk(batch, noise=noise)
+        action = postprocessor(normalised) if postprocessor is not None else self.action_stats.unnormalize(normalised)
         parts = self.split_action(action.float().cpu())
         motion, comp = parts["motion"].double().numpy(), parts["compliance"].double().numpy()
-        poses, starts = self.last_reference["poses"], self.last_reference["start"]
+        if self.model.has_compliance:
+            poses, starts = self.last_reference["poses"], self.last_reference["start"]
+        else:
+            poses, starts = self.reference_poses(batch[OBS_STATE], normalised[..., : self.config.motion_dim])
+            comp = np.broadcast_to(np.array([*POSITION_K, *([0.0] * 6)]), comp.shape).copy()
         return {
             "twists": motion[..., :6],
             "gripper": motion[..., 6],

@@ -1,0 +1,237 @@
+"""Training (issue 6, item 3): `compvla-policy train` runs lerobot-train's own entry on a dataset in
+the `shared.dataset` layout; the tiny model overfits a small dataset (chunk error down more than
+10x) on the CPU; `lerobot-train --policy.type=compvla` finds the plugin; the pi0 baseline trains
+through the same wrapper and serves as pi0:DIR; bad datasets are clear errors."""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from compvla_test_support import ROOT, script
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("lerobot")
+pytest.importorskip("accelerate")
+
+from policy_dataset_support import REPO_ID, write_dataset  # noqa: E402
+
+CAMERAS = ("front", "side")  # the tiny preset's two cameras
+CHECKPOINT = ("checkpoints", "last", "pretrained_model")
+ENV = {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "2"}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """2 episodes x 30 frames, two 32x32 video cameras (lerobot's writer; stands in for a
+    recording converted by `compvla-recorder convert`)."""
+    return write_dataset(tmp_path_factory.mktemp("data") / "ds", episodes=2, length=30, cameras=CAMERAS)
+
+
+def run(args, timeout=300, env=None):
+    return subprocess.run(
+        args, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env={**os.environ, **ENV, **(env or {})}
+    )
+
+
+def train(dataset, out, *extra, timeout=300):
+    r = run([sys.executable, "-m", "services.policy.cli", "train", "--dataset", str(dataset), "--out", str(out),
+             "--preset", "tiny", "--device", "cpu", "--num-workers", "0", *extra], timeout=timeout)  # fmt: skip
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    return r
+
+
+def losses(output: str) -> list[float]:
+    return [float(x) for x in re.findall(r"\bloss:([0-9.]+)", output)]
+
+
+def chunk_errors(checkpoint, dataset, n_samples=20):
+    """MSE (normalised units, valid steps, all 26 channels) of the predicted chunk against the
+    dataset's, with fixed flow noise: for an untrained model of the checkpoint's configuration
+    and statistics, and for the trained checkpoint. Also per part for the report."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from services.policy.compvla import CompVLAPolicy
+
+    cfg = PreTrainedConfig.from_pretrained(checkpoint)
+    cfg.device = "cpu"
+    trained = CompVLAPolicy.from_pretrained(checkpoint, config=cfg)
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
+    torch.manual_seed(0)
+    untrained = CompVLAPolicy(cfg)
+    stats = {k: v for k, v in trained.state_dict().items() if k.startswith(("state_stats.", "action_stats."))}
+    untrained.load_state_dict(stats, strict=False)
+
+    ds = LeRobotDataset(REPO_ID, root=dataset, delta_timestamps={"action": [i / 10 for i in range(cfg.chunk_size)]})
+    idx = np.linspace(0, len(ds) - 1, n_samples).round().astype(int)
+    batch = pre(torch.utils.data.default_collate([ds[int(i)] for i in idx]))
+    g = torch.Generator().manual_seed(7)
+    noise = (
+        torch.randn(len(idx), cfg.chunk_size, cfg.max_action_dim, generator=g),
+        torch.randn(len(idx), cfg.chunk_size, cfg.max_compliance_dim, generator=g),
+    )
+    valid = (~batch["action_is_pad"]).float()[..., None]
+    out = {}
+    for name, policy in (("untrained", untrained), ("trained", trained)):
+        sq = (policy.predict_action_chunk(batch, noise=noise) - batch["action"]) ** 2 * valid
+        out[name] = {
+            part: float(sq[..., s].sum() / (valid.sum() * (s.stop - s.start)))
+            for part, s in (("all", slice(0, 26)), ("motion", slice(0, 7)), ("k_d", slice(7, 19)), ("q", slice(19, 26)))
+        }
+    return out
+
+
+def test_tiny_model_overfits_a_small_dataset_through_lerobot_train(dataset, tmp_path):
+    out = tmp_path / "run"
+    # A learning rate 200x the paper's peak, a short warmup and decay: few steps on the CPU.
+    r = train(dataset, out, "--steps", "200", "--batch-size", "16", "--lr", "5e-3", "--warmup-steps", "20",
+              "--decay-steps", "200", "--decay-lr", "5e-4", "--log-freq", "20")  # fmt: skip
+    # The wrapper prints the lerobot-train command it runs; lerobot's own trainer ran it.
+    cmd = next(line for line in r.stdout.splitlines() if "running HF_HUB_OFFLINE=1 lerobot-train" in line)
+    assert "--policy.type=compvla" in cmd and f"--dataset.root={dataset}" in cmd and "--wandb.enable=false" in cmd
+    log = r.stdout + r.stderr
+    assert "Start offline training" in log and "End of training" in log
+    history = losses(log)
+    assert len(history) == 10 and history[-1] < 0.5 * history[0], history
+
+    ckpt = out.joinpath(*CHECKPOINT)
+    for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "train_config.json"):
+        assert (ckpt / name).is_file(), name
+    config = json.loads((ckpt / "config.json").read_text())
+    assert (config["type"], config["preset"], config["variant"]) == ("compvla", "tiny", "compvla")
+    train_cfg = json.loads((ckpt / "train_config.json").read_text())
+    assert train_cfg["optimizer"]["type"] == "adamw" and train_cfg["scheduler"]["type"] == "cosine_decay_with_warmup"
+    assert (train_cfg["optimizer"]["lr"], train_cfg["scheduler"]["decay_lr"]) == (5e-3, 5e-4)
+
+    errors = chunk_errors(ckpt, dataset)
+    print(f"training loss {history[0]:.3f} -> {history[-1]:.3f}; chunk error {errors}")
+    before, after = errors["untrained"]["all"], errors["trained"]["all"]
+    assert after * 10 < before, errors
+    # Better than predicting the dataset's mean (normalised MSE 1) by as much.
+    assert after < 0.1, errors
+
+    # The checkpoint is what `compvla-policy serve --policy compvla:DIR` loads.
+    from services.policy.model_backend import load_model_backend
+
+    backend = load_model_backend("compvla", str(ckpt), "cpu")
+    assert backend.cameras == CAMERAS and backend.policy_name() == "compvla:run/000200"
+
+
+def test_paper_defaults_in_the_lerobot_command(dataset, tmp_path):
+    r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
+             "--init-from-pi0", str(tmp_path / "nope")])  # fmt: skip
+    assert r.returncode == 2 and "--init-from-pi0" in r.stderr and "no config.json" in r.stderr
+    r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
+             "--policy.freeze_vision_encoder=true"])  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cmd = r.stdout.split("lerobot-train ", 1)[1].split()
+    assert cmd[:3] == ["--policy.discover_packages_path=services.policy.compvla", "--policy.type=compvla",
+                       "--policy.preset=paper"]  # fmt: skip
+    for opt in ("--batch_size=32", "--steps=100000", "--policy.gradient_checkpointing=true", "--wandb.enable=false"):
+        assert opt in cmd
+    assert cmd[-1] == "--policy.freeze_vision_encoder=true"  # passed through last
+    assert not (tmp_path / "run").exists()
+
+    from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+
+    from services.policy.compvla import CompVLAConfig
+
+    cfg = CompVLAConfig.paper()
+    assert cfg.get_optimizer_preset() == AdamWConfig(
+        lr=2.5e-5, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.01, grad_clip_norm=1.0
+    )
+    assert cfg.get_scheduler_preset() == CosineDecayWithWarmupSchedulerConfig(
+        num_warmup_steps=1000, num_decay_steps=30000, peak_lr=2.5e-5, decay_lr=2.5e-6
+    )
+    assert not cfg.push_to_hub  # lerobot-train needs no hub repo id
+
+
+def test_bad_dataset_and_output_dirs_are_clear_errors(dataset, tmp_path):
+    def train_err(ds, out=None):
+        r = run([script("compvla-policy"), "train", "--dataset", str(ds), "--out", str(out or tmp_path / "run"),
+                 "--dry-run"])  # fmt: skip
+        assert r.returncode == 2, r.stdout + r.stderr
+        return r.stderr
+
+    assert "no such directory" in train_err(tmp_path / "missing")
+    assert "not a LeRobot dataset (no meta/info.json)" in train_err(tmp_path)
+    bad = tmp_path / "bad"
+    (bad / "meta").mkdir(parents=True)
+    info = json.loads((dataset / "meta" / "info.json").read_text())
+    info["features"]["action"]["shape"] = [19]
+    info["fps"] = 30
+    (bad / "meta" / "info.json").write_text(json.dumps(info))
+    err = train_err(bad)
+    assert "does not fit the CompVLA layout" in err and "'action' has shape [19]" in err and "fps is 30" in err
+    assert "no meta/stats.json" in err
+    assert "exists" in train_err(dataset, out=dataset)
+
+
+def plugin_distribution_installed() -> bool:
+    try:
+        importlib.metadata.distribution("lerobot_policy_compvla")
+    except importlib.metadata.PackageNotFoundError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize("discovery", ["discover_packages_path", "plugin_distribution"])
+def test_lerobot_train_finds_the_compvla_plugin(dataset, tmp_path, discovery):
+    """The lerobot-train console script itself, --policy.type=compvla: through
+    --policy.discover_packages_path, or through the installed lerobot_policy_compvla distribution."""
+    flags = ["--policy.discover_packages_path=services.policy.compvla"]
+    if discovery == "plugin_distribution":
+        if not plugin_distribution_installed():
+            pytest.skip("lerobot_policy_compvla is not installed (pip install --no-deps -e ./lerobot_policy_compvla)")
+        flags = []
+    out = tmp_path / "run"
+    r = run([script("lerobot-train"), *flags, "--policy.type=compvla", "--policy.preset=tiny", "--policy.device=cpu",
+             f"--dataset.repo_id={REPO_ID}", f"--dataset.root={dataset}", f"--output_dir={out}", "--steps=2",
+             "--batch_size=4", "--num_workers=0", "--log_freq=1", "--wandb.enable=false"])  # fmt: skip
+    assert r.returncode == 0, r.stderr[-5000:]
+    assert len(losses(r.stdout + r.stderr)) == 2
+    assert json.loads(out.joinpath(*CHECKPOINT, "config.json").read_text())["type"] == "compvla"
+
+
+def test_pi0_baseline_trains_with_the_wrapper_and_serves_stiff(dataset, tmp_path):
+    from safetensors import safe_open
+
+    from services.policy.ablations import POSITION_K
+    from services.policy.model_backend import load_model_backend
+
+    out = tmp_path / "pi0run"
+    r = train(dataset, out, "--baseline", "pi0", "--steps", "4", "--batch-size", "4", "--log-freq", "1")
+    assert "--policy.variant=pi0" in r.stdout and "--policy pi0:" in r.stdout
+    log = r.stdout + r.stderr
+    assert "loss_action:" in log and "loss_compliance" not in log  # L = L_a
+    ckpt = out.joinpath(*CHECKPOINT)
+    assert json.loads((ckpt / "config.json").read_text())["variant"] == "pi0"
+    with safe_open(str(ckpt / "model.safetensors"), framework="pt") as f:
+        keys = list(f.keys())
+    assert keys and not [k for k in keys if "compliance" in k]  # no compliance expert at all
+
+    with pytest.raises(ValueError, match="serve it as pi0:"):
+        load_model_backend("compvla", str(ckpt), "cpu")
+    backend = load_model_backend("pi0", str(ckpt), "cpu")
+    assert backend.name == "pi0" and backend.policy_name() == "pi0:pi0run/000004"
+
+    class Obs:
+        images = {cam: np.zeros((32, 32, 3), dtype=np.uint8) for cam in CAMERAS}
+        instruction = "erase the whiteboard"
+
+        class state:  # noqa: N801
+            tcp_pose = np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
+            gripper_width = 0.04
+
+    chunk = backend.infer(Obs)
+    assert chunk["twists"].shape == (25, 6) and np.isfinite(chunk["twists"]).all()
+    np.testing.assert_array_equal(chunk["stiffness"], np.tile(POSITION_K, (25, 1)))
+    np.testing.assert_array_equal(chunk["displacement"], np.zeros((25, 6)))
