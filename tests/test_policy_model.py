@@ -390,3 +390,59 @@ def test_save_and_reload_policy_and_processors(tmp_path):
     torch.testing.assert_close(q.action_stats.mean, torch.arange(26.0))
     pre2 = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
     assert "CompVLATokenizerProcessorStep" in [type(s).__name__ for s in pre2.steps]
+
+
+# --- the pi0 baseline (variant="pi0") -------------------------------------------------------
+
+
+def test_pi0_variant_paper_preset_is_lerobot_pi0_on_meta():
+    """The pi0 baseline of the paper preset has exactly lerobot pi0's parameters: names, shapes, dtypes."""
+    from lerobot.policies.pi0.configuration_pi0 import PI0Config
+    from lerobot.policies.pi0.modeling_pi0 import PI0Pytorch
+
+    with torch.device("meta"):
+        baseline = CompVLAFlowMatching(CompVLAConfig.paper(variant="pi0"))
+        pi0 = PI0Pytorch(PI0Config(paligemma_variant="gemma_2b", action_expert_variant="gemma_300m", dtype="bfloat16"))
+    ours = {n: (tuple(p.shape), p.dtype) for n, p in baseline.named_parameters()}
+    assert ours == {n: (tuple(p.shape), p.dtype) for n, p in pi0.named_parameters()}
+    assert baseline.paligemma_with_expert.compliance_expert is None
+
+
+def test_pi0_variant_is_compvla_without_the_compliance_expert(policy):
+    """With CompVLA's weights, the pi0 baseline predicts CompVLA's motion and joints exactly (the
+    compliance tokens are invisible to the action expert), trains on L_a alone, and its motion
+    chunk carries stiff position control's gains."""
+    from services.policy.ablations import POSITION_K
+
+    cfg = CompVLAConfig.tiny(device="cpu", variant="pi0").default_features(CAMERAS)
+    pi0 = CompVLAPolicy(cfg).eval()
+    result = pi0.load_state_dict(policy.state_dict(), strict=False)
+    assert result.missing_keys == []
+    assert result.unexpected_keys and all("compliance" in k for k in result.unexpected_keys)
+
+    batch = tiny_batch(cfg)
+    g = torch.Generator().manual_seed(11)
+    noise_a = torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=g)
+    noise_c = torch.randn(B, cfg.chunk_size, cfg.max_compliance_dim, generator=g)
+    full = policy.predict_action_chunk(batch, noise=(noise_a, noise_c))
+    base = pi0.predict_action_chunk(batch, noise=(noise_a, None))
+    motion_and_joints = list(range(7)) + list(range(19, 26))
+    torch.testing.assert_close(base[..., motion_and_joints], full[..., motion_and_joints], atol=1e-5, rtol=1e-5)
+
+    time = (torch.tensor([0.3, 0.8]), torch.tensor([0.5, 0.5]))
+    loss_full, info_full = policy.forward(batch, noise=(noise_a, noise_c), time=time)
+    loss_base, info_base = pi0.forward(batch, noise=(noise_a, None), time=time)
+    assert "loss_compliance" not in info_base
+    for key in ("loss_action", "loss_joints_aux"):
+        assert info_base[key] == pytest.approx(info_full[key], rel=1e-5)
+    assert loss_base.item() == pytest.approx(info_full["loss_action"] + info_full["loss_joints_aux"], rel=1e-5)
+
+    out = pi0.predict_motion_chunk(batch, noise=(noise_a, None))
+    np.testing.assert_array_equal(out["stiffness"], np.broadcast_to(POSITION_K, (B, cfg.chunk_size, 6)))
+    np.testing.assert_array_equal(out["displacement"], np.zeros((B, cfg.chunk_size, 6)))
+    for b in range(B):
+        start = se3.pose_to_matrix(out["start_pose"][b])
+        ref = se3.integrate_body_twists(start, out["twists"][b], cfg.chunk_dt)
+        np.testing.assert_allclose(ref, out["poses_matrix"][b], atol=1e-4)
+    with pytest.raises(ValueError, match="variant"):
+        CompVLAConfig.tiny(variant="pi05")

@@ -153,3 +153,29 @@ def test_paper_pi0_layout_is_fully_accounted_for():
             dst = next(d for d in COPIED_PROJECTIONS if k.startswith(d))
             src = COPIED_PROJECTIONS[dst] + k[len(dst) :]
         assert theirs.get(src) == ours[k], (k, src)
+
+
+@pytest.mark.parametrize("variant", ["compvla", "pi0"])
+def test_config_init_from_pi0_initialises_fresh_policies_only(tmp_path, variant):
+    """`--policy.init_from_pi0=DIR` (CompVLAConfig.init_from_pi0): a freshly built policy (what
+    lerobot-train's make_policy builds) is initialised from the checkpoint; the pi0 baseline takes
+    every tensor from it; loading the saved policy does not re-read it."""
+    source = tiny(seed=0)
+    ckpt = write_checkpoint(tmp_path / "pi0_tiny", pi0_state_dict(source))
+    torch.manual_seed(1)
+    cfg = CompVLAConfig.tiny(device="cpu", variant=variant, init_from_pi0=str(ckpt)).default_features(CAMERAS)
+    policy = CompVLAPolicy(cfg)
+    assert policy.init_report is not None and policy.init_report.missing == []
+    want = source.model.state_dict()
+    got = policy.model.state_dict()
+    for k in want:
+        if not is_compvla_only(k):
+            assert torch.equal(got[k], want[k]), k
+    assert bool(policy.init_report.copied) == (variant == "compvla")  # the compliance expert, when there is one
+
+    policy.save_pretrained(tmp_path / "saved")
+    for f in ckpt.iterdir():
+        f.unlink()  # the pi0 checkpoint is gone: loading must not need it
+    loaded = CompVLAPolicy.from_pretrained(tmp_path / "saved")
+    assert loaded.init_report is None and loaded.config.init_from_pi0 == str(ckpt)
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in loaded.state_dict().items())

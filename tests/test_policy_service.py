@@ -198,6 +198,65 @@ def test_compvla_service_observations_in_chunks_out(procs, tiny_checkpoint):
     assert service.poll() is None, service.stderr.read()
 
 
+@pytest.fixture(scope="module")
+def tiny_pi0_checkpoint(tiny_checkpoint, tmp_path_factory):
+    """The pi0 baseline (CompVLAConfig variant="pi0") of the tiny CompVLA's sizes and statistics."""
+    pytest.importorskip("torch")
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from services.policy.compvla import CompVLAConfig, CompVLAPolicy
+
+    src, _ = tiny_checkpoint
+    compvla = CompVLAPolicy.from_pretrained(src)
+    cfg = CompVLAConfig.tiny(device="cpu", variant="pi0").default_features(CAMERAS)
+    pi0 = CompVLAPolicy(cfg)
+    pi0.load_state_dict(compvla.state_dict(), strict=False)  # its own tensors, the statistics included
+    pre, post = make_pre_post_processors(PreTrainedConfig.from_pretrained(src), pretrained_path=str(src))
+    path = tmp_path_factory.mktemp("pi0_tiny")
+    pi0.save_pretrained(path)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    return path, cfg.image_resolution
+
+
+def test_pi0_baseline_service_chunks_are_motion_executed_stiff(procs, tiny_pi0_checkpoint):
+    """`serve --policy pi0:DIR`: the pi0 baseline's chunks, stamped like CompVLA's, with stiff position
+    control's gains (ablations.POSITION_K, the FR3's impedance limits) and no virtual displacement."""
+    from services.policy.ablations import POSITION_K
+
+    path, size = tiny_pi0_checkpoint
+    settings = settings_from_env()
+    keys = settings.keys
+    chunks: list[MotionChunk] = []
+    service = procs.python(
+        "-m", "services.policy.cli", "serve", "--policy", f"pi0:{path}", "--device", "cpu",
+        "--task", "erase", "--instruction", INSTRUCTION,
+    )  # fmt: skip
+    with session_scope(settings) as session:
+        sub = subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m))
+        obs = Observations(session, keys, size)
+        obs.cameras = list(CAMERAS)
+        try:
+            assert wait_until(lambda: len(chunks) >= 2, timeout=120), (
+                service.stderr.read() if service.poll() is not None else "no chunks"
+            )
+            for c in chunks[:2]:
+                assert c.policy == f"pi0:{path.name}" and c.T == 25 and c.dt == 0.1
+                assert c.obs_stamp_ns in obs.states
+                np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-12)
+                np.testing.assert_array_equal(c.stiffness, np.tile(POSITION_K, (25, 1)))
+                np.testing.assert_array_equal(c.displacement, np.zeros((25, 6)))
+                poses = se3.integrate_body_twists(se3.pose_to_matrix(c.start_pose), c.twists, c.dt)
+                np.testing.assert_allclose(c.poses[:, :3], poses[:, :3, 3], atol=1e-9)
+            h = health(session, keys)
+            assert h is not None and h.detail["policy"] == "pi0"
+        finally:
+            obs.close()
+            sub.undeclare()
+    assert service.poll() is None, service.stderr.read()
+
+
 BLOCK_TORCH = r"""
 import importlib.abc, runpy, sys
 class Block(importlib.abc.MetaPathFinder):
