@@ -8,7 +8,8 @@ One process, sim time only: the MuJoCo scene (services/sim/env.py `SimEnv`), the
 by its `ControlLoop` in lockstep at 1 kHz of sim time through the in-process sim backend, and
 the policy backend (services/policy: `scripted`, `replay:DATASET`, `compvla:DIR`, `pi0:DIR`)
 called in the same process every chunk period (0.1 s of sim time) with an observation built
-from the sim (RobotState, the camera frames the policy needs, the task's instruction). A
+from the sim (RobotState, the camera frames the policy needs, the task's instruction, the
+SceneObjects the sim publishes on …/scene/objects). A
 chunk is stamped with the sim time of its observation; inference takes no sim time (the
 latency the streaming service adds is not modelled here). An ablation
 (services/policy/ablations.py) rewrites the chunk's k and d as `compvla-policy serve --ablation` does.
@@ -248,7 +249,7 @@ class EpisodeRunner:
                         reason = "replay ended: the demonstration is over"
                         break
                     images = {cam: env.render(cam).data for cam in backend.cameras}
-                    obs = Observation(state, images, instruction, task, 0.0)
+                    obs = Observation(state, images, instruction, task, 0.0, env.scene())
                     try:
                         out = ablations.apply(ablation, backend.infer(obs))
                         chunk = chunks.from_twists(

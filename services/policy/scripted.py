@@ -1,23 +1,122 @@
 """Scripted policies: a task's scripted operator as a no-model policy (`compvla-policy serve --policy scripted`).
 
-Only the erase task has one so far (`WipePlan`); any other task is answered with a clear
-"no scripted policy for task X yet" status. numpy and `shared` only: no torch.
+One plan per task (`SCRIPTS`), started at the first observation of an episode and asked for a
+chunk at every observation after it. A plan sees what a policy sees: the RobotState (TCP pose
+and the contact wrench) and, for the tasks with objects to find, the SceneObjects of
+`…/scene/objects` (`Observation.scene`: poses and sizes as a camera sees them), never the sim's
+hidden state (springs, masses, the task's internals). numpy and `shared` only: no torch.
 
-The erase script works from the observed TCP pose only (no hidden sim state): from the pose of
-the first observation of an episode it lowers the eraser 5 cm onto the board and wipes along
-base +x, soft along the TCP z axis (k_p = 200 N/m) with a virtual displacement of 4 cm into
-the board, i.e. about 8 N of pressing force: the paper's directional compliance and force
-modulation. Its reference is absolute (the plan's pose at the observation time, not the
-measured pose), so tracking lag under friction does not accumulate from chunk to chunk.
+The plans use the paper's idea: directional compliance (soft along the contact axis, stiffer
+across it) and force through the virtual displacement d (force about k d along the soft axis),
+with k and d inside the controller's SafetyLimits (|k_p d_p| <= 40 N, |d_p| <= 0.1 m):
+
+- erase (`WipePlan`): from the first observed TCP pose, lower the eraser 5 cm onto the board
+  and wipe along base +x, soft along the TCP z axis (k_p = 200 N/m) with d = 4 cm into the
+  board, i.e. about 8 N of pressing force. Its reference is absolute (the plan's pose at the
+  observation time, not the measured pose), so tracking lag under friction does not accumulate
+  from chunk to chunk.
+- cup_dispense (`PressPlan`): over the button seen in the scene, come down slowly until the
+  felt force says "touch" (the touch height is the TCP height then), then press to 15 mm
+  below it: the reference goes to that depth and the displacement d along the press axis
+  (k = 400 N/m) is integrated on the observed depth error (depth = touch height - TCP height),
+  so k d ends up being what the seed's spring needs, 12-23 N; d does not grow while the felt
+  force is above 24 N (the task fails above 30 N).
+- pivot (`PivotPlan`): push the box's far end face toward the fixture 3.5 cm above the table,
+  soft along the face normal (k = 300 N/m) with d = 2 cm into the face (at most 6 N), the
+  reference on the face as it turns: turned by an angle that advances at most 12 deg/s and
+  at most 6 deg ahead of the box's observed tilt (the push makes the box lead the reference;
+  a box that does not turn stops the reference), up to 100 deg, where the box stands on its
+  end against the fixture.
+- pick_place (`PickPlacePlan`): stiff-ish waypoints (k_p = 1000 N/m, d = 0): over the cube
+  seen in the scene with the fingers turned to its faces, down, close, lift, carry over the
+  target square, down, open, up. The grasp is checked on the scene: a cube that did not come
+  up with the hand is approached again from where it now lies.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from shared import chunks, se3
 
 HORIZON, DT = 25, 0.1
+DT_NS = int(DT * 1e9)
+
+
+def smooth(s: float) -> float:
+    s = min(1.0, max(0.0, s))
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _pose(R: np.ndarray, p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return T
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _scene_object(obs, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """The 4x4 pose and the half sizes of a scene object, or a clear error naming what is missing."""
+    scene = getattr(obs, "scene", None)
+    if scene is None:
+        raise ValueError(f"{obs.task}: the scripted policy needs the scene objects (…/scene/objects)")
+    if name not in scene.names:
+        raise ValueError(f"{obs.task}: no {name!r} in the scene objects (objects: {', '.join(scene.names)})")
+    return scene.pose(name), np.asarray(scene.sizes[scene.names.index(name)], dtype=float)
+
+
+class Plan:
+    """A closed-loop plan: `observe` each observation, then `sample` the reference at future times.
+
+    `sample(t)` (t in s since the plan started) gives the TCP pose (4x4), the gripper width, the
+    stiffness k (6) and the displacement d (6) the plan wants at t, given what it observed last.
+    """
+
+    needs_scene = True
+
+    def __init__(self, obs) -> None:
+        self.t0_ns = obs.state.stamp_ns
+        self.T0 = se3.pose_to_matrix(obs.state.tcp_pose)
+
+    @classmethod
+    def start(cls, obs) -> Plan:
+        return cls(obs)
+
+    def observe(self, obs, t: float) -> None:
+        return None
+
+    def sample(self, t: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def chunk(self, obs) -> dict[str, np.ndarray]:
+        """The chunk at this observation (the server builds the MotionChunk)."""
+        obs_ns = obs.state.stamp_ns
+        self.observe(obs, (obs_ns - self.t0_ns) / 1e9)
+        samples = [self.sample((obs_ns + i * DT_NS - self.t0_ns) / 1e9) for i in range(HORIZON + 1)]
+        knots = [s[0] for s in samples]
+        return {
+            "start": knots[0],
+            "twists": chunks.twists_through(knots, DT),
+            "gripper": np.array([s[1] for s in samples[1:]], dtype=float),
+            "stiffness": np.array([s[2] for s in samples[1:]], dtype=float),
+            "displacement": np.array([s[3] for s in samples[1:]], dtype=float),
+            "dt": DT,
+        }
+
+
+# --- erase --------------------------------------------------------------------------------------
+
 DESCENT_M, DESCENT_S = 0.05, 2.0  # the task starts the eraser 5 cm above the board
 PRESS_S = 0.6  # then the virtual displacement grows: the pressing force ramps in
 SWEEP_M, SWEEP_S = 0.24, 7.0  # along base +x, over the letters
@@ -26,16 +125,20 @@ D = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.04])  # 4 cm into the board, along TCP 
 GRIPPER = 0.04
 
 
-def smooth(s: float) -> float:
-    s = min(1.0, max(0.0, s))
-    return s * s * (3.0 - 2.0 * s)
-
-
 class WipePlan:
     """The reference TCP pose as a function of time since the start, from the first observed pose."""
 
+    needs_scene = False  # the task starts the eraser over the first letter: the pose is enough
+
     def __init__(self, T0: np.ndarray, t0_ns: int) -> None:
         self.T0, self.t0_ns = T0, t0_ns
+
+    @classmethod
+    def start(cls, obs) -> WipePlan:
+        return cls(se3.pose_to_matrix(obs.state.tcp_pose), obs.state.stamp_ns)
+
+    def chunk(self, obs) -> dict[str, np.ndarray]:
+        return self.chunk_arrays(obs.state.stamp_ns)
 
     def pose(self, t_ns: int) -> np.ndarray:
         t = (t_ns - self.t0_ns) / 1e9
@@ -62,7 +165,248 @@ class WipePlan:
         }
 
 
-SCRIPTS = {"erase": WipePlan}
+# --- cup_dispense -------------------------------------------------------------------------------
+
+
+class PressPlan(Plan):
+    """Cup dispense: over the button, touch it, press it to the middle of the band, hold.
+
+    The force the band takes depends on the dispenser's spring (unknown, it varies per seed);
+    the depth does not. So the press is regulated on depth: the reference goes to the goal
+    depth below the touch height and d, along the press axis (TCP z, down), is integrated on
+    the depth error, i.e. k d converges to the force the spring needs.
+    """
+
+    ALIGN_S = 0.8  # s: over the button's centre first
+    FAST, SLOW = 0.03, 0.006  # m/s: descent speeds, slow for the last SLOW_ABOVE before the touch
+    SLOW_ABOVE = 0.015  # m
+    FINGERTIP = 0.009  # m: the closed fingertips' lowest point below the TCP (hand geometry)
+    TOUCH_N = 1.5  # felt force along TCP z that says "touching"
+    DEPTH = 0.015  # m: the middle of the band
+    RAMP_S = 1.5  # s: the goal depth ramps in over this
+    K_PRESS, K_SIDE, K_ROT = 400.0, 1000.0, 40.0
+    D_MIN = 0.002  # m: a little displacement from the start: the compliance frame stays on the press axis
+    D_MAX = 0.085  # m: k d <= 34 N, inside the 40 N force bound
+    GAIN = 4.0  # 1/s: d grows by this times the depth error per second
+    FORCE_LIMIT = 24.0  # N: d does not grow above this felt force (the task fails at 30 N)
+
+    def __init__(self, obs) -> None:
+        super().__init__(obs)
+        button, size = _scene_object(obs, "dispenser_button")
+        self.xy = button[:2, 3].copy()
+        self.touch_expected = float(button[2, 3] + size[2]) + self.FINGERTIP  # TCP height at the touch
+        z0 = float(self.T0[2, 3])
+        self.slow_z = self.touch_expected + self.SLOW_ABOVE
+        self.fast_s = max(0.0, (z0 - self.slow_z) / self.FAST)
+        self.floor_z = self.touch_expected - 0.01  # not deeper than this without a touch
+        self.touch_z: float | None = None
+        self.t_touch = 0.0
+        self.d = self.D_MIN
+        self._t_last = 0.0
+        self.depth = 0.0
+
+    def observe(self, obs, t: float) -> None:
+        dt, self._t_last = max(0.0, t - self._t_last), t
+        z, felt = float(obs.state.tcp_pose[2]), float(obs.state.wrench_tcp[5])
+        if self.touch_z is None:
+            if t >= self.ALIGN_S and (felt > self.TOUCH_N or z <= self.floor_z):
+                self.touch_z, self.t_touch = (z if felt > self.TOUCH_N else self.touch_expected), t
+            return
+        self.depth = self.touch_z - z
+        err = self._goal(t) - self.depth
+        if felt < self.FORCE_LIMIT or err < 0.0:
+            self.d = float(np.clip(self.d + self.GAIN * err * dt, self.D_MIN, self.D_MAX))
+
+    def _goal(self, t: float) -> float:
+        return self.DEPTH * smooth((t - self.t_touch) / self.RAMP_S)
+
+    def _descent_z(self, t: float) -> float:
+        s = max(0.0, t - self.ALIGN_S)
+        z0 = float(self.T0[2, 3])
+        if s <= self.fast_s:
+            z = z0 - self.FAST * s
+        else:
+            z = self.slow_z - self.SLOW * (s - self.fast_s)
+        return max(z, self.floor_z)
+
+    def sample(self, t: float):
+        T = self.T0.copy()
+        a = smooth(t / self.ALIGN_S)
+        T[:2, 3] = (1 - a) * self.T0[:2, 3] + a * self.xy
+        T[2, 3] = self._descent_z(t) if self.touch_z is None else self.touch_z - self._goal(t)
+        k = np.array([self.K_ROT] * 3 + [self.K_PRESS, self.K_SIDE, self.K_SIDE])
+        d = np.array([0.0, 0.0, 0.0, 0.0, 0.0, self.d])
+        return T, 0.0, k, d
+
+
+# --- pivot --------------------------------------------------------------------------------------
+
+
+class PivotPlan(Plan):
+    """Pivot: push the box's far end face toward the fixture, following the face as it turns.
+
+    The face is found on the scene at every observation: the box pose gives its tilt and the
+    bottom edge at the fixture that it turns about. The reference is the TCP with its closed
+    fingers just on the far face turned to the reference tilt about that edge; d pushes into
+    the face along its normal.
+    """
+
+    HEIGHT = 0.035  # m above the box's bottom face: a lever about the bottom edge at the lip
+    FINGER = 0.012  # m from the TCP to the closed fingers' pushing face
+    APPROACH = (0.6, 1.0)  # s: over the start, then down beside the face
+    PUSH_IN_S = 0.6  # s: to the face, with the displacement ramping in
+    K_PUSH, K_SIDE, K_ROT = 300.0, 600.0, 40.0
+    K_FREE = 600.0  # N/m in the approach, no displacement
+    PUSH_D = 0.02  # m along the face normal: at most 6 N
+    RATE = math.radians(12.0)  # rad/s: the reference tilt advances at most this fast...
+    LEAD = math.radians(6.0)  # ...and at most this far ahead of the observed tilt
+    TILT_MAX = math.radians(100.0)  # the box stands on its end against the fixture there
+
+    def __init__(self, obs) -> None:
+        super().__init__(obs)
+        box, self.half = _scene_object(obs, "pivot_box")
+        self.edge, self.y = self._edge(box), float(box[1, 3])
+        self.L = 2.0 * self.half[0]
+        self.r = math.hypot(self.L, self.HEIGHT)
+        self.phi0 = math.atan2(self.HEIGHT, self.L)
+        self.tilt_obs = self._tilt(box)
+        self.tilt_ref = max(0.0, self.tilt_obs)
+        self.t_push = sum(self.APPROACH)
+        self._t_last = 0.0
+        start = self._tcp(self.tilt_ref, 0.01)
+        above = start.copy()
+        above[2, 3] = max(float(self.T0[2, 3]), start[2, 3])
+        self.waypoints = [(0.0, self.T0), (self.APPROACH[0], above), (self.t_push, start)]
+
+    def _edge(self, box: np.ndarray) -> np.ndarray:
+        """The edge the box turns about, as it now lies: its bottom edge at the fixture (its -x end)."""
+        return box[:3, :3] @ np.array([-self.half[0], 0.0, -self.half[2]]) + box[:3, 3]
+
+    @staticmethod
+    def _tilt(box: np.ndarray) -> float:
+        """How far the box's long axis has turned up out of the table plane, its +x end up (rad)."""
+        return math.atan2(float(box[2, 0]), float(box[0, 0]))
+
+    def _tcp(self, tilt: float, clearance: float) -> np.ndarray:
+        """The TCP with the fingers `clearance` off the far face turned by `tilt` about the edge."""
+        normal = np.array([math.cos(tilt), 0.0, math.sin(tilt)])
+        a = self.phi0 + tilt
+        contact = self.edge + np.array([self.r * math.cos(a), 0.0, self.r * math.sin(a)])
+        contact[1] = self.y
+        return _pose(self.T0[:3, :3], contact + normal * (self.FINGER + clearance))
+
+    def observe(self, obs, t: float) -> None:
+        dt, self._t_last = max(0.0, t - self._t_last), t
+        box, _ = _scene_object(obs, "pivot_box")
+        self.tilt_obs = self._tilt(box)
+        self.edge, self.y = self._edge(box), float(box[1, 3])
+        if t > self.t_push:
+            step = min(self.tilt_ref + self.RATE * dt, self.tilt_obs + self.LEAD, self.TILT_MAX)
+            self.tilt_ref = max(self.tilt_ref, step)
+
+    def sample(self, t: float):
+        k_free = np.array([self.K_ROT] * 3 + [self.K_FREE] * 3)
+        if t <= self.t_push:
+            (t_a, A), (t_b, B) = next(
+                (w, v) for w, v in zip(self.waypoints, self.waypoints[1:], strict=False) if t <= v[0]
+            )
+            return se3.interpolate_pose(A, B, smooth((t - t_a) / (t_b - t_a))), 0.0, k_free, np.zeros(6)
+        s = smooth((t - self.t_push) / self.PUSH_IN_S)
+        # Ahead in this chunk, the tilt goes on as the rate allows, not past LEAD from the last observation.
+        ahead = min(self.tilt_ref + self.RATE * max(0.0, t - self._t_last), self.tilt_obs + self.LEAD, self.TILT_MAX)
+        tilt = max(self.tilt_ref, ahead)
+        T = self._tcp(tilt, 0.01 * (1.0 - s))
+        inward = -np.array([math.cos(tilt), 0.0, math.sin(tilt)])  # into the face, base frame
+        d = np.zeros(6)
+        d[3:] = T[:3, :3].T @ inward * (self.PUSH_D * s)
+        k = np.array([self.K_ROT] * 3 + [self.K_PUSH, self.K_SIDE, self.K_SIDE])
+        return T, 0.0, k, d
+
+
+# --- pick_place ---------------------------------------------------------------------------------
+
+
+class PickPlacePlan(Plan):
+    """Pick and place: waypoints from the scene, with the gripper closing on the cube and opening
+    over the target. Stiff-ish and without displacement: a position task, not a contact one."""
+
+    HOVER = 0.1  # m above the table
+    K_POS, K_ROT = 1000.0, 60.0
+    OPEN, CLOSED = 0.08, 0.0
+    LIFTED = 0.015  # m: the cube's bottom this far above the table when it came up with the hand
+
+    def __init__(self, obs) -> None:
+        super().__init__(obs)
+        cube, half = _scene_object(obs, "cube")
+        target, _ = _scene_object(obs, "target")
+        self.half = float(half[2])
+        self.table = float(cube[2, 3]) - self.half
+        self.goal = target[:2, 3].copy()
+        self.attempts = 0
+        self._plan_from(self.T0, self.OPEN, cube, 0.0)
+
+    def _grasp_rotation(self, cube: np.ndarray) -> np.ndarray:
+        yaw = math.atan2(float(cube[1, 0]), float(cube[0, 0]))
+        yaw = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4  # the cube is 90-degree symmetric
+        return _rot_z(yaw) @ self.T0[:3, :3]
+
+    def _plan_from(self, T: np.ndarray, gripper: float, cube: np.ndarray, t: float) -> None:
+        R = self._grasp_rotation(cube)
+        c, g = cube[:2, 3], self.goal
+        hover, table, half = self.HOVER, self.table, self.half
+
+        def at(xy, z) -> np.ndarray:
+            return _pose(R, [xy[0], xy[1], table + z])
+
+        self.segments: list[tuple[float, float, np.ndarray, np.ndarray, float, str]] = []
+        self._end, self._T, self._g = t, T, gripper
+        if gripper < self.OPEN - 1e-3:  # a retry: let go first
+            self._add(0.6, gripper=self.OPEN, phase="release")
+        self._add(1.2, at(c, hover), phase="approach")
+        self._add(1.0, at(c, half), phase="approach")
+        self._add(0.8, gripper=self.CLOSED, phase="grasp")
+        self._add(1.0, at(c, hover), phase="lift")
+        self._add(1.5, at(g, hover), phase="carry")
+        self._add(1.2, at(g, half + 0.008), phase="place")  # slowly: set down, not dropped, not pressed
+        self._add(0.6, gripper=self.OPEN, phase="release")
+        self._add(0.8, at(g, hover), phase="retreat")
+
+    def _add(self, seconds: float, T: np.ndarray | None = None, gripper: float | None = None, phase: str = "") -> None:
+        T = self._T if T is None else T
+        g = self._g if gripper is None else gripper
+        self.segments.append((self._end, self._end + seconds, self._T, T, g, phase))
+        self._end, self._T, self._g = self._end + seconds, T, g
+
+    def _segment(self, t: float):
+        for seg in self.segments:
+            if t <= seg[1]:
+                return seg
+        return None
+
+    def observe(self, obs, t: float) -> None:
+        cube, _ = _scene_object(obs, "cube")
+        seg = self._segment(t)
+        if seg is None or seg[5] != "carry":  # over the table at hover height: the cube should be up here
+            return
+        if float(cube[2, 3]) - self.half < self.table + self.LIFTED and self.attempts < 3:
+            # The cube did not come up with the hand: open and approach it again where it lies now.
+            self.attempts += 1
+            T, g = self._reference(t)
+            self._plan_from(T, g, cube, t)
+
+    def _reference(self, t: float) -> tuple[np.ndarray, float]:
+        seg = self._segment(t)
+        if seg is None:
+            return self._T, self._g
+        start, end, A, B, g, _ = seg
+        return se3.interpolate_pose(A, B, smooth((t - start) / (end - start))), g
+
+    def sample(self, t: float):
+        T, g = self._reference(t)
+        return T, g, np.array([self.K_ROT] * 3 + [self.K_POS] * 3), np.zeros(6)
+
+
+SCRIPTS = {"erase": WipePlan, "cup_dispense": PressPlan, "pivot": PivotPlan, "pick_place": PickPlacePlan}
 
 
 class ScriptedBackend:
@@ -70,12 +414,17 @@ class ScriptedBackend:
 
     name = "scripted"
     device = "cpu"
-    cameras: tuple[str, ...] = ()  # works from the TCP pose alone
+    cameras: tuple[str, ...] = ()  # works from the TCP pose and the scene objects
+
     needs_instruction = False
 
     def __init__(self) -> None:
-        self._plan: WipePlan | None = None
+        self._plan = None
         self._task = ""
+
+    def needs_scene(self, task: str) -> bool:
+        """Whether the task's plan works from the scene objects (…/scene/objects) too."""
+        return task in SCRIPTS and SCRIPTS[task].needs_scene
 
     def check_task(self, task: str) -> str | None:
         if task not in SCRIPTS:
@@ -94,5 +443,7 @@ class ScriptedBackend:
 
     def infer(self, obs) -> dict[str, np.ndarray]:
         if self._plan is None:
-            self._plan = SCRIPTS[self._task](se3.pose_to_matrix(obs.state.tcp_pose), obs.state.stamp_ns)
-        return self._plan.chunk_arrays(obs.state.stamp_ns)
+            if self.needs_scene(self._task) and getattr(obs, "scene", None) is None:
+                raise ValueError(f"no scene objects yet: the scripted {self._task} policy plans from …/scene/objects")
+            self._plan = SCRIPTS[self._task].start(obs)
+        return self._plan.chunk(obs)

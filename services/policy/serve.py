@@ -19,8 +19,9 @@ Threads (zenoh callbacks only store the newest message, never compute):
 
 Refusals (no chunk is published, the reason goes into TaskStatus.reason and the health detail):
 no RobotState yet, a stale one (older than `max_age_s`, default 0.5 s), a required camera
-missing or stale, no instruction for a model that needs one, an unsupported task, an
-inference error or an invalid chunk. Observation age is measured against `clock`: `wall`
+missing or stale, no instruction for a model that needs one, no (or stale) SceneObjects
+(…/scene/objects) for a backend that `needs_scene` ("no scene objects yet"), an unsupported
+task, an inference error or an invalid chunk. Observation age is measured against `clock`: `wall`
 (time.time_ns(); hosts synchronised by NTP/PTP) or `robot` (the robot's clock advanced by
 the local time since its latest RobotState arrived: for a simulator stamping sim time, like
 ROS's use_sim_time; a state stream that stops is then stale by its arrival time).
@@ -45,7 +46,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from shared import chunks
-from shared.messages import CameraFrame, MotionChunk, RobotState, TaskCommand, TaskStatus
+from shared.messages import CameraFrame, MotionChunk, RobotState, SceneObjects, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
 from shared.service import ServiceRuntime
 
@@ -67,6 +68,7 @@ class Observation:
     instruction: str
     task: str
     age_s: float  # of the RobotState, at the snapshot
+    scene: SceneObjects | None = None  # newest …/scene/objects, for a backend that needs_scene
 
 
 class PolicyBackend(Protocol):
@@ -74,6 +76,8 @@ class PolicyBackend(Protocol):
     device: str
     cameras: tuple[str, ...]  # camera names the policy needs (…/camera/<name>)
     needs_instruction: bool
+    # Optional `needs_scene`: a bool, or a function of the task: the server then subscribes
+    # …/scene/objects and refuses to plan until SceneObjects arrived (Observation.scene).
 
     def check_task(self, task: str) -> str | None: ...  # a reason when the task is not supported
 
@@ -186,6 +190,7 @@ class PolicyServer:
         self.episode: Episode | None = None
         self._state: tuple[RobotState, float] | None = None  # (message, monotonic arrival)
         self._frames: dict[str, tuple[np.ndarray, int, float]] = {}  # name -> (image, stamp_ns, arrival)
+        self._scene: SceneObjects | None = None  # newest …/scene/objects (only when the backend needs it)
         self._task_instructions: dict[str, str] = {}  # task -> instruction seen in others' TaskStatus
         self._seq = 0
         self._last_logged_reason = None
@@ -197,6 +202,8 @@ class PolicyServer:
             subscribe(s, self.keys.task_command, TaskCommand, self._on_command),
             subscribe(s, self.keys.task_status, TaskStatus, self._on_task_status),
         ]
+        if getattr(backend, "needs_scene", False):
+            self._subs.append(subscribe(s, self.keys.scene_objects, SceneObjects, self._on_scene))
         self._camera_sub = (
             WorkerSubscriber(s, self.keys.cameras, CameraFrame, self._on_frame, capacity=4 * len(backend.cameras))
             if backend.cameras
@@ -208,6 +215,9 @@ class PolicyServer:
     # -- zenoh callbacks: tiny ------------------------------------------------------------------
     def _on_state(self, msg: RobotState, _sample) -> None:
         self._state = (msg, time.monotonic())
+
+    def _on_scene(self, msg: SceneObjects, _sample) -> None:
+        self._scene = msg
 
     def _on_frame(self, frame: CameraFrame, _sample) -> None:
         if frame.name in self.backend.cameras:
@@ -226,7 +236,7 @@ class PolicyServer:
             self._task_instructions[st.task] = st.instruction
         ep = self.episode
         if ep is not None and not ep.ready and st.task_id == ep.task_id and st.state == "running":
-            self._state = None  # only states from after the reset from now on
+            self._state = self._scene = None  # only states (and scenes) from after the reset from now on
             ep.ready = True
         if ep is not None and st.state in ("succeeded", "failed", "stopped") and st.task in ("", ep.task):
             if not ep.task_id or st.task_id in ("", ep.task_id):
@@ -321,7 +331,18 @@ class PolicyServer:
         instruction = ep.instruction or self.default_instruction or self._task_instructions.get(ep.task, "")
         if self.backend.needs_instruction and not instruction:
             return None, f"no instruction for task {ep.task!r}: give one in the TaskCommand or --instruction"
-        return Observation(msg, images, instruction, ep.task, age), ""
+        scene = self._scene
+        if self._needs_scene(ep.task):
+            if scene is None:
+                return None, f"incomplete observation: no scene objects yet on {self.keys.scene_objects}"
+            scene_age = (now_ns - scene.stamp_ns) / 1e9
+            if scene_age > self.max_age_s:
+                return None, f"stale observation: scene objects are {scene_age:.2f} s old ({limit})"
+        return Observation(msg, images, instruction, ep.task, age, scene), ""
+
+    def _needs_scene(self, task: str) -> bool:
+        needs = getattr(self.backend, "needs_scene", False)
+        return bool(needs(task) if callable(needs) else needs)
 
     # -- inference ------------------------------------------------------------------------------
     def build_chunk(self, out: dict[str, Any], obs: Observation, ep: Episode) -> MotionChunk:
