@@ -288,10 +288,10 @@ def test_scripted_service_without_torch(procs):
         try:
             commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
             assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
-            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="p1", task="pivot"))
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="p1", task="juggle"))
             assert wait_until(lambda: any(s.state == "failed" for s in statuses), timeout=10)
             failed = next(s for s in statuses if s.state == "failed")
-            assert failed.task_id == "p1" and "no scripted policy for task 'pivot' yet" in failed.reason
+            assert failed.task_id == "p1" and "no scripted policy for task 'juggle' yet" in failed.reason
             assert not chunks
 
             commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="e1", task="erase"))
