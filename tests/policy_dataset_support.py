@@ -1,8 +1,9 @@
 """A small LeRobot dataset in the `shared.dataset` layout, written with lerobot's own writer.
 
-Stands in for a recording converted by `compvla-recorder convert` in the policy's training
-tests: the same features (``observation.state`` 13, packed ``action`` 26, one video or image
-feature per camera), the same 10 Hz, per-frame instructions. Each episode is a smooth TCP
+The overfitting test's dataset (tests/test_policy_train.py), in the layout `compvla-recorder
+convert` writes: the same features (``observation.state`` 13, packed ``action`` 26, one video or
+image feature per camera), the same 10 Hz, per-frame instructions. (A converted recording, the
+session's `erase_demos`, goes through the same training path in that test file.) Each episode is a smooth TCP
 path (pointing down, moving in the plane with a slight rotation about z and a gripper ramp)
 with compliance labels that change along it (one axis softening as if in contact, d along it)
 and images in which a bright square moves with the TCP: everything the policy must predict

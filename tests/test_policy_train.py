@@ -1,7 +1,15 @@
 """Training (issue 6, item 3): `compvla-policy train` runs lerobot-train's own entry on a dataset in
 the `shared.dataset` layout; the tiny model overfits a small dataset (chunk error down more than
 10x) on the CPU; `lerobot-train --policy.type=compvla` finds the plugin; the pi0 baseline trains
-through the same wrapper and serves as pi0:DIR; bad datasets are clear errors."""
+through the same wrapper and serves as pi0:DIR; bad datasets are clear errors; a recording
+converted by `compvla-recorder convert` trains and serves.
+
+The overfitting test's dataset is written with lerobot's writer (tests/policy_dataset_support.py):
+smooth paths whose every channel follows from the observation. The recorded erase demonstrations
+(the session's `erase_demos`) hold channels that are numerical noise around a constant (the
+angular twist while the tool keeps its orientation), which MEAN_STD normalisation scales to unit
+variance: the tiny model needs far more steps than a CPU test has to memorise them, so on those
+the test checks the path end to end, not the 10x."""
 
 from __future__ import annotations
 
@@ -235,3 +243,29 @@ def test_pi0_baseline_trains_with_the_wrapper_and_serves_stiff(dataset, tmp_path
     assert chunk["twists"].shape == (25, 6) and np.isfinite(chunk["twists"]).all()
     np.testing.assert_array_equal(chunk["stiffness"], np.tile(POSITION_K, (25, 1)))
     np.testing.assert_array_equal(chunk["displacement"], np.zeros((25, 6)))
+
+
+def test_a_converted_recording_trains_and_serves(erase_demos, tmp_path):
+    """The recorder's output (two erase demonstrations, cameras front and wrist, 224x224 video)
+    through `compvla-policy train` and into the compvla:DIR backend."""
+    from services.policy.model_backend import load_model_backend
+
+    _, dataset = erase_demos
+    out = tmp_path / "erase"
+    r = train(dataset, out, "--steps", "10", "--batch-size", "8", "--log-freq", "5")
+    history = losses(r.stdout + r.stderr)
+    assert len(history) == 2 and all(np.isfinite(history)), history
+    backend = load_model_backend("compvla", str(out.joinpath(*CHECKPOINT)), "cpu")
+    assert set(backend.cameras) == {"front", "wrist"}
+
+    class Obs:
+        images = {cam: np.full((224, 224, 3), 128, dtype=np.uint8) for cam in backend.cameras}
+        instruction = "erase the whiteboard"
+
+        class state:  # noqa: N801
+            tcp_pose = np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
+            gripper_width = 0.04
+
+    chunk = backend.infer(Obs)
+    assert chunk["twists"].shape == (25, 6) and np.isfinite(chunk["twists"]).all()
+    assert (chunk["stiffness"] >= 0).all() and np.isfinite(chunk["displacement"]).all()
