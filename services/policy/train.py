@@ -223,6 +223,10 @@ def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
         lerobot_train.main()
     finally:
         sys.argv = argv
-    kind = "pi0" if args.baseline == "pi0" else "compvla"
-    print(f"compvla-policy train: done; serve it with: compvla-policy serve --policy {kind}:{out / CHECKPOINT}")
+    ckpt = out / CHECKPOINT
+    try:
+        kind = "pi0" if json.loads((ckpt / "config.json").read_text()).get("variant") == "pi0" else "compvla"
+    except (OSError, json.JSONDecodeError):
+        kind = "pi0" if args.baseline == "pi0" else "compvla"
+    print(f"compvla-policy train: done; serve it with: compvla-policy serve --policy {kind}:{ckpt}")
     return 0
