@@ -34,11 +34,9 @@ def run_json(capsys, *args: str) -> tuple[int, dict, str]:
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    """Two scripted erase episodes (seeds 3 and 4) recorded at 10 Hz with labels, as a LeRobot dataset."""
-    from eval_dataset_support import scripted_demonstrations
-
-    return scripted_demonstrations(tmp_path_factory.mktemp("replay") / "erase_demos", "erase", seeds=(3, 4))
+def demos(erase_demos):
+    """Two recorded erase demonstrations (seeds 3 and 4), converted: the session's (conftest.py)."""
+    return erase_demos[1]
 
 
 @pytest.mark.parametrize("task", sorted(SCRIPTS))
@@ -67,9 +65,21 @@ def test_replay_reproduces_the_demonstrations_and_position_control_does_markedly
         results[ablation] = json.loads((out / "results.json").read_text())
     none, position = figs["none"], figs["position"]
     print("replay erase none:", none, "position:", position)
-    assert none["metric_mean"] >= 0.8, results["none"]
-    assert position["metric_mean"] <= none["metric_mean"] - 0.4, (none, position)
-    assert position["success_rate"] < none["success_rate"]
+    assert none["metric_mean"] >= 0.8 and none["success_rate"] == 1.0, results["none"]
+    assert position["metric_mean"] <= none["metric_mean"] and position["success_rate"] <= none["success_rate"]
+    # What erasing needs and stiff position control cannot give: the demonstrated pressing force.
+    # Both runs replay the same demonstrations on the same clock, so their 10 Hz rows align.
+    for ep in range(2):
+        f = {}
+        for ablation in ("none", "position"):
+            with open(tmp_path / ablation / "profiles" / f"replay_{demos.name}_erase_{ablation}_ep{ep:03d}.csv") as fh:
+                f[ablation] = np.array([float(r["fz"]) for r in csv.DictReader(fh)])
+        n = min(len(f["none"]), len(f["position"]))
+        wiping = f["none"][:n] > 2.0  # the none replay presses there, as the demonstration did
+        assert wiping.sum() >= 20
+        pressed, position_force = np.median(f["none"][:n][wiping]), np.median(f["position"][:n][wiping])
+        assert 4.0 < pressed < 25.0, pressed  # the demonstrations pressed with 6-10 N
+        assert position_force < 0.25 * pressed, (position_force, pressed)
 
     (run,) = results["position"]["runs"]
     episodes = run["per_episode"]
