@@ -57,9 +57,13 @@ fi
 ensure_ffmpeg
 
 stamp="$VENV/.compvla-installed"
-want="$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1) $EXTRAS"
+want="$(cat pyproject.toml lerobot_policy_compvla/pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1) $EXTRAS"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "setup: installing compvla[$EXTRAS] into $VENV (first time: several GB, a few minutes)"
   "$VENV/bin/python" -m pip install --progress-bar off -q -e ".[$EXTRAS]"
+  case ",$EXTRAS," in
+    *,all,*|*,policy,*)  # lerobot-train --policy.type=compvla finds the policy through this plugin
+      "$VENV/bin/python" -m pip install --progress-bar off -q --no-deps -e ./lerobot_policy_compvla ;;
+  esac
   echo "$want" > "$stamp"
 fi

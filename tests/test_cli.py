@@ -29,11 +29,12 @@ def test_umbrella_subcommands_help():
         ["topics", "echo", "--help"],
         ["topics", "hz", "--help"],
         ["up", "--help"],
+        ["eval", "--help"],
     ):
         r = subprocess.run([script("compvla"), *args], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
     r = subprocess.run([script("compvla"), "eval"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "not available yet" in r.stderr
+    assert r.returncode == 2 and "give --task TASK" in r.stderr  # a clear error, not a traceback
 
 
 def test_bad_zenoh_config_is_a_clear_error(tmp_path):
