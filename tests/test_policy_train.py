@@ -1,15 +1,13 @@
 """Training (issue 6, item 3): `compvla-policy train` runs lerobot-train's own entry on a dataset in
-the `shared.dataset` layout; the tiny model overfits a small dataset (chunk error down more than
-10x) on the CPU; `lerobot-train --policy.type=compvla` finds the plugin; the pi0 baseline trains
-through the same wrapper and serves as pi0:DIR; bad datasets are clear errors; a recording
-converted by `compvla-recorder convert` trains and serves.
+the `shared.dataset` layout; the tiny model overfits a small dataset from the recorder (the
+session's recorded erase demonstrations, `erase_demos`: chunk error down more than 10x) on the
+CPU; `lerobot-train --policy.type=compvla` finds the plugin; the pi0 baseline trains through the
+same wrapper and serves as pi0:DIR; bad datasets are clear errors.
 
-The overfitting test's dataset is written with lerobot's writer (tests/policy_dataset_support.py):
-smooth paths whose every channel follows from the observation. The recorded erase demonstrations
-(the session's `erase_demos`) hold channels that are numerical noise around a constant (the
-angular twist while the tool keeps its orientation), which MEAN_STD normalisation scales to unit
-variance: the tiny model needs far more steps than a CPU test has to memorise them, so on those
-the test checks the path end to end, not the 10x."""
+The other tests use a small dataset written with lerobot's writer (tests/policy_dataset_support.py,
+32x32 images: quicker to train on). The recorded demonstrations hold channels that are a
+constant plus numerical noise (the angular twist while the tool keeps its orientation); the
+policy floors the action std (`action_min_std`) so that they are not learned as signal."""
 
 from __future__ import annotations
 
@@ -97,11 +95,12 @@ def chunk_errors(checkpoint, dataset, n_samples=20):
     return out
 
 
-def test_tiny_model_overfits_a_small_dataset_through_lerobot_train(dataset, tmp_path):
+def test_tiny_model_overfits_recorded_demonstrations_through_lerobot_train(erase_demos, tmp_path):
+    _, dataset = erase_demos  # two erase demonstrations from compvla-recorder demos + convert
     out = tmp_path / "run"
     # A learning rate 200x the paper's peak, a short warmup and decay: few steps on the CPU.
-    r = train(dataset, out, "--steps", "200", "--batch-size", "16", "--lr", "5e-3", "--warmup-steps", "20",
-              "--decay-steps", "200", "--decay-lr", "5e-4", "--log-freq", "20")  # fmt: skip
+    r = train(dataset, out, "--steps", "400", "--batch-size", "16", "--lr", "5e-3", "--warmup-steps", "20",
+              "--decay-steps", "400", "--decay-lr", "5e-4", "--log-freq", "40", timeout=900)  # fmt: skip
     # The wrapper prints the lerobot-train command it runs; lerobot's own trainer ran it.
     cmd = next(line for line in r.stdout.splitlines() if "running HF_HUB_OFFLINE=1 lerobot-train" in line)
     assert "--policy.type=compvla" in cmd and f"--dataset.root={dataset}" in cmd and "--wandb.enable=false" in cmd
@@ -118,19 +117,20 @@ def test_tiny_model_overfits_a_small_dataset_through_lerobot_train(dataset, tmp_
     train_cfg = json.loads((ckpt / "train_config.json").read_text())
     assert train_cfg["optimizer"]["type"] == "adamw" and train_cfg["scheduler"]["type"] == "cosine_decay_with_warmup"
     assert (train_cfg["optimizer"]["lr"], train_cfg["scheduler"]["decay_lr"]) == (5e-3, 5e-4)
+    assert config["action_min_std"] == 0.01
 
     errors = chunk_errors(ckpt, dataset)
     print(f"training loss {history[0]:.3f} -> {history[-1]:.3f}; chunk error {errors}")
     before, after = errors["untrained"]["all"], errors["trained"]["all"]
     assert after * 10 < before, errors
-    # Better than predicting the dataset's mean (normalised MSE 1) by as much.
-    assert after < 0.1, errors
+    # Far better than predicting the dataset's mean (normalised MSE 1).
+    assert after < 0.2, errors
 
     # The checkpoint is what `compvla-policy serve --policy compvla:DIR` loads.
     from services.policy.model_backend import load_model_backend
 
     backend = load_model_backend("compvla", str(ckpt), "cpu")
-    assert backend.cameras == CAMERAS and backend.policy_name() == "compvla:run/000200"
+    assert backend.cameras == ("front", "wrist") and backend.policy_name() == "compvla:run/000400"
 
 
 def test_paper_defaults_in_the_lerobot_command(dataset, tmp_path):

@@ -166,6 +166,11 @@ class CompVLAConfig(PreTrainedConfig):
     # Floor of the state spread used to normalise the pose condition: a dataset whose TCP
     # orientation barely varies would otherwise amplify a predicted pose's small deviations.
     condition_min_std: float = 0.05
+    # Floor of the action statistics' std (SI units of each channel): a channel that is a
+    # constant plus numerical noise in the demonstrations (the angular twist while the tool keeps
+    # its orientation, d_R without torque) would otherwise be scaled to unit variance and be
+    # learned as signal. Applied to the stats given to the model and to its processors alike.
+    action_min_std: float = 0.01
 
     # Flow matching (pi0's defaults); 10 Euler steps per expert at inference.
     num_inference_steps: int = 10

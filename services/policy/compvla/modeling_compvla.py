@@ -560,6 +560,15 @@ class CompVLAFlowMatching(nn.Module):
 # --- normalisation statistics inside the model (for the integration step) ------------------
 
 
+def floor_action_std(stats: dict, min_std: float) -> dict:
+    """The dataset statistics with the action's std floored at `min_std` (see the config)."""
+    if min_std <= 0 or ACTION not in stats or "std" not in stats[ACTION]:
+        return stats
+    std = stats[ACTION]["std"]
+    floored = torch.clamp(std, min=min_std) if isinstance(std, Tensor) else np.maximum(np.asarray(std), min_std)
+    return {**stats, ACTION: {**stats[ACTION], "std": floored}}
+
+
 class FeatureStats(nn.Module):
     """Normalisation statistics of one feature, applied as lerobot's Normalizer/Unnormalizer do.
 
@@ -653,7 +662,7 @@ class CompVLAPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         self.model = CompVLAFlowMatching(config)
-        stats = dataset_stats or {}
+        stats = floor_action_std(dataset_stats or {}, config.action_min_std)
         self.state_stats = FeatureStats(STATE_DIM, config.normalization_mapping["STATE"], stats.get(OBS_STATE))
         self.action_stats = FeatureStats(config.action_dim, config.normalization_mapping["ACTION"], stats.get(ACTION))
         self.init_report = None

@@ -55,6 +55,10 @@ def make_compvla_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
+    from .modeling_compvla import floor_action_std
+
+    if dataset_stats is not None:
+        dataset_stats = floor_action_std(dataset_stats, config.action_min_std)
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
