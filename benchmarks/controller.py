@@ -72,6 +72,7 @@ LATENCY_MS = 40  # observation -> chunk arrival
 
 # -- chunk stream ------------------------------------------------------------------------------
 
+
 class TrackingPath:
     """Desired TCP motion from T0: a horizontal circle (cosine speed ramp) and an orientation wobble.
 
@@ -102,27 +103,49 @@ class TrackingPath:
     @staticmethod
     def stiffness(t: float) -> np.ndarray:
         rot = 30.0 + 15.0 * math.sin(2 * math.pi * t / 1.3)
-        return np.array([rot, rot + 5.0, rot - 5.0,
-                         700.0 + 400.0 * math.sin(2 * math.pi * t / 1.7),
-                         600.0 + 300.0 * math.sin(2 * math.pi * t / 2.3 + 1.0),
-                         800.0 + 200.0 * math.sin(2 * math.pi * t / 1.1 + 2.0)])
+        return np.array(
+            [
+                rot,
+                rot + 5.0,
+                rot - 5.0,
+                700.0 + 400.0 * math.sin(2 * math.pi * t / 1.7),
+                600.0 + 300.0 * math.sin(2 * math.pi * t / 2.3 + 1.0),
+                800.0 + 200.0 * math.sin(2 * math.pi * t / 1.1 + 2.0),
+            ]
+        )
 
     @staticmethod
     def displacement(t: float) -> np.ndarray:
-        return np.array([0.02 * math.sin(0.7 * t), 0.02 * math.cos(0.7 * t), 0.0,
-                         0.006 * math.sin(1.1 * t), 0.006 * math.cos(0.9 * t), 0.003])
+        return np.array(
+            [
+                0.02 * math.sin(0.7 * t),
+                0.02 * math.cos(0.7 * t),
+                0.0,
+                0.006 * math.sin(1.1 * t),
+                0.006 * math.cos(0.9 * t),
+                0.003,
+            ]
+        )
 
 
 def build_chunk(seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_obs: float) -> MotionChunk:
     """A chunk from `start` (the pose observed at obs_ns, path time t_obs) onto the path's next knots."""
     times = [t_obs + (i + 1) * DT for i in range(T_STEPS)]
     knots = [start] + [path.pose(t) for t in times]
-    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns + LATENCY_MS * MS, obs_stamp_ns=obs_ns,
-                             gripper=np.full(T_STEPS, 0.04), stiffness=np.array([path.stiffness(t) for t in times]),
-                             displacement=np.array([path.displacement(t) for t in times]))
+    return chunks.from_knots(
+        knots,
+        DT,
+        seq=seq,
+        stamp_ns=obs_ns + LATENCY_MS * MS,
+        obs_stamp_ns=obs_ns,
+        gripper=np.full(T_STEPS, 0.04),
+        stiffness=np.array([path.stiffness(t) for t in times]),
+        displacement=np.array([path.displacement(t) for t in times]),
+    )
 
 
 # -- robosuite OSC_POSE, ported -----------------------------------------------------------------
+
 
 def orientation_error(desired: np.ndarray, current: np.ndarray) -> np.ndarray:
     """robosuite's `control_utils.orientation_error`: half the sum of the column cross products.
@@ -251,6 +274,7 @@ def check_osc_port() -> None:
 
 # -- part 1 and 2: per-tick compute --------------------------------------------------------------
 
+
 class Plant:
     """Rigid-body FR3 (pinocchio ABA, gravity off as the FR3 compensates it), semi-implicit Euler."""
 
@@ -329,8 +353,14 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
         assert np.array_equal(out.tau, out2.tau)  # the shadow really ran the same ticks
         j = i - hold - warmup
         if j >= 0:
-            for key, v in (("tick", tick_ns), ("osc", osc_ns), ("kin", b - a), ("tick_law", c - b),
-                           ("osc_update", d - c), ("osc_law", e - d)):
+            for key, v in (
+                ("tick", tick_ns),
+                ("osc", osc_ns),
+                ("kin", b - a),
+                ("tick_law", c - b),
+                ("osc_update", d - c),
+                ("osc_law", e - d),
+            ):
                 rec[key][j] = v * 1e-3
             modes.add(out.mode)
         goal = out.reference.pose if out.reference is not None else goal
@@ -349,6 +379,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
 
 
 # -- part 3 and 4: the realtime loop ----------------------------------------------------------------
+
 
 class ChunkFeeder(threading.Thread):
     """Delivers pre-encoded chunks to a loop when the backend clock reaches each one's arrival time.
@@ -442,8 +473,12 @@ def measure_inproc(seconds: float) -> dict:
 def start_franky_sim(addr: str, timeout_s: float = 60.0) -> subprocess.Popen:
     """`franky-sim --simulator mujoco` bound to addr, returned once it says it accepts connections."""
     exe = Path(sys.executable).with_name("franky-sim")
-    proc = subprocess.Popen([str(exe), "--simulator", "mujoco", "--hostname", addr], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [str(exe), "--simulator", "mujoco", "--hostname", addr],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     ready = threading.Event()
     lines: list[str] = []
 
@@ -553,6 +588,7 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
 
 # -- main ---------------------------------------------------------------------------------------------
 
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="~3000 compute ticks, 3 s realtime loops")
@@ -564,56 +600,103 @@ def main() -> int:
     check_osc_port()
     c = measure_compute(n_ticks)
     ratio = c["tick_p99_us"] / c["osc_p99_us"]
-    print(f"tick (EdgeController.step, kinematics update included), {n_ticks} ticks: "
-          f"p50 {c['tick_p50_us']} us, p99 {c['tick_p99_us']} us", flush=True)
-    print(f"robosuite OSC_POSE port (numpy, no numba; pinocchio update included), same states: "
-          f"p50 {c['osc_p50_us']} us, p99 {c['osc_p99_us']} us; tick/OSC p99 ratio {ratio:.2f}", flush=True)
-    print(f"  without the update: tick law+safety p50 {c['tick_law_p50_us']} / p99 {c['tick_law_p99_us']} us, "
-          f"OSC run_controller p50 {c['osc_law_p50_us']} / p99 {c['osc_law_p99_us']} us", flush=True)
-    print(f"  updates alone: FR3Kinematics.update p50 {c['kin_p50_us']} / p99 {c['kin_p99_us']} us, "
-          f"OSC pinocchio update p50 {c['osc_update_p50_us']} / p99 {c['osc_update_p99_us']} us; "
-          f"offer_chunk p50 {c['offer_p50_us']} us", flush=True)
-    print(f"  modes {c['compute_modes']}, clamps {c['compute_clamps']}, "
-          f"final TCP to virtual target {c['compute_final_ref_error_mm']} mm", flush=True)
-    result.update({
-        "tick_p50_us": c["tick_p50_us"], "tick_p99_us": c["tick_p99_us"],
-        "osc_p50_us": c["osc_p50_us"], "osc_p99_us": c["osc_p99_us"],
-        "ratio_p99_vs_osc": round(ratio, 3),
-        "tick_law_p50_us": c["tick_law_p50_us"], "tick_law_p99_us": c["tick_law_p99_us"],
-        "osc_law_p50_us": c["osc_law_p50_us"], "osc_law_p99_us": c["osc_law_p99_us"],
-        "ratio_law_p99_vs_osc_law": round(c["tick_law_p99_us"] / c["osc_law_p99_us"], 3),
-        "kin_update_p50_us": c["kin_p50_us"], "osc_update_p50_us": c["osc_update_p50_us"],
-        "offer_chunk_p50_us": c["offer_p50_us"], "compute_ticks": n_ticks,
-    })
+    print(
+        f"tick (EdgeController.step, kinematics update included), {n_ticks} ticks: "
+        f"p50 {c['tick_p50_us']} us, p99 {c['tick_p99_us']} us",
+        flush=True,
+    )
+    print(
+        f"robosuite OSC_POSE port (numpy, no numba; pinocchio update included), same states: "
+        f"p50 {c['osc_p50_us']} us, p99 {c['osc_p99_us']} us; tick/OSC p99 ratio {ratio:.2f}",
+        flush=True,
+    )
+    print(
+        f"  without the update: tick law+safety p50 {c['tick_law_p50_us']} / p99 {c['tick_law_p99_us']} us, "
+        f"OSC run_controller p50 {c['osc_law_p50_us']} / p99 {c['osc_law_p99_us']} us",
+        flush=True,
+    )
+    print(
+        f"  updates alone: FR3Kinematics.update p50 {c['kin_p50_us']} / p99 {c['kin_p99_us']} us, "
+        f"OSC pinocchio update p50 {c['osc_update_p50_us']} / p99 {c['osc_update_p99_us']} us; "
+        f"offer_chunk p50 {c['offer_p50_us']} us",
+        flush=True,
+    )
+    print(
+        f"  modes {c['compute_modes']}, clamps {c['compute_clamps']}, "
+        f"final TCP to virtual target {c['compute_final_ref_error_mm']} mm",
+        flush=True,
+    )
+    result.update(
+        {
+            "tick_p50_us": c["tick_p50_us"],
+            "tick_p99_us": c["tick_p99_us"],
+            "osc_p50_us": c["osc_p50_us"],
+            "osc_p99_us": c["osc_p99_us"],
+            "ratio_p99_vs_osc": round(ratio, 3),
+            "tick_law_p50_us": c["tick_law_p50_us"],
+            "tick_law_p99_us": c["tick_law_p99_us"],
+            "osc_law_p50_us": c["osc_law_p50_us"],
+            "osc_law_p99_us": c["osc_law_p99_us"],
+            "ratio_law_p99_vs_osc_law": round(c["tick_law_p99_us"] / c["osc_law_p99_us"], 3),
+            "kin_update_p50_us": c["kin_p50_us"],
+            "osc_update_p50_us": c["osc_update_p50_us"],
+            "offer_chunk_p50_us": c["offer_p50_us"],
+            "compute_ticks": n_ticks,
+        }
+    )
 
     r = measure_inproc(rt_s)
-    print(f"sim-inproc realtime 1 kHz, {r['ticks']} ticks ({r['wall_s']} s): period p50 {r['period_p50_us']} us, "
-          f"p99 {r['period_p99_us']} us, max {r['period_max_us']} us; deadline misses (period > "
-          f"{MISS_FACTOR} ms) {r['deadline_misses']} = {r['miss_rate'] * 100:.2f}% ({r['misses_near_chunk']} on "
-          f"chunk-arrival ticks); ticks lost {r['ticks_lost']}; "
-          f"loop's tick p50 {r['tick_p50_us']} / p99 {r['tick_p99_us']} us; chunks {r['chunks_accepted']} "
-          f"accepted, {r['chunks_rejected']} rejected; mode {r['mode']} {r['faults'] or ''}", flush=True)
-    result.update({"inproc_period_p50_us": r["period_p50_us"], "inproc_period_p99_us": r["period_p99_us"],
-                   "inproc_period_max_us": r["period_max_us"], "inproc_miss_rate": r["miss_rate"],
-                   "inproc_ticks_lost": r["ticks_lost"], "inproc_tick_p99_us": r["tick_p99_us"],
-                   "inproc_misses": r["deadline_misses"], "inproc_misses_near_chunk": r["misses_near_chunk"]})
+    print(
+        f"sim-inproc realtime 1 kHz, {r['ticks']} ticks ({r['wall_s']} s): period p50 {r['period_p50_us']} us, "
+        f"p99 {r['period_p99_us']} us, max {r['period_max_us']} us; deadline misses (period > "
+        f"{MISS_FACTOR} ms) {r['deadline_misses']} = {r['miss_rate'] * 100:.2f}% ({r['misses_near_chunk']} on "
+        f"chunk-arrival ticks); ticks lost {r['ticks_lost']}; "
+        f"loop's tick p50 {r['tick_p50_us']} / p99 {r['tick_p99_us']} us; chunks {r['chunks_accepted']} "
+        f"accepted, {r['chunks_rejected']} rejected; mode {r['mode']} {r['faults'] or ''}",
+        flush=True,
+    )
+    result.update(
+        {
+            "inproc_period_p50_us": r["period_p50_us"],
+            "inproc_period_p99_us": r["period_p99_us"],
+            "inproc_period_max_us": r["period_max_us"],
+            "inproc_miss_rate": r["miss_rate"],
+            "inproc_ticks_lost": r["ticks_lost"],
+            "inproc_tick_p99_us": r["tick_p99_us"],
+            "inproc_misses": r["deadline_misses"],
+            "inproc_misses_near_chunk": r["misses_near_chunk"],
+        }
+    )
 
     f, why = measure_fr3(rt_s)
     if f is None:
         print(f"fr3 (franky-sim): not measured: {why}", flush=True)
         result.update({"fr3_period_p99_us": None, "fr3_miss_rate": None, "fr3_note": why})
     else:
-        print(f"fr3 via franky-sim (loop process, self-paced), {f['ticks']} ticks: period p50 {f['period_p50_us']} "
-              f"us, p99 {f['period_p99_us']} us (median of {f['windows']} 1 s windows; worst window "
-              f"{f['period_p99_max_us']} us); deadline misses {f['deadline_misses']} = {f['miss_rate'] * 100:.2f}%; "
-              f"readOnce late reads {f['late_reads']}; loop's tick p99 {f['tick_p99_us']} us; chunks "
-              f"{f['chunks_accepted']} accepted, {f['chunks_rejected']} rejected; mode {f['mode']}", flush=True)
-        result.update({"fr3_period_p50_us": f["period_p50_us"], "fr3_period_p99_us": f["period_p99_us"],
-                       "fr3_period_p99_max_us": f["period_p99_max_us"], "fr3_miss_rate": f["miss_rate"],
-                       "fr3_late_reads": f["late_reads"], "fr3_tick_p99_us": f["tick_p99_us"]})
+        print(
+            f"fr3 via franky-sim (loop process, self-paced), {f['ticks']} ticks: period p50 {f['period_p50_us']} "
+            f"us, p99 {f['period_p99_us']} us (median of {f['windows']} 1 s windows; worst window "
+            f"{f['period_p99_max_us']} us); deadline misses {f['deadline_misses']} = {f['miss_rate'] * 100:.2f}%; "
+            f"readOnce late reads {f['late_reads']}; loop's tick p99 {f['tick_p99_us']} us; chunks "
+            f"{f['chunks_accepted']} accepted, {f['chunks_rejected']} rejected; mode {f['mode']}",
+            flush=True,
+        )
+        result.update(
+            {
+                "fr3_period_p50_us": f["period_p50_us"],
+                "fr3_period_p99_us": f["period_p99_us"],
+                "fr3_period_p99_max_us": f["period_p99_max_us"],
+                "fr3_miss_rate": f["miss_rate"],
+                "fr3_late_reads": f["late_reads"],
+                "fr3_tick_p99_us": f["tick_p99_us"],
+            }
+        )
     result["load1_end"] = round(os.getloadavg()[0], 2)
-    print(f"load average (1 min) {result['load1_start']} at start, {result['load1_end']} at the end, "
-          f"{result['cpus']} CPUs", flush=True)
+    print(
+        f"load average (1 min) {result['load1_start']} at start, {result['load1_end']} at the end, "
+        f"{result['cpus']} CPUs",
+        flush=True,
+    )
     print(json.dumps(result))
     return 0
 

@@ -68,9 +68,17 @@ def main() -> int:
     rtf_3cam = run_lockstep(env, sim_s, cameras=True)
     print(f"lockstep, 3 cameras at 10 Hz: {rtf_3cam:.2f}x real time", flush=True)
     env.close()
-    print(json.dumps({"step_us": round(step_us, 1), "rtf_lockstep_nocam": round(rtf_nocam, 2),
-                      "rtf_lockstep_3cam": round(rtf_3cam, 3), "render_ms": round(render_ms, 1),
-                      "quick": args.quick}))
+    print(
+        json.dumps(
+            {
+                "step_us": round(step_us, 1),
+                "rtf_lockstep_nocam": round(rtf_nocam, 2),
+                "rtf_lockstep_3cam": round(rtf_3cam, 3),
+                "render_ms": round(render_ms, 1),
+                "quick": args.quick,
+            }
+        )
+    )
     return 0
 
 

@@ -8,8 +8,16 @@ from shared import chunks, se3
 def test_from_knots_reproduces_the_knots():
     rng = np.random.default_rng(0)
     knots = [se3.exp_se3(rng.normal(scale=0.3, size=6)) for _ in range(6)]
-    c = chunks.from_knots(knots, 0.1, seq=1, stamp_ns=5, obs_stamp_ns=4, gripper=np.zeros(5),
-                          stiffness=np.ones((5, 6)), displacement=np.zeros((5, 6)))
+    c = chunks.from_knots(
+        knots,
+        0.1,
+        seq=1,
+        stamp_ns=5,
+        obs_stamp_ns=4,
+        gripper=np.zeros(5),
+        stiffness=np.ones((5, 6)),
+        displacement=np.zeros((5, 6)),
+    )
     assert c.T == 5 and c.dt == 0.1
     assert np.allclose(se3.pose_to_matrix(c.start_pose), knots[0])
     for pose, knot in zip(c.poses, knots[1:], strict=True):

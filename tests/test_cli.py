@@ -15,6 +15,8 @@ SCRIPTS = [
     "compvla-gateway",
     "compvla-router",
 ]
+
+
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_help(name):
     r = subprocess.run([script(name), "--help"], capture_output=True, text=True, timeout=60)

@@ -62,8 +62,16 @@ def smoothstep(s: float) -> float:
 
 def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
     knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
-    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns, obs_stamp_ns=obs_ns, gripper=np.full(T_STEPS, 0.04),
-                             stiffness=np.tile(np.asarray(K), (T_STEPS, 1)), displacement=np.zeros((T_STEPS, 6)))
+    return chunks.from_knots(
+        knots,
+        DT,
+        seq=seq,
+        stamp_ns=obs_ns,
+        obs_stamp_ns=obs_ns,
+        gripper=np.full(T_STEPS, 0.04),
+        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
+        displacement=np.zeros((T_STEPS, 6)),
+    )
 
 
 def test_column_major():

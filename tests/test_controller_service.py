@@ -104,8 +104,10 @@ def test_task_commands_reset_the_in_process_scene(procs):
         cmd.put(TaskCommand(stamp_ns=_time.time_ns(), command="stop", task_id="e1"))
         assert _wait(lambda: any(st.task_id == "e1" and st.state == "stopped" for st in statuses), 20)
         cmd.put(TaskCommand(stamp_ns=_time.time_ns(), command="start", task="nope", task_id="e2"))
-        assert _wait(lambda: any(st.task_id == "e2" and st.state == "failed" and "valid tasks" in st.reason
-                                 for st in statuses), 20)
+        assert _wait(
+            lambda: any(st.task_id == "e2" and st.state == "failed" and "valid tasks" in st.reason for st in statuses),
+            20,
+        )
         sub.undeclare()
     assert ctrl.poll() is None
 
@@ -120,8 +122,17 @@ def test_in_process_sim_cameras_are_published(procs):
     from shared.session import session_scope
 
     keys = Keys.for_robot()
-    procs.start(_script("compvla-controller"), "--backend", "sim-inproc", "--clock", "realtime", "--cameras", "front",
-                "--camera-hz", "5")
+    procs.start(
+        _script("compvla-controller"),
+        "--backend",
+        "sim-inproc",
+        "--clock",
+        "realtime",
+        "--cameras",
+        "front",
+        "--camera-hz",
+        "5",
+    )
     frames = []
     with session_scope() as s, WorkerSubscriber(s, keys.camera("front"), CameraFrame, lambda m, _: frames.append(m)):
         assert _wait(lambda: len(frames) >= 3, 60)

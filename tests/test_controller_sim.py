@@ -40,9 +40,16 @@ def chunk_towards(seq, obs_ns, start, desired, t_obs, k=K_TRACK, d=None, gripper
     """
     knots = [start] + [desired(t_obs + (i + 1) * DT) for i in range(T_STEPS)]
     disp = np.zeros((T_STEPS, 6)) if d is None else np.array([d(t_obs + (i + 1) * DT) for i in range(T_STEPS)])
-    return chunks.from_knots(knots, DT, seq=seq, stamp_ns=obs_ns, obs_stamp_ns=obs_ns,
-                             gripper=np.full(T_STEPS, gripper), stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
-                             displacement=disp)
+    return chunks.from_knots(
+        knots,
+        DT,
+        seq=seq,
+        stamp_ns=obs_ns,
+        obs_stamp_ns=obs_ns,
+        gripper=np.full(T_STEPS, gripper),
+        stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
+        displacement=disp,
+    )
 
 
 class Rig:

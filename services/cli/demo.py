@@ -37,8 +37,10 @@ def run_demo(settings: ZenohSettings, seconds: float, stop: threading.Event, pol
         print("policy: the erase task's scripted operator (no trained checkpoint given)", flush=True)
     stack_stop = threading.Event()
     result: dict[str, int] = {}
-    stack = threading.Thread(target=lambda: result.setdefault(
-        "up", run_up(settings, "erase", policy, port, "", None, stack_stop)), name="compvla-up")
+    stack = threading.Thread(
+        target=lambda: result.setdefault("up", run_up(settings, "erase", policy, port, "", None, stack_stop)),
+        name="compvla-up",
+    )
     stack.start()
     client = GatewayClient(f"http://127.0.0.1:{port}", token)
     try:

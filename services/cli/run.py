@@ -28,8 +28,12 @@ class GatewayClient:
         headers = {"content-type": "application/json"}
         if self.token:
             headers["Authorization"] = f"Bearer {self.token}"
-        req = urllib.request.Request(self.url + path, method=method, headers=headers,
-                                     data=json.dumps(body).encode() if body is not None else None)
+        req = urllib.request.Request(
+            self.url + path,
+            method=method,
+            headers=headers,
+            data=json.dumps(body).encode() if body is not None else None,
+        )
         try:
             with urllib.request.urlopen(req, timeout=10) as r:
                 return json.loads(r.read())
@@ -43,11 +47,21 @@ class GatewayClient:
             raise GatewayError(f"cannot reach the gateway at {self.url}: {exc}") from None
 
 
-def run_task(client: GatewayClient, instruction: str, task: str, seed: int | None, max_duration_s: float,
-             stop: threading.Event, out=sys.stdout) -> int:
+def run_task(
+    client: GatewayClient,
+    instruction: str,
+    task: str,
+    seed: int | None,
+    max_duration_s: float,
+    stop: threading.Event,
+    out=sys.stdout,
+) -> int:
     try:
-        started = client.call("POST", "/v1/tasks", {"instruction": instruction, "task": task, "seed": seed,
-                                                    "max_duration_s": max_duration_s})
+        started = client.call(
+            "POST",
+            "/v1/tasks",
+            {"instruction": instruction, "task": task, "seed": seed, "max_duration_s": max_duration_s},
+        )
     except GatewayError as exc:
         print(f"compvla run: {exc}", file=sys.stderr)
         return 2
@@ -61,8 +75,10 @@ def run_task(client: GatewayClient, instruction: str, task: str, seed: int | Non
         except GatewayError as exc:
             print(f"compvla run: {exc}", file=sys.stderr)
             return 2
-        line = (f"  {time.monotonic() - t0:5.1f} s  {info['state']:<9} metric {info['metric']:.0%}  "
-                f"peak force {info['peak_force_n']:.1f} N")
+        line = (
+            f"  {time.monotonic() - t0:5.1f} s  {info['state']:<9} metric {info['metric']:.0%}  "
+            f"peak force {info['peak_force_n']:.1f} N"
+        )
         if line.split("  ", 2)[-1] != last_line.split("  ", 2)[-1]:
             print(line, file=out, flush=True)
             last_line = line
@@ -71,9 +87,12 @@ def run_task(client: GatewayClient, instruction: str, task: str, seed: int | Non
     else:
         client.call("POST", f"/v1/tasks/{task_id}/stop")
         info = client.call("GET", f"/v1/tasks/{task_id}")
-    print(f"episode: {info['task']} -> {info['state']} ({info['reason'] or 'no reason given'}), "
-          f"metric {info['metric']:.0%}, peak force {info['peak_force_n']:.1f} N, {info['elapsed_s']:.1f} s",
-          file=out, flush=True)
+    print(
+        f"episode: {info['task']} -> {info['state']} ({info['reason'] or 'no reason given'}), "
+        f"metric {info['metric']:.0%}, peak force {info['peak_force_n']:.1f} N, {info['elapsed_s']:.1f} s",
+        file=out,
+        flush=True,
+    )
     return 0 if info["state"] == "succeeded" else 1
 
 

@@ -348,10 +348,17 @@ class PolicyServer:
     def build_chunk(self, out: dict[str, Any], obs: Observation, ep: Episode) -> MotionChunk:
         self._seq += 1
         return chunks.from_twists(
-            np.asarray(out["start"], dtype=float), out["twists"], float(out["dt"]),
-            seq=self._seq - 1, stamp_ns=self._now_ns(self._state), obs_stamp_ns=obs.state.stamp_ns,
-            task_id=ep.task_id, policy=self.backend.policy_name(), gripper=out["gripper"],
-            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None), displacement=out["displacement"],
+            np.asarray(out["start"], dtype=float),
+            out["twists"],
+            float(out["dt"]),
+            seq=self._seq - 1,
+            stamp_ns=self._now_ns(self._state),
+            obs_stamp_ns=obs.state.stamp_ns,
+            task_id=ep.task_id,
+            policy=self.backend.policy_name(),
+            gripper=out["gripper"],
+            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
+            displacement=out["displacement"],
         )
 
     def step(self) -> bool:

@@ -121,6 +121,7 @@ class DemoRunner:
                 raise TimeoutError(f"the follower did not start episode {task_id}")
             time.sleep(0.01)
         reset_ns = self.latest.status.stamp_ns
+
         def fresh(msg) -> bool:
             return msg is not None and msg.stamp_ns >= reset_ns
 
