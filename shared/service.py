@@ -89,7 +89,7 @@ class ServiceRuntime:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._previous_handlers[sig] = signal.signal(sig, self._on_signal)
         try:
-            self.session = open_session(self.settings)
+            self.session = open_session(self.settings, stop=self.stop_event)
             # Health answers from the start ("starting"); the token follows with set_health("ok").
             self._queryable = self.session.declare_queryable(self.keys.health(self.name), self._on_health_query)
         except BaseException:

@@ -21,6 +21,7 @@ import argparse
 import atexit
 import contextlib
 import json
+import logging
 import os
 import threading
 from collections.abc import Iterator, Mapping
@@ -31,6 +32,7 @@ import zenoh
 
 from shared.keys import DEFAULT_ROBOT, Keys
 
+log = logging.getLogger("compvla.zenoh")
 DEFAULT_PORT = 7447
 MODES = ("peer", "client", "router")
 
@@ -187,14 +189,43 @@ def _close_all_at_exit() -> None:
 atexit.register(_close_all_at_exit)
 
 
-def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
-    """Open a session; it is also closed at interpreter exit if the caller forgets to."""
+CONNECT_SLICE_MS = 1000
+
+
+def _json(conf: zenoh.Config, key: str):
+    try:
+        return json.loads(conf.get_json(key))
+    except Exception:
+        return None
+
+
+def open_session(settings: ZenohSettings | None = None, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a session; it is also closed at interpreter exit if the caller forgets to.
+
+    With `stop`, a client that waits for its router without a time limit (connect/timeout_ms
+    -1) waits in slices of CONNECT_SLICE_MS and gives up when `stop` is set: zenoh.open blocks
+    the main thread, where Python runs signal handlers, so an endless open would make the
+    service deaf to SIGINT/SIGTERM."""
     settings = settings or settings_from_env()
     conf = settings.to_config()
-    try:
-        session = zenoh.open(conf)
-    except Exception as exc:
-        raise ConfigError(f"cannot open zenoh session ({settings.mode or 'peer'}): {exc}") from None
+    sliced = stop is not None and _json(conf, "mode") == "client" and _json(conf, "connect/timeout_ms") in (-1, None)
+    if sliced:
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_SLICE_MS))
+    warned = False
+    while True:
+        try:
+            session = zenoh.open(conf)
+            break
+        except Exception as exc:
+            if sliced and "Unable to connect" in str(exc):
+                if stop.is_set():
+                    raise ConfigError("stopped while waiting for the zenoh router") from None
+                if not warned:
+                    endpoints = _json(conf, "connect/endpoints")
+                    log.warning("waiting for the zenoh router", extra={"endpoints": str(endpoints)})
+                    warned = True
+                continue
+            raise ConfigError(f"cannot open zenoh session ({settings.mode or 'peer'}): {exc}") from None
     with _open_lock:
         _open_sessions.add(session)
     return session

@@ -195,3 +195,29 @@ def test_credentials_from_env(tmp_path):
     (tmp_path / "empty.password").write_text("\n")
     with pytest.raises(ConfigError, match="is empty"):
         settings_from_env({**env, "COMPVLA_ZENOH_PASSWORD_FILE": str(tmp_path / "empty.password")}).to_config()
+
+
+def test_a_client_waiting_for_its_router_still_stops_on_sigterm(tmp_path):
+    """zenoh.open blocks the main thread, where signal handlers run: a service client whose
+    router is not up yet must still stop on SIGTERM (it waits for the router in slices)."""
+    import subprocess
+
+    nobody = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen(
+        [script("compvla-recorder"), "record", "--out", str(tmp_path), "--mode", "client", "--connect", nobody],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        line = ""
+        while "waiting for the zenoh router" not in line:
+            line = p.stderr.readline()
+            assert line, "the recorder exited before waiting for its router"
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=2 * 1.0 + 5)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 2 and "stopped while waiting for the zenoh router" in err
