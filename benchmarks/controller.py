@@ -308,7 +308,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     path = None
     observed: dict[int, tuple[int, np.ndarray]] = {}
     rec = {k: np.zeros(n_ticks) for k in ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update")}
-    offers, modes = [], set()
+    offers, switches, modes = [], [], set()
     goal = fk.forward(plant.q)
     seq = 0
     for i in range(total):
@@ -323,8 +323,11 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
             chunk = build_chunk(seq, obs_ns, start, path, (obs_ns - hold * MS) * 1e-9)
             seq += 1
             a = time.perf_counter_ns()
-            reason = ctrl.offer_chunk(chunk, t)
+            prepared = ctrl.prepare_chunk(chunk, t)  # on the receiving thread in the service
+            b = time.perf_counter_ns()
+            reason = ctrl.offer_chunk(prepared, t)  # on the loop's thread
             offers.append(time.perf_counter_ns() - a)
+            switches.append(time.perf_counter_ns() - b)
             assert reason is None and shadow.offer_chunk(chunk, t) is None, reason
         osc.set_goal(goal)
         if i % 2:
@@ -371,6 +374,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     err = np.linalg.norm(fk.forward(plant.q)[:3, 3] - p_v)
     res = {f"{k}_p{p}_us": round(pct(v, p), 1) for k, v in rec.items() for p in (50, 99)}
     res["offer_p50_us"] = round(pct(np.array(offers) * 1e-3, 50), 1)
+    res["switch_p50_us"] = round(pct(np.array(switches) * 1e-3, 50), 1)
     res["compute_ticks"] = n_ticks
     res["compute_modes"] = sorted(modes)
     res["compute_clamps"] = dict(ctrl.safety.clamps)
@@ -618,7 +622,7 @@ def main() -> int:
     print(
         f"  updates alone: FR3Kinematics.update p50 {c['kin_p50_us']} / p99 {c['kin_p99_us']} us, "
         f"OSC pinocchio update p50 {c['osc_update_p50_us']} / p99 {c['osc_update_p99_us']} us; "
-        f"offer_chunk p50 {c['offer_p50_us']} us",
+        f"offer_chunk p50 {c['offer_p50_us']} us (on the loop's thread: {c['switch_p50_us']} us)",
         flush=True,
     )
     print(
@@ -641,6 +645,7 @@ def main() -> int:
             "kin_update_p50_us": c["kin_p50_us"],
             "osc_update_p50_us": c["osc_update_p50_us"],
             "offer_chunk_p50_us": c["offer_p50_us"],
+            "offer_on_loop_p50_us": c["switch_p50_us"],
             "compute_ticks": n_ticks,
         }
     )

@@ -15,7 +15,7 @@ from shared.messages import MotionChunk, TeleopTarget
 
 from .gic import GICController, GICGains
 from .safety import SafetyLayer, SafetyLimits, validate_chunk
-from .scheduler import DEFAULT_BLEND_S, ChunkScheduler, Reference
+from .scheduler import DEFAULT_BLEND_S, ChunkPlan, ChunkScheduler, Reference
 from .teleop import TeleopFollower, TeleopGains
 
 
@@ -53,14 +53,21 @@ class EdgeController:
         self.last_reference: Reference | None = None
         self.last_rejection = ""
 
-    def offer_chunk(self, chunk: MotionChunk, now_ns: int) -> str | None:
-        """Validate and schedule a chunk; None when accepted, else the reason (also in last_rejection)."""
+    def prepare_chunk(self, chunk: MotionChunk, now_ns: int) -> ChunkPlan | str:
+        """Validate a chunk and unpack it for sampling, or say why not. Touches no state of the
+        controller: the loop calls it on the thread that received the chunk, not its own."""
         if self.teleop is not None:
-            reason = "teleop mode: the controller follows the teleop source, not policy chunks"
+            return "teleop mode: the controller follows the teleop source, not policy chunks"
+        reason = validate_chunk(chunk, now_ns, self.safety.limits)
+        return reason if reason is not None else ChunkPlan(chunk)
+
+    def offer_chunk(self, chunk: MotionChunk | ChunkPlan | str, now_ns: int) -> str | None:
+        """Schedule a chunk (or a prepared one); None when accepted, else the reason (also in last_rejection)."""
+        prepared = chunk if isinstance(chunk, (ChunkPlan, str)) else self.prepare_chunk(chunk, now_ns)
+        if isinstance(prepared, str):
+            reason = prepared
         else:
-            reason = validate_chunk(chunk, now_ns, self.safety.limits)
-        if reason is None:
-            reason = self.scheduler.offer(chunk, now_ns, current=self.last_reference)
+            reason = self.scheduler.offer(prepared, now_ns, current=self.last_reference)
         if reason is not None:
             self.last_rejection = reason
         return reason

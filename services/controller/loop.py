@@ -17,8 +17,9 @@ late, counted in realtime only (lockstep has no deadlines). Statistics cover the
 `window` ticks (default 1000, one second) and are read from other threads (status publisher):
 they copy small arrays and never block the loop.
 
-Chunks arrive on other threads (zenoh callbacks): `offer_chunk` only appends to a deque; the
-loop hands them to the controller at the start of its next tick, stamped with backend time.
+Chunks arrive on other threads (zenoh callbacks): `offer_chunk` validates and unpacks them there
+(`EdgeController.prepare_chunk`) and appends them to a deque; the loop hands them to the
+controller at the start of its next tick, stamped with backend time.
 """
 
 from __future__ import annotations
@@ -100,7 +101,12 @@ class ControlLoop:
 
     # -- inputs from other threads -----------------------------------------------------------
     def offer_chunk(self, chunk) -> None:
-        """Queue a chunk (or a TeleopTarget) for the next tick (thread-safe, never blocks)."""
+        """Queue a chunk (or a TeleopTarget) for the next tick (thread-safe, never blocks).
+
+        A chunk is validated and unpacked here, on the caller's thread (~0.1 ms), so that the
+        tick only switches to it."""
+        if not isinstance(chunk, TeleopTarget):
+            chunk = self.controller.prepare_chunk(chunk, self.backend.now_ns())
         self._inbox.append(chunk)
 
     def stop(self) -> None:

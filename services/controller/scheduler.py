@@ -44,8 +44,8 @@ class Reference:
     blend: float = 1.0  # weight of the current chunk; < 1 while a switch is blending in
 
 
-class _Plan:
-    """One accepted chunk with its knots unpacked for per-tick sampling."""
+class ChunkPlan:
+    """One chunk with its knots unpacked for per-tick sampling (built off the loop's thread)."""
 
     def __init__(self, chunk: MotionChunk):
         self.seq = chunk.seq
@@ -124,7 +124,7 @@ class ChunkScheduler:
         if not (blend_s >= 0.0 and math.isfinite(blend_s)):
             raise ValueError(f"blend_s must be finite and >= 0, got {blend_s}")
         self.blend_ns = blend_s * 1e9
-        self._plan: _Plan | None = None
+        self._plan: ChunkPlan | None = None
         self._blend: _Blend | None = None
         self._last: Reference | None = None
         self.reason = "no chunk"
@@ -138,14 +138,14 @@ class ChunkScheduler:
     def obs_stamp_ns(self) -> int:
         return self._plan.obs_ns if self._plan is not None else -1
 
-    def offer(self, chunk: MotionChunk, now_ns: int, current: Reference | None = None) -> str | None:
+    def offer(self, chunk: MotionChunk | ChunkPlan, now_ns: int, current: Reference | None = None) -> str | None:
         """Switch to `chunk` at now_ns; returns None when accepted, else the reason for rejection.
 
         A chunk is newer when its (obs_stamp_ns, seq) is greater: a later observation wins, and
         for the same observation the higher seq. `current` is the reference commanded last (the
         hold reference when holding); without it the scheduler blends from its own last output.
         """
-        plan = _Plan(chunk)
+        plan = chunk if isinstance(chunk, ChunkPlan) else ChunkPlan(chunk)
         if self._plan is not None and plan.key() <= self._plan.key():
             return (
                 f"chunk seq {plan.seq} obs {plan.obs_ns} is not newer than the current "
