@@ -28,3 +28,27 @@ def wait_until(pred, timeout=10.0, step=0.02) -> bool:
             return True
         time.sleep(step)
     return False
+
+
+def smoothstep(s: float) -> float:
+    s = min(1.0, max(0.0, s))
+    return s * s * (3.0 - 2.0 * s)
+
+
+def chunk_towards(seq: int, obs_ns: int, start, desired, k=(30.0, 30.0, 30.0, 500.0, 500.0, 500.0), dt=0.1, steps=25):
+    """A chunk from `start` (4x4) whose knot i + 1 is desired(obs_ns + (i + 1) dt) (times in ns)."""
+    import numpy as np
+
+    from shared import chunks
+
+    knots = [start] + [desired(obs_ns + int((i + 1) * dt * 1e9)) for i in range(steps)]
+    return chunks.from_knots(
+        knots,
+        dt,
+        seq=seq,
+        stamp_ns=obs_ns,
+        obs_stamp_ns=obs_ns,
+        gripper=np.full(steps, 0.04),
+        stiffness=np.tile(np.asarray(k, dtype=float), (steps, 1)),
+        displacement=np.zeros((steps, 6)),
+    )

@@ -17,18 +17,14 @@ import time
 
 import numpy as np
 import pytest
-from compvla_test_support import script
+from compvla_test_support import chunk_towards, script, smoothstep
 
 pytest.importorskip("pylibfranka")
 
 from services.controller import fr3  # noqa: E402
 from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess, column_major  # noqa: E402
-from shared import chunks  # noqa: E402
-from shared.messages import MotionChunk  # noqa: E402
 
 DT = 0.1
-T_STEPS = 25
-K = (30.0, 30.0, 30.0, 500.0, 500.0, 500.0)
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
 
 
@@ -53,25 +49,6 @@ def start_franky_sim(procs, addr: str, timeout_s: float = 60.0):
         err = p.stderr.read()[-2000:] if p.poll() is not None else ""
         pytest.skip(f"franky-sim --simulator mujoco could not start here: {''.join(lines)[-1000:]} {err}")
     return p
-
-
-def smoothstep(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * (3.0 - 2.0 * s)
-
-
-def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
-    knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
-    return chunks.from_knots(
-        knots,
-        DT,
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
 
 
 def test_column_major():

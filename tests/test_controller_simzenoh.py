@@ -12,42 +12,20 @@ import time
 
 import numpy as np
 import pytest
-from compvla_test_support import script, wait_until
+from compvla_test_support import chunk_towards, script, smoothstep, wait_until
 
 pytest.importorskip("mujoco")
 
 from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import ControlLoop  # noqa: E402
 from services.controller.simzenoh import SimZenohBackend  # noqa: E402
-from shared import chunks, se3  # noqa: E402
+from shared import se3  # noqa: E402
 from shared.keys import Keys  # noqa: E402
-from shared.messages import MotionChunk  # noqa: E402
 from shared.session import session_scope  # noqa: E402
 
 KEYS = Keys.for_robot()
 DT = 0.1
-T_STEPS = 25
-K = (30.0, 30.0, 30.0, 500.0, 500.0, 500.0)
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.3, 1.0, 0.7, 0.03
-
-
-def smoothstep(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * (3.0 - 2.0 * s)
-
-
-def chunk_towards(seq: int, obs_ns: int, start: np.ndarray, desired) -> MotionChunk:
-    knots = [start] + [desired(obs_ns + int((i + 1) * DT * 1e9)) for i in range(T_STEPS)]
-    return chunks.from_knots(
-        knots,
-        DT,
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile(np.asarray(K), (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
 
 
 def start_sim(procs, clock):

@@ -52,7 +52,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.loopqueue import drain, newest, put_latest, put_or_drop
+from shared.loopqueue import drain, newest, put_latest, put_or_drop, wait_ready
 
 from .backends import JointReading
 
@@ -312,14 +312,7 @@ class Fr3LoopProcess:
     def start(self, timeout_s: float = 30.0) -> dict:
         """Start the process and wait until it controls the robot; raises RuntimeError if it cannot."""
         self.proc.start()
-        deadline = time.monotonic() + timeout_s
-        while self.ready is None and self.ended is None and time.monotonic() < deadline:
-            self.poll(0.1)
-        if self.ready is None:
-            reason = (self.ended or {}).get("fault") or f"no answer from the loop process in {timeout_s} s"
-            self.stop()
-            raise RuntimeError(reason)
-        return self.ready
+        return wait_ready(self, timeout_s, "the loop process")
 
     def offer_chunk(self, chunk) -> None:
         """Hand a chunk to the loop (never blocks: when the loop has not taken the last ones, drop the oldest)."""

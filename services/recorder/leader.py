@@ -68,7 +68,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared import se3
-from shared.loopqueue import drain, put_latest, put_or_drop
+from shared.loopqueue import drain, put_latest, put_or_drop, wait_ready
 
 log = logging.getLogger("compvla.teleop")
 STATUS_EVERY = 100  # ticks: 10 Hz
@@ -490,14 +490,7 @@ class LeaderLoopProcess:
         self.proc.start()
         if self.gripper_proc is not None:
             self.gripper_proc.start()
-        deadline = time.monotonic() + timeout_s
-        while self.ready is None and self.ended is None and time.monotonic() < deadline:
-            self.poll(0.1)
-        if self.ready is None:
-            reason = (self.ended or {}).get("fault") or f"no answer from the leader's loop process in {timeout_s} s"
-            self.stop()
-            raise RuntimeError(reason)
-        return self.ready
+        return wait_ready(self, timeout_s, "the leader's loop process")
 
     def offer_wrench(self, wrench_tcp: np.ndarray, tcp_quat: np.ndarray) -> None:
         """The follower's wrench and TCP orientation, stamped on arrival; never blocks (drops the oldest)."""
