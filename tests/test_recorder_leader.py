@@ -258,7 +258,8 @@ def test_follower_follows_the_leader_on_two_franky_sims(procs):
         except subprocess.TimeoutExpired:
             leader.kill()
             raise
-        time.sleep(0.5)  # the follower holds once the targets stop
+        # The follower holds once the targets stop (100 ms of its robot time: slower than wall time here).
+        wait_until(lambda: statuses[-1].mode == "hold", 10)
         status_after = statuses[-1]
         for sub in subs:
             sub.undeclare()
