@@ -28,3 +28,21 @@ def test_scripted_demonstration_succeeds_and_is_recorded(task, tmp_path):
         topics = {ch.topic.split("/", 2)[2] for _, ch, _ in reader.iter_messages()}
     assert meta["outcome"] == "succeeded" and meta["task"] == task and meta["seed"] == "5"
     assert {"robot/state", "ft/raw", "teleop/target", "scene/objects", "task/status"} <= topics
+
+
+def test_converted_pick_and_place_commands_the_squeeze_not_the_measured_width(tmp_path):
+    """The action's gripper is the operator's command: fingers closed on the 4 cm cube measure
+    4 cm while the command (0) squeezes it. Replaying the measured width would drop the cube."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    from demos_support import convert_demos, record_demos
+
+    from shared import dataset as ds
+
+    mcap = record_demos(tmp_path / "mcap", task="pick_place", seeds=(7,), cameras=())
+    root = convert_demos(mcap, tmp_path / "ds")
+    table = pq.read_table(sorted((root / "data").rglob("*.parquet"))[0]).to_pandas()
+    state, action = np.stack(table[ds.STATE_KEY].to_numpy()), np.stack(table[ds.ACTION_KEY].to_numpy())
+    holding = action[:-1, ds.GRIPPER] == 0.0  # commanded closed
+    assert holding.sum() >= 10
+    assert np.median(state[1:][holding, 12]) > 0.03  # measured: the cube between the fingers

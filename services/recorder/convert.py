@@ -35,7 +35,7 @@ from shared import dataset as ds
 from shared import se3
 from shared.codec import CodecError, decode
 from shared.kinematics import FR3Kinematics
-from shared.messages import CameraFrame, FTReading, RobotState, TaskStatus
+from shared.messages import CameraFrame, FTReading, RobotState, TaskStatus, TeleopTarget
 
 from .ft_pipeline import FTConfig, ToolLoad, clip_magnitude, compensate, lowpass, to_tcp
 from .labels import compliance_labels
@@ -60,6 +60,8 @@ class Episode:
     ft_t: np.ndarray | None = None  # (M,) s
     ft: list[FTReading] = field(default_factory=list)
     frames: dict[str, tuple[np.ndarray, list[np.ndarray]]] = field(default_factory=dict)  # name -> (t, images)
+    gripper_cmd_t: np.ndarray | None = None  # (L,) s: the operator's gripper commands (teleop targets)
+    gripper_cmd: np.ndarray | None = None  # (L,) m
 
     @property
     def duration_s(self) -> float:
@@ -73,6 +75,8 @@ def read_episode(path: Path, prefix_hint: str | None = None) -> Episode:
     states: list[RobotState] = []
     ft: list[FTReading] = []
     statuses: list[TaskStatus] = []
+    targets: list[tuple[int, TeleopTarget]] = []  # (log time, target)
+    state_log: list[tuple[int, int]] = []  # (log time, stamp) of each state
     frames: dict[str, list[CameraFrame]] = {}
     bad = 0
     with open(path, "rb") as f:
@@ -86,8 +90,11 @@ def read_episode(path: Path, prefix_hint: str | None = None) -> Episode:
             try:
                 if topic.endswith("/robot/state"):
                     states.append(decode(message.data, RobotState))
+                    state_log.append((message.log_time, states[-1].stamp_ns))
                 elif topic.endswith("/ft/raw"):
                     ft.append(decode(message.data, FTReading))
+                elif topic.endswith("/teleop/target"):
+                    targets.append((message.log_time, decode(message.data, TeleopTarget)))
                 elif topic.endswith("/task/status"):
                     statuses.append(decode(message.data, TaskStatus))
                 elif "/camera/" in topic:
@@ -105,6 +112,7 @@ def read_episode(path: Path, prefix_hint: str | None = None) -> Episode:
         states = [s for s in states if s.stamp_ns >= begin]
         ft = [r for r in ft if r.stamp_ns >= begin]
         frames = {name: [fr for fr in fs if fr.stamp_ns >= begin] for name, fs in frames.items()}
+
     if len(states) < 2:
         raise ConvertError(f"{path.name}: {len(states)} robot states recorded, need at least 2")
     states.sort(key=lambda s: s.stamp_ns)
@@ -120,6 +128,15 @@ def read_episode(path: Path, prefix_hint: str | None = None) -> Episode:
     if ft:
         ft.sort(key=lambda r: r.stamp_ns)
         ep.ft, ep.ft_t = ft, np.array([(r.stamp_ns - t0) * 1e-9 for r in ft])
+    if targets and len(state_log) > 1:
+        # A teleop source stamps on its own clock: place its targets on the robot's clock through
+        # the recorder's arrival times, which both streams share.
+        log_t, stamp = (np.array(v, dtype=float) for v in zip(*sorted(state_log), strict=True))
+        targets.sort(key=lambda lt: lt[0])
+        at = np.interp([lt for lt, _ in targets], log_t, stamp)
+        keep = at >= states[0].stamp_ns
+        ep.gripper_cmd_t = (at[keep] - t0) * 1e-9
+        ep.gripper_cmd = np.array([g.gripper for _, g in targets])[keep]
     for name, fs in frames.items():
         fs.sort(key=lambda fr: fr.stamp_ns)
         ep.frames[name] = (np.array([(fr.stamp_ns - t0) * 1e-9 for fr in fs]), [fr.data for fr in fs])
@@ -212,6 +229,13 @@ def synchronise(ep: Episode, kin: FR3Kinematics, cameras: list[str], cfg: FTConf
     t = start + np.arange(int(np.floor((end - start) / ds.DT)) + 1) * ds.DT
     q = interp(t, ep.state_t, ep.q)
     gripper = interp(t, ep.state_t, ep.gripper[:, None])[:, 0]
+    # The action's gripper is what the operator commanded (a step, held), not the measured width:
+    # fingers closed on an object measure its width while the command squeezes it.
+    if ep.gripper_cmd is not None and len(ep.gripper_cmd):
+        i = np.clip(np.searchsorted(ep.gripper_cmd_t, t, side="right") - 1, 0, len(ep.gripper_cmd) - 1)
+        command = ep.gripper_cmd[i]
+    else:
+        command = gripper
     w = interp(t, wt, wrench)
     T = np.stack([kin.forward(qi) for qi in q])
     k, d = compliance_labels(w)
@@ -219,7 +243,7 @@ def synchronise(ep: Episode, kin: FR3Kinematics, cameras: list[str], cfg: FTConf
     return SyncedEpisode(
         t=t,
         state=ds.state_vector(T, gripper).astype(np.float32),
-        action=ds.actions_from_trajectory(T, gripper, q, k, d),
+        action=ds.actions_from_trajectory(T, command, q, k, d),
         wrench=w,
         images=images,
         wrench_source=source,

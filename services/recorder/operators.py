@@ -228,11 +228,13 @@ class PickPlaceOperator:
         self.plan = (
             Waypoints(self.T0, 0.08)
             .add(1.0 * speed, pose(c, table + hover))
-            .add(1.0 * speed, pose(c, table + half))
+            .add(0.8 * speed, pose(c, table + half + 0.03))
+            .add(1.0, pose(c, table + half))  # the last 3 cm slowly, as a hand does near the table
             .add(0.8, gripper=0.0)
             .add(1.0 * speed, pose(c, table + hover))
             .add(1.5 * speed, pose(g, table + hover))
-            .add(0.8 * speed, pose(g, table + half + 0.005))
+            .add(0.6 * speed, pose(g, table + half + 0.03))
+            .add(0.8, pose(g, table + half + 0.005))
             .add(0.6, gripper=0.08)
             .add(0.8 * speed, pose(g, table + hover))
         )
