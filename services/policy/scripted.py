@@ -36,6 +36,7 @@ with k and d inside the controller's SafetyLimits (|k_p d_p| <= 40 N, |d_p| <= 0
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 
 import numpy as np
 
@@ -76,7 +77,7 @@ def _scene_object(obs, name: str) -> tuple[np.ndarray, np.ndarray]:
     return scene.pose(name), np.asarray(scene.sizes[scene.names.index(name)], dtype=float)
 
 
-class Plan:
+class Plan(ABC):
     """A closed-loop plan: `observe` each observation, then `sample` the reference at future times.
 
     `sample(t)` (t in s since the plan started) gives the TCP pose (4x4), the gripper width, the
@@ -96,8 +97,9 @@ class Plan:
     def observe(self, obs, t: float) -> None:
         return None
 
+    @abstractmethod
     def sample(self, t: float) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """(pose, gripper, k, d) the plan wants at t; each task's plan defines it."""
 
     def chunk(self, obs) -> dict[str, np.ndarray]:
         """The chunk at this observation (the server builds the MotionChunk)."""
