@@ -13,6 +13,12 @@ from shared import se3
 from shared.messages import MotionChunk
 
 
+def smoothstep(s: float) -> float:
+    """3 s^2 - 2 s^3 on [0, 1], clamped: a path parameter that starts and stops with zero velocity."""
+    s = min(1.0, max(0.0, s))
+    return s * s * (3.0 - 2.0 * s)
+
+
 def from_twists(
     start: np.ndarray, twists: np.ndarray, dt: float, *, gripper, stiffness, displacement, **fields
 ) -> MotionChunk:

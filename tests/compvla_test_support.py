@@ -30,11 +30,6 @@ def wait_until(pred, timeout=10.0, step=0.02) -> bool:
     return False
 
 
-def smoothstep(s: float) -> float:
-    s = min(1.0, max(0.0, s))
-    return s * s * (3.0 - 2.0 * s)
-
-
 def chunk_towards(seq: int, obs_ns: int, start, desired, k=(30.0, 30.0, 30.0, 500.0, 500.0, 500.0), dt=0.1, steps=25):
     """A chunk from `start` (4x4) whose knot i + 1 is desired(obs_ns + (i + 1) dt) (times in ns)."""
     import numpy as np

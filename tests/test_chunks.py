@@ -25,3 +25,13 @@ def test_from_knots_reproduces_the_knots():
     # poses are the twists integrated from start_pose, as the contract says
     integrated = se3.integrate_body_twists(knots[0], c.twists, c.dt)
     assert np.allclose(np.stack([se3.pose_to_matrix(p) for p in c.poses]), integrated, atol=1e-12)
+
+
+def test_smoothstep_starts_and_stops_at_rest_and_clamps():
+    from shared.chunks import smoothstep
+
+    assert smoothstep(-1.0) == 0.0 and smoothstep(0.0) == 0.0 and smoothstep(0.5) == 0.5 and smoothstep(2.0) == 1.0
+    h = 1e-6
+    assert abs(smoothstep(h) / h) < 1e-5 and abs((1.0 - smoothstep(1.0 - h)) / h) < 1e-5  # zero slope at the ends
+    xs = [i / 100 for i in range(101)]
+    assert all(smoothstep(a) < smoothstep(b) for a, b in zip(xs, xs[1:], strict=False))

@@ -17,12 +17,13 @@ import time
 
 import numpy as np
 import pytest
-from compvla_test_support import chunk_towards, script, smoothstep
+from compvla_test_support import chunk_towards, script
 
 pytest.importorskip("pylibfranka")
 
 from services.controller import fr3  # noqa: E402
 from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess, column_major  # noqa: E402
+from shared import chunks  # noqa: E402
 
 DT = 0.1
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
@@ -71,7 +72,7 @@ def test_fr3_backend_tracks_a_move_on_franky_sim(procs):
 
         def desired(t_ns: int) -> np.ndarray:
             P = P0.copy()
-            P[1, 3] += DIST * smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
+            P[1, 3] += DIST * chunks.smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
             return P
 
         seq = 0

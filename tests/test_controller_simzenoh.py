@@ -12,14 +12,14 @@ import time
 
 import numpy as np
 import pytest
-from compvla_test_support import chunk_towards, script, smoothstep, wait_until
+from compvla_test_support import chunk_towards, script, wait_until
 
 pytest.importorskip("mujoco")
 
 from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import ControlLoop  # noqa: E402
 from services.controller.simzenoh import SimZenohBackend  # noqa: E402
-from shared import se3  # noqa: E402
+from shared import chunks, se3  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.session import session_scope  # noqa: E402
 
@@ -48,7 +48,7 @@ def run_move(loop: ControlLoop, backend: SimZenohBackend, ticks_for):
 
     def desired(t_ns: int) -> np.ndarray:
         P = P0.copy()
-        P[1, 3] += DIST * smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
+        P[1, 3] += DIST * chunks.smoothstep((t_ns - t_move) / (MOVE_S * 1e9))
         return P
 
     end_ns = t_move + int((MOVE_S + SETTLE_S) * 1e9)

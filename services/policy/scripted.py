@@ -46,11 +46,6 @@ HORIZON, DT = 25, 0.1
 DT_NS = int(DT * 1e9)
 
 
-def smooth(s: float) -> float:
-    s = min(1.0, max(0.0, s))
-    return s * s * (3.0 - 2.0 * s)
-
-
 def _pose(R: np.ndarray, p) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p
@@ -145,14 +140,14 @@ class WipePlan:
     def pose(self, t_ns: int) -> np.ndarray:
         t = (t_ns - self.t0_ns) / 1e9
         T = self.T0.copy()
-        T[2, 3] -= DESCENT_M * smooth(t / DESCENT_S)
-        T[0, 3] += SWEEP_M * smooth((t - DESCENT_S - PRESS_S) / SWEEP_S)
+        T[2, 3] -= DESCENT_M * chunks.smoothstep(t / DESCENT_S)
+        T[0, 3] += SWEEP_M * chunks.smoothstep((t - DESCENT_S - PRESS_S) / SWEEP_S)
         return T
 
     def displacement(self, t_ns: int) -> np.ndarray:
         """Zero while the eraser comes down onto the board (touch without impact), then pressing."""
         t = (t_ns - self.t0_ns) / 1e9
-        return D * smooth((t - DESCENT_S) / PRESS_S)
+        return D * chunks.smoothstep((t - DESCENT_S) / PRESS_S)
 
     def chunk_arrays(self, obs_ns: int) -> dict[str, np.ndarray]:
         """The chunk of the plan at observation time `obs_ns` (the server builds the MotionChunk)."""
@@ -220,7 +215,7 @@ class PressPlan(Plan):
             self.d = float(np.clip(self.d + self.GAIN * err * dt, self.D_MIN, self.D_MAX))
 
     def _goal(self, t: float) -> float:
-        return self.DEPTH * smooth((t - self.t_touch) / self.RAMP_S)
+        return self.DEPTH * chunks.smoothstep((t - self.t_touch) / self.RAMP_S)
 
     def _descent_z(self, t: float) -> float:
         s = max(0.0, t - self.ALIGN_S)
@@ -233,7 +228,7 @@ class PressPlan(Plan):
 
     def sample(self, t: float):
         T = self.T0.copy()
-        a = smooth(t / self.ALIGN_S)
+        a = chunks.smoothstep(t / self.ALIGN_S)
         T[:2, 3] = (1 - a) * self.T0[:2, 3] + a * self.xy
         T[2, 3] = self._descent_z(t) if self.touch_z is None else self.touch_z - self._goal(t)
         k = np.array([self.K_ROT] * 3 + [self.K_PRESS, self.K_SIDE, self.K_SIDE])
@@ -312,8 +307,8 @@ class PivotPlan(Plan):
             (t_a, A), (t_b, B) = next(
                 (w, v) for w, v in zip(self.waypoints, self.waypoints[1:], strict=False) if t <= v[0]
             )
-            return se3.interpolate_pose(A, B, smooth((t - t_a) / (t_b - t_a))), 0.0, k_free, np.zeros(6)
-        s = smooth((t - self.t_push) / self.PUSH_IN_S)
+            return se3.interpolate_pose(A, B, chunks.smoothstep((t - t_a) / (t_b - t_a))), 0.0, k_free, np.zeros(6)
+        s = chunks.smoothstep((t - self.t_push) / self.PUSH_IN_S)
         # Ahead in this chunk, the tilt goes on as the rate allows, not past LEAD from the last observation.
         ahead = min(self.tilt_ref + self.RATE * max(0.0, t - self._t_last), self.tilt_obs + self.LEAD, self.TILT_MAX)
         tilt = max(self.tilt_ref, ahead)
@@ -401,7 +396,7 @@ class PickPlacePlan(Plan):
         if seg is None:
             return self._T, self._g
         start, end, A, B, g, _ = seg
-        return se3.interpolate_pose(A, B, smooth((t - start) / (end - start))), g
+        return se3.interpolate_pose(A, B, chunks.smoothstep((t - start) / (end - start))), g
 
     def sample(self, t: float):
         T, g = self._reference(t)

@@ -67,7 +67,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared import se3
+from shared import chunks, se3
 from shared.loopqueue import drain, put_latest, put_or_drop, wait_ready
 
 log = logging.getLogger("compvla.teleop")
@@ -195,11 +195,6 @@ class LeaderTorque:
 
 
 # --- the emulated hand (tests and demos only) -----------------------------------------------------
-def _smoothstep(s: float) -> float:
-    s = min(max(s, 0.0), 1.0)
-    return s * s * (3.0 - 2.0 * s)
-
-
 @dataclass(frozen=True)
 class HandPath:
     """A scripted TCP path for the emulated hand, from the leader's start pose (base frame)."""
@@ -218,7 +213,7 @@ class HandPath:
         if t <= 0.0:
             return np.zeros(3)
         if self.kind == "line":
-            return np.array([0.0, self.line_m * _smoothstep(t / self.line_s), 0.0])
+            return np.array([0.0, self.line_m * chunks.smoothstep(t / self.line_s), 0.0])
         w = 2.0 * math.pi / self.period_s
         phi = w * t * t / (2.0 * self.ramp_s) if t < self.ramp_s else w * (t - 0.5 * self.ramp_s)
         r = self.radius_m

@@ -15,13 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared import se3
+from shared import chunks, se3
 from shared.messages import RobotState, SceneObjects
-
-
-def smooth(s: float) -> float:
-    s = min(1.0, max(0.0, s))
-    return s * s * (3.0 - 2.0 * s)
 
 
 class EraseOperator:
@@ -78,18 +73,18 @@ class EraseOperator:
             self.z, self._touching = self.contact_z - self.MAX_OVERSHOOT, 0
         if self.phase in ("wipe", "lift"):
             s = (t - self._t_phase) / 0.6  # the force ramps in over 0.6 s
-            goal = self.force * smooth(s)
+            goal = self.force * chunks.smoothstep(s)
             if self.phase == "wipe":
                 step = self.FORCE_GAIN * (goal - felt) * dt
                 self.overshoot = float(np.clip(self.overshoot + step, 0.0, self.MAX_OVERSHOOT))
             self.z = self.contact_z - self.overshoot
             u = (t - self._t_phase - 0.6) / self.sweep_s
-            T[0, 3] += self.sweep_m * smooth(u)
+            T[0, 3] += self.sweep_m * chunks.smoothstep(u)
             T[1, 3] += self.wobble_m * np.sin(2 * np.pi * self.wobble_hz * max(0.0, t - self._t_phase))
             if self.phase == "wipe" and u >= 1.0:
                 self.phase, self._t_lift = "lift", t
             if self.phase == "lift":
-                lift = smooth((t - self._t_lift) / 1.0)
+                lift = chunks.smoothstep((t - self._t_lift) / 1.0)
                 self.overshoot *= 1.0 - lift
                 self.z = self.contact_z - self.overshoot + 0.05 * lift
                 if lift >= 1.0:
@@ -133,7 +128,7 @@ class Waypoints:
     def at(self, t: float) -> tuple[np.ndarray, float] | None:
         for start, end, A, B, g in self.segments:
             if t <= end:
-                return se3.interpolate_pose(A, B, smooth((t - start) / (end - start))), g
+                return se3.interpolate_pose(A, B, chunks.smoothstep((t - start) / (end - start))), g
         return None
 
 
@@ -173,7 +168,7 @@ class CupDispenseOperator:
         felt = float(state.wrench_tcp[5])
         touching = self.touch.update(state, felt)
         T = self.T0.copy()
-        s_align = smooth(t / 0.5)
+        s_align = chunks.smoothstep(t / 0.5)
         T[:2, 3] = (1 - s_align) * self.T0[:2, 3] + s_align * self.xy
         if self.phase == "align" and t >= 0.5:
             self.phase = "descend"
@@ -183,7 +178,7 @@ class CupDispenseOperator:
             if touching or self.T0[2, 3] - self.z > 0.09:
                 self.contact_z, self.phase, self._t_phase = float(state.tcp_pose[2]), "press", t
         elif self.phase == "press":
-            goal = self.depth_goal * smooth((t - self._t_phase) / self.ramp_s)
+            goal = self.depth_goal * chunks.smoothstep((t - self._t_phase) / self.ramp_s)
             depth = self.contact_z - float(state.tcp_pose[2])
             if felt < self.FORCE_LIMIT or depth > goal:
                 self.overshoot = float(np.clip(self.overshoot + self.DEPTH_GAIN * (goal - depth) * dt, 0.0, 0.05))
@@ -191,7 +186,7 @@ class CupDispenseOperator:
             if t - self._t_phase > 12.0:
                 self.phase, self._t_phase = "lift", t
         elif self.phase == "lift":
-            s = smooth((t - self._t_phase) / 1.0)
+            s = chunks.smoothstep((t - self._t_phase) / 1.0)
             self.z = self.contact_z + 0.04 * s
             if s >= 1.0:
                 return None
@@ -295,7 +290,7 @@ class PivotOperator:
         if u > 1.15:
             return None
         th = np.radians(95.0) * min(1.0, u * 1.1)
-        lead = 0.004 + self.force / self.FOLLOWER_K * smooth(u * 8.0)  # the force ramps in
+        lead = 0.004 + self.force / self.FOLLOWER_K * chunks.smoothstep(u * 8.0)  # the force ramps in
         return self._tcp_at(th, lead)
 
 
