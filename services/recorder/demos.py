@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,6 @@ class DemoResult:
     metric: float
     reason: str
     duration_s: float
-    path: str = ""
 
 
 @dataclass
@@ -47,7 +46,6 @@ class _Latest:
     state: RobotState | None = None
     status: TaskStatus | None = None
     scene: SceneObjects | None = None
-    lock: threading.Lock = field(default_factory=threading.Lock)
 
 
 def controller_command(task: str, cameras: str, camera_hz: float) -> list[str]:
@@ -231,7 +229,4 @@ def run_demos(
                 child.wait(15)
             except subprocess.TimeoutExpired:
                 child.kill()
-    paths = sorted(str(p) for p in out.glob("*.mcap"))
-    for r, p in zip(results, paths[-len(results) :] if results else [], strict=False):
-        r.path = p
     return results
