@@ -47,3 +47,33 @@ def chunk_towards(seq: int, obs_ns: int, start, desired, k=(30.0, 30.0, 30.0, 50
         stiffness=np.tile(np.asarray(k, dtype=float), (steps, 1)),
         displacement=np.zeros((steps, 6)),
     )
+
+
+def stream_states(pub, stop, pose, gripper: float = 0.04, period_s: float = 0.02):
+    """A started thread that puts a resting RobotState at `pose` (7) on `pub` until `stop` is set."""
+    import threading
+
+    import numpy as np
+
+    from shared.messages import RobotState
+
+    def run() -> None:
+        z = np.zeros(7)
+        while not stop.wait(period_s):
+            pub.put(
+                RobotState(
+                    stamp_ns=time.time_ns(),
+                    q=z,
+                    dq=z,
+                    tau_measured=z,
+                    tcp_pose=pose,
+                    tcp_twist=np.zeros(6),
+                    wrench_tcp=np.zeros(6),
+                    gripper_width=gripper,
+                    mode="test",
+                )
+            )
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread

@@ -8,11 +8,10 @@ import csv
 import json
 import subprocess
 import threading
-import time
 
 import numpy as np
 import pytest
-from compvla_test_support import script, wait_until
+from compvla_test_support import script, stream_states, wait_until
 
 from services.cli.main import main
 from services.policy.ablations import POSITION_K
@@ -113,7 +112,6 @@ def test_replay_backend_chunks_follow_the_demonstration(demos):
     from services.policy.replay import HORIZON, ReplayBackend
     from services.policy.serve import Observation
     from shared import se3
-    from shared.messages import RobotState
 
     backend = ReplayBackend(demos)
     assert [d.seed for d in backend.demos] == [3, 4] and {d.task for d in backend.demos} == {"erase"}
@@ -214,26 +212,7 @@ def test_served_replay_publishes_the_demonstration(procs, demos):
         sub = subscribe(session, settings.keys.policy_chunk, MotionChunk, lambda m, _: received.append(m))
         pub = MessagePublisher(session, settings.keys.robot_state, first_put_wait_s=0)
 
-        def states():
-            while not stop.wait(0.02):
-                z = np.zeros(7)
-                pose = [0.5, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0]
-                pub.put(
-                    RobotState(
-                        stamp_ns=time.time_ns(),
-                        q=z,
-                        dq=z,
-                        tau_measured=z,
-                        tcp_pose=pose,
-                        tcp_twist=np.zeros(6),
-                        wrench_tcp=np.zeros(6),
-                        gripper_width=0.04,
-                        mode="test",
-                    )
-                )
-
-        thread = threading.Thread(target=states, daemon=True)
-        thread.start()
+        thread = stream_states(pub, stop, [0.5, 0.0, 0.1, 0.0, 1.0, 0.0, 0.0])
         try:
             ok = wait_until(lambda: len(received) >= 2 or service.poll() is not None, timeout=30)
             assert ok and received, service.stderr.read() if service.poll() is not None else "no chunks"

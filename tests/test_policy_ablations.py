@@ -5,17 +5,16 @@ from __future__ import annotations
 
 import subprocess
 import threading
-import time
 
 import numpy as np
 import pytest
-from compvla_test_support import script, wait_until
+from compvla_test_support import script, stream_states, wait_until
 
 from services.controller.safety import SafetyLimits
 from services.policy import ablations
 from services.policy.scripted import WipePlan
 from shared import se3
-from shared.messages import MotionChunk, RobotState
+from shared.messages import MotionChunk
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -88,24 +87,7 @@ def test_served_chunks_carry_the_ablation(procs):
         pub = MessagePublisher(session, keys.robot_state, first_put_wait_s=0)
         pose = se3.matrix_to_pose(np.block([[DOWN, np.array([[0.45], [0.0], [0.08]])], [np.zeros((1, 3)), 1.0]]))
 
-        def states():
-            while not stop.wait(0.02):
-                pub.put(
-                    RobotState(
-                        stamp_ns=time.time_ns(),
-                        q=np.zeros(7),
-                        dq=np.zeros(7),
-                        tau_measured=np.zeros(7),
-                        tcp_pose=pose,
-                        tcp_twist=np.zeros(6),
-                        wrench_tcp=np.zeros(6),
-                        gripper_width=0.04,
-                        mode="test",
-                    )
-                )
-
-        thread = threading.Thread(target=states, daemon=True)
-        thread.start()
+        thread = stream_states(pub, stop, pose)
         try:
             ok = wait_until(lambda: len(chunks) >= 3 or service.poll() is not None, timeout=30)
             assert ok and len(chunks) >= 3, service.stderr.read() if service.poll() is not None else "no chunks"
