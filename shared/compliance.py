@@ -83,3 +83,29 @@ def stiffness_and_damping(k: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.
         flat += (0.0, 0.0, 0.0, b0, b1, b2, 0.0, 0.0, 0.0, b3, b4, b5, 0.0, 0.0, 0.0, b6, b7, b8)
     KC = np.array(flat).reshape(2, 6, 6)
     return KC[0], KC[1]
+
+
+def _block_apply(R: list[list[float]], k: list[float], c: list[float], x: list[float], v: list[float], i: int):
+    """R (k . (R^T x) + c . (R^T v)) on the 3-block starting at i: R diag(k) R^T x + R diag(c) R^T v."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    x0, x1, x2, v0, v1, v2 = x[i], x[i + 1], x[i + 2], v[i], v[i + 1], v[i + 2]
+    f0 = k[i] * (r00 * x0 + r10 * x1 + r20 * x2) + c[i] * (r00 * v0 + r10 * v1 + r20 * v2)
+    f1 = k[i + 1] * (r01 * x0 + r11 * x1 + r21 * x2) + c[i + 1] * (r01 * v0 + r11 * v1 + r21 * v2)
+    f2 = k[i + 2] * (r02 * x0 + r12 * x1 + r22 * x2) + c[i + 2] * (r02 * v0 + r12 * v1 + r22 * v2)
+    return r00 * f0 + r01 * f1 + r02 * f2, r10 * f0 + r11 * f1 + r12 * f2, r20 * f0 + r21 * f1 + r22 * f2
+
+
+def stiffness_damping_apply(k, d, x, v) -> list[float]:
+    """K x + C v (6 floats) for the K, C of `stiffness_and_damping(k, d)`, without forming them.
+
+    The controller's per-tick form: k and d change every tick, and applying the gains in the
+    compliance frames (R~^T, scale, R~) costs a third of building the two 6x6 matrices.
+    Arguments are 6-sequences of floats (lists are fastest).
+    """
+    if min(k) < 0.0:
+        raise ValueError(f"stiffness must be non-negative, got {list(k)}")
+    c = [2.0 * math.sqrt(g) for g in k]
+    return [
+        *_block_apply(_frame_rows(d[0], d[1], d[2]), k, c, x, v, 0),
+        *_block_apply(_frame_rows(d[3], d[4], d[5]), k, c, x, v, 3),
+    ]

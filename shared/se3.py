@@ -6,6 +6,8 @@ unit quaternion (w, x, y, z) (4) on the wire (`pose_to_matrix`, `matrix_to_pose`
 
 Everything is a small closed form on plain floats: at this size generic numpy calls
 (np.cross, np.linalg.*) cost more than the arithmetic, and the controller calls these at 1 kHz.
+The `*_rows` functions are the same maps on nested lists of floats (a matrix as its rows, e.g.
+`T.tolist()`): the controller's law chains them without building an array in between.
 """
 
 from __future__ import annotations
@@ -87,15 +89,19 @@ def _rows(x: float, y: float, z: float, a: float, b: float) -> list[list[float]]
     ]
 
 
+def exp_so3_rows(x: float, y: float, z: float) -> list[list[float]]:
+    """Exp of w = (x, y, z) as 3 rows (Rodrigues' formula)."""
+    A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
+    return _rows(x, y, z, A, B)
+
+
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Exp: R^3 -> SO(3), Rodrigues' formula."""
-    x, y, z = _vals(w)[:3]
-    A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
-    return np.array(_rows(x, y, z, A, B))
+    return np.array(exp_so3_rows(*_vals(w)[:3]))
 
 
-def _log_so3_vals(R) -> tuple[float, float, float]:
-    """Log of a rotation given as rows (nested lists), as three floats; see `log_so3`."""
+def log_so3_rows(R) -> tuple[float, float, float]:
+    """Log of a rotation given as rows (nested lists; extra columns ignored), as three floats; see `log_so3`."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
     cos_theta = 0.5 * (r00 + r11 + r22 - 1.0)
     cos_theta = min(1.0, max(-1.0, cos_theta))
@@ -127,7 +133,7 @@ def _matrix_rows(M) -> list:
 
 def log_so3(R: np.ndarray) -> np.ndarray:
     """Log: SO(3) -> R^3 with |w| <= pi. Stable near the identity and near a half turn."""
-    return np.array(_log_so3_vals(_matrix_rows(R)))
+    return np.array(log_so3_rows(_matrix_rows(R)))
 
 
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
@@ -150,8 +156,11 @@ def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
     return np.array(_rows(x, y, z, -0.5, _jinv_coefficient(math.sqrt(x * x + y * y + z * z))))
 
 
-def _exp_se3_rows(wx, wy, wz, vx, vy, vz) -> list[list[float]]:
-    """Exp of the twist (w, v) as 4 rows: R = I + A W + B W^2, t = J_l v = v + B w x v + C w x (w x v)."""
+def exp_se3_rows(wx, wy, wz, vx, vy, vz) -> list[list[float]]:
+    """Exp of the twist (w, v) given as 6 floats, as 4 rows.
+
+    R = I + A W + B W^2, t = J_l v = v + B w x v + C w x (w x v).
+    """
     t2 = wx * wx + wy * wy + wz * wz
     A, B, C = _exp_coefficients(math.sqrt(t2))
     r0, r1, r2 = _rows(wx, wy, wz, A, B)
@@ -165,12 +174,12 @@ def _exp_se3_rows(wx, wy, wz, vx, vy, vz) -> list[list[float]]:
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """Exp: R^6 -> SE(3) for a twist (omega, v)."""
-    return np.array(_exp_se3_rows(*_vals(xi)[:6]))
+    return np.array(exp_se3_rows(*_vals(xi)[:6]))
 
 
 def _log_se3_vals(M) -> list[float]:
     """Log of a transform given as rows (nested lists): the twist (w, v) as 6 floats."""
-    wx, wy, wz = _log_so3_vals(M)
+    wx, wy, wz = log_so3_rows(M)
     px, py, pz = M[0][3], M[1][3], M[2][3]
     D = _jinv_coefficient(math.sqrt(wx * wx + wy * wy + wz * wz))
     cx, cy, cz = wy * pz - wz * py, wz * px - wx * pz, wx * py - wy * px  # w x p
@@ -191,8 +200,8 @@ def log_se3(T: np.ndarray) -> np.ndarray:
     return np.array(_log_se3_vals(_matrix_rows(T)))
 
 
-def _relative_rows(A, B) -> list[list[float]]:
-    """A^-1 B for transforms given as rows: (R_a^T R_b, R_a^T (p_b - p_a)), 3 rows of 4."""
+def relative_rows(A, B) -> list[list[float]]:
+    """A^-1 B for transforms given as rows (3 or 4 of 4): (R_a^T R_b, R_a^T (p_b - p_a)), 3 rows of 4."""
     (a00, a01, a02, ax), (a10, a11, a12, ay), (a20, a21, a22, az) = A[0][:4], A[1][:4], A[2][:4]
     (b00, b01, b02, bx), (b10, b11, b12, by), (b20, b21, b22, bz) = B[0][:4], B[1][:4], B[2][:4]
     dx, dy, dz = bx - ax, by - ay, bz - az
@@ -243,40 +252,46 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 # Ad applied to a twist without forming the 6x6 matrix: at 1 kHz building Ad_T costs more than
 # the action itself, Ad_(R, p) V = (R w, p x R w + R v) for V = (w, v).
+def adjoint_apply_rows(R, p, V) -> list[float]:
+    """Ad_T V for T = (R, p) with R as rows and p, V as float sequences: 6 floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
+    px, py, pz = p[0], p[1], p[2]
+    wx, wy, wz, vx, vy, vz = V[0], V[1], V[2], V[3], V[4], V[5]
+    ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
+    return [
+        ax,
+        ay,
+        az,
+        r00 * vx + r01 * vy + r02 * vz + py * az - pz * ay,
+        r10 * vx + r11 * vy + r12 * vz + pz * ax - px * az,
+        r20 * vx + r21 * vy + r22 * vz + px * ay - py * ax,
+    ]
+
+
 def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_T V for T = (R, p): a body twist at T's child frame, expressed in its parent frame."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _matrix_rows(R)[:3]
-    px, py, pz = _vals(p)[:3]
-    wx, wy, wz, vx, vy, vz = _vals(V)[:6]
-    ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
-    return np.array(
-        [
-            ax,
-            ay,
-            az,
-            r00 * vx + r01 * vy + r02 * vz + py * az - pz * ay,
-            r10 * vx + r11 * vy + r12 * vz + pz * ax - px * az,
-            r20 * vx + r21 * vy + r22 * vz + px * ay - py * ax,
-        ]
-    )
+    return np.array(adjoint_apply_rows(_matrix_rows(R), _vals(p), _vals(V)))
+
+
+def adjoint_inv_apply_rows(R, p, V) -> list[float]:
+    """Ad_{T^-1} V for T = (R, p) with R as rows and p, V as float sequences: 6 floats."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
+    px, py, pz = p[0], p[1], p[2]
+    wx, wy, wz, vx, vy, vz = V[0], V[1], V[2], V[3], V[4], V[5]
+    ux, uy, uz = vx - (py * wz - pz * wy), vy - (pz * wx - px * wz), vz - (px * wy - py * wx)
+    return [
+        r00 * wx + r10 * wy + r20 * wz,
+        r01 * wx + r11 * wy + r21 * wz,
+        r02 * wx + r12 * wy + r22 * wz,
+        r00 * ux + r10 * uy + r20 * uz,
+        r01 * ux + r11 * uy + r21 * uz,
+        r02 * ux + r12 * uy + r22 * uz,
+    ]
 
 
 def adjoint_inv_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_{T^-1} V for T = (R, p): (R^T w, R^T (v - p x w)), with no inverse formed."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = _matrix_rows(R)[:3]
-    px, py, pz = _vals(p)[:3]
-    wx, wy, wz, vx, vy, vz = _vals(V)[:6]
-    ux, uy, uz = vx - (py * wz - pz * wy), vy - (pz * wx - px * wz), vz - (px * wy - py * wx)
-    return np.array(
-        [
-            r00 * wx + r10 * wy + r20 * wz,
-            r01 * wx + r11 * wy + r21 * wz,
-            r02 * wx + r12 * wy + r22 * wz,
-            r00 * ux + r10 * uy + r20 * uz,
-            r01 * ux + r11 * uy + r21 * uz,
-            r02 * ux + r12 * uy + r22 * uz,
-        ]
-    )
+    return np.array(adjoint_inv_apply_rows(_matrix_rows(R), _vals(p), _vals(V)))
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -375,6 +390,6 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
     This is the path a constant body twist traces between two knots of an integrated
     trajectory, so interpolating the knots reproduces the integrated motion exactly.
     """
-    xi = _log_se3_vals(_relative_rows(_matrix_rows(T0), _matrix_rows(T1)))
+    xi = _log_se3_vals(relative_rows(_matrix_rows(T0), _matrix_rows(T1)))
     s = float(s)
-    return np.asarray(T0, dtype=float) @ np.array(_exp_se3_rows(*(s * x for x in xi)))
+    return np.asarray(T0, dtype=float) @ np.array(exp_se3_rows(*(s * x for x in xi)))

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from shared import se3
-from shared.compliance import compliance_frame, in_frame, stiffness_and_damping
+from shared.compliance import compliance_frame, in_frame, stiffness_and_damping, stiffness_damping_apply
 
 direction = arrays(np.float64, 3, elements=st.floats(-5.0, 5.0)).filter(lambda v: np.linalg.norm(v) > 1e-3)
 k_pos = arrays(np.float64, 6, elements=st.floats(0.1, 3000.0))
@@ -72,6 +72,27 @@ def test_in_frame_is_R_diag_RT(R, k):
     assert np.allclose(in_frame(R, k), R @ np.diag(k) @ R.T)
 
 
+@given(
+    k_pos,
+    arrays(np.float64, 6, elements=st.floats(-0.2, 0.2)),
+    arrays(np.float64, 6, elements=st.floats(-1, 1)),
+    arrays(np.float64, 6, elements=st.floats(-1, 1)),
+)
+def test_per_tick_form_applies_the_same_K_and_C(k, d, x, v):
+    """The controller's stiffness_damping_apply is K x + C v of stiffness_and_damping, frames and all."""
+    d[rng_zero_mask(d)] = 0.0  # exercise the identity frame of a zero block too
+    K, C = stiffness_and_damping(k, d)
+    got = stiffness_damping_apply(k.tolist(), d.tolist(), x.tolist(), v.tolist())
+    assert np.allclose(got, K @ x + C @ v, rtol=1e-9, atol=1e-9)
+
+
+def rng_zero_mask(d):
+    """Zero the rotational block when its first entry is negative: a data-driven half of the cases."""
+    return slice(0, 3) if d[0] < 0 else slice(0, 0)
+
+
 def test_negative_stiffness_is_refused():
     with pytest.raises(ValueError, match="non-negative"):
         stiffness_and_damping(np.array([1, 1, 1, -1, 1, 1.0]), np.zeros(6))
+    with pytest.raises(ValueError, match="non-negative"):
+        stiffness_damping_apply([1, 1, 1, -1, 1, 1.0], [0.0] * 6, [0.0] * 6, [0.0] * 6)

@@ -202,6 +202,12 @@ def test_nullspace_torque_is_dynamically_consistent(kin):
     q_sing = np.array([0.0, 0.0, 0.0, -1e-6, 0.0, math.pi / 2, 0.0])
     kin.update(q_sing, np.zeros(7))
     assert np.all(np.isfinite(gic.nullspace_torque(kin.J, kin.Minv, tau0)))
+    # undamped and rank-deficient (a zero Jacobian row): the Cholesky fails, least squares takes over
+    kin.update(q, np.zeros(7))
+    J = kin.J.copy()
+    J[5] = 0.0
+    tau_null = gic.nullspace_torque(J, kin.Minv, tau0, damping=0.0)
+    assert np.all(np.isfinite(tau_null)) and np.allclose(J @ kin.Minv @ tau_null, 0.0, atol=1e-9)
 
 
 def test_compute_torque_maps_the_wrench_through_the_body_jacobian(kin):

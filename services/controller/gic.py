@@ -2,22 +2,21 @@
 
 Names follow the paper: reference (R, p) with body twist V_d, virtual displacement d = (d_R, d_p),
 virtual target X_v = (R_v, p_v), pose error X_e, twist error V_e, wrench F = -K X_e - C V_e and
-tau = J^T F. Everything is in the TCP frame, rotation first. K and C come from
-`shared.compliance.stiffness_and_damping`, so the controller and the recorder's labels share
-one definition of the compliance frames.
+tau = J^T F. Everything is in the TCP frame, rotation first. K and C are applied by
+`shared.compliance.stiffness_damping_apply` (the per-tick form of `stiffness_and_damping`), so
+the controller and the recorder's labels share one definition of the compliance frames.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import Protocol
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 from shared import se3
-from shared.compliance import stiffness_and_damping
-
-_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+from shared.compliance import stiffness_damping_apply
 
 
 class ArmState(Protocol):
@@ -50,17 +49,51 @@ def virtual_target(R: np.ndarray, p: np.ndarray, d: np.ndarray) -> tuple[np.ndar
     return R @ se3.exp_so3(d[:3]), p + R @ d[3:6]
 
 
+def _compose_displacement(E: list[list[float]], d: list[float]) -> list[list[float]]:
+    """E D for E as 3 rows of 4 and D = (Exp(d_R), d_p): rows of the product (3 of 4)."""
+    (e00, e01, e02, ex), (e10, e11, e12, ey), (e20, e21, e22, ez) = E
+    px, py, pz = d[3], d[4], d[5]
+    t = (ex + e00 * px + e01 * py + e02 * pz, ey + e10 * px + e11 * py + e12 * pz, ez + e20 * px + e21 * py + e22 * pz)
+    if d[0] == 0.0 and d[1] == 0.0 and d[2] == 0.0:
+        return [[e00, e01, e02, t[0]], [e10, e11, e12, t[1]], [e20, e21, e22, t[2]]]
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = se3.exp_so3_rows(d[0], d[1], d[2])
+    return [
+        [e00 * a00 + e01 * a10 + e02 * a20, e00 * a01 + e01 * a11 + e02 * a21, e00 * a02 + e01 * a12 + e02 * a22, t[0]],
+        [e10 * a00 + e11 * a10 + e12 * a20, e10 * a01 + e11 * a11 + e12 * a21, e10 * a02 + e11 * a12 + e12 * a22, t[1]],
+        [e20 * a00 + e21 * a10 + e22 * a20, e20 * a01 + e21 * a11 + e22 * a21, e20 * a02 + e21 * a12 + e22 * a22, t[2]],
+    ]
+
+
+def law_errors(T, V_b, T_d, V_d, d) -> tuple[list[float], list[float]]:
+    """Pose error X_e to the virtual target X_v = X_d D and twist error V_e, 6 floats each.
+
+    T, T_d: current and reference TCP poses as rows (`.tolist()` of the 4x4); V_b, V_d, d:
+    6 floats. Both errors come out of one relative transform E = X^-1 X_d:
+    - X_e = [Log(R_v^T R); R^T (p - p_v)] is minus the decoupled Log of X^-1 X_v = E D
+      (Log(R^T) = -Log(R)), see `pose_error`;
+    - V_e = V_b - Ad_E V_d, see `twist_error` (relative to the virtual target, through
+      Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_E V_d).
+    """
+    E = se3.relative_rows(T, T_d)
+    G = _compose_displacement(E, d)  # X^-1 X_v
+    wx, wy, wz = se3.log_so3_rows(G)
+    X_e = [-wx, -wy, -wz, -G[0][3], -G[1][3], -G[2][3]]
+    AdV = se3.adjoint_apply_rows(E, (E[0][3], E[1][3], E[2][3]), V_d)
+    V_e = [V_b[0] - AdV[0], V_b[1] - AdV[1], V_b[2] - AdV[2], V_b[3] - AdV[3], V_b[4] - AdV[4], V_b[5] - AdV[5]]
+    return X_e, V_e
+
+
+_NO_DISPLACEMENT = [0.0] * 6
+_NO_TWIST = [0.0] * 6
+
+
 def pose_error(T: np.ndarray, T_v: np.ndarray) -> np.ndarray:
     """Decoupled TCP-frame pose error X_e = [Log(R_v^T R); R^T (p - p_v)].
 
     R is the current TCP rotation, so p_e is expressed in the current TCP frame like the wrench
     that J_b^T maps; it depends only on X_v^-1 X, which makes the law coordinate-free.
     """
-    R = T[:3, :3]
-    X_e = np.empty(6)
-    X_e[:3] = se3.log_so3(T_v[:3, :3].T @ R)
-    X_e[3:] = R.T @ (T[:3, 3] - T_v[:3, 3])
-    return X_e
+    return np.array(law_errors(T.tolist(), _NO_TWIST, T_v.tolist(), _NO_TWIST, _NO_DISPLACEMENT)[0])
 
 
 def virtual_target_twist(V_d: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -78,15 +111,15 @@ def twist_error(V_b: np.ndarray, V_v: np.ndarray, T: np.ndarray, T_v: np.ndarray
     V_v is the virtual target's body twist (`virtual_target_twist`); the adjoint carries it from
     the virtual target's frame into the current TCP frame, where V_b lives. Because
     X_v = X_d D, Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_{X^-1 X_d} V_d: the same error comes out of
-    twist_error(V_b, V_d, T, T_d), which `GICController` uses (one adjoint instead of two).
+    twist_error(V_b, V_d, T, T_d), which `law_errors` uses (one adjoint instead of two).
     """
-    R = T[:3, :3]
-    return V_b - se3.adjoint_apply(R.T @ T_v[:3, :3], R.T @ (T_v[:3, 3] - T[:3, 3]), V_v)
+    return np.array(law_errors(T.tolist(), V_b.tolist(), T_v.tolist(), V_v.tolist(), _NO_DISPLACEMENT)[1])
 
 
-def task_wrench(X_e: np.ndarray, V_e: np.ndarray, K: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """F = -K X_e - C V_e (TCP frame, (torque, force))."""
-    return -(K @ X_e) - C @ V_e
+def task_wrench(k, d, X_e, V_e) -> np.ndarray:
+    """F = -K X_e - C V_e (TCP frame, (torque, force)), K and C of (k, d) as in
+    `shared.compliance.stiffness_and_damping`. All arguments are 6-sequences of floats."""
+    return -np.array(stiffness_damping_apply(k, d, X_e, V_e))
 
 
 def nullspace_torque(J: np.ndarray, Minv: np.ndarray, tau0: np.ndarray, damping: float = 1e-3) -> np.ndarray:
@@ -96,12 +129,17 @@ def nullspace_torque(J: np.ndarray, Minv: np.ndarray, tau0: np.ndarray, damping:
     does not disturb the compliant behaviour or the contact force the chunk asks for; a plain
     pseudo-inverse would only be statically consistent. Lambda^-1 = J M^-1 J^T gets `damping`
     on its diagonal to stay invertible at singularities. Written without forming N:
-    N tau0 = tau0 - J^T Lambda (J M^-1 tau0).
+    N tau0 = tau0 - J^T Lambda (J M^-1 tau0), Lambda^-1 being symmetric positive definite, solved
+    by Cholesky (LAPACK's dposv: a fifth of np.linalg.solve's call overhead at 6x6).
     """
     JMinv = J @ Minv
     Lambda_inv = JMinv @ J.T
     Lambda_inv.flat[::7] += damping  # the diagonal of the 6x6
-    return tau0 - J.T @ np.linalg.solve(Lambda_inv, JMinv @ tau0)
+    b = JMinv @ tau0
+    _, y, info = dposv(Lambda_inv, b)
+    if info != 0:  # not positive definite: exactly singular without damping
+        y = np.linalg.lstsq(Lambda_inv, b, rcond=None)[0]
+    return tau0 - J.T @ y
 
 
 @dataclass
@@ -119,12 +157,32 @@ class GICGains:
     singular_damping: float = 1e-3  # added to Lambda^-1's diagonal
 
 
-class GICDiagnostics(NamedTuple):
-    pose_error: np.ndarray  # X_e (6,)
-    twist_error: np.ndarray  # V_e (6,)
-    virtual_target: np.ndarray  # X_v (4, 4)
-    tau_task: np.ndarray  # J^T F (7,)
-    tau_null: np.ndarray  # nullspace posture torque (7,)
+class GICDiagnostics:
+    """What the law computed on one tick, as arrays built on first access (the tick never reads them)."""
+
+    __slots__ = ("_X_e", "_V_e", "_T_d", "_d", "tau_task", "tau_null")
+
+    def __init__(self, X_e, V_e, T_d, d, tau_task, tau_null):
+        self._X_e, self._V_e, self._T_d, self._d = X_e, V_e, T_d, d
+        self.tau_task = tau_task  # J^T F (7,)
+        self.tau_null = tau_null  # nullspace posture torque (7,)
+
+    @property
+    def pose_error(self) -> np.ndarray:
+        """X_e (6,)."""
+        return np.array(self._X_e)
+
+    @property
+    def twist_error(self) -> np.ndarray:
+        """V_e (6,)."""
+        return np.array(self._V_e)
+
+    @property
+    def virtual_target(self) -> np.ndarray:
+        """X_v (4, 4)."""
+        T_v = np.eye(4)
+        T_v[:3, :3], T_v[:3, 3] = virtual_target(self._T_d[:3, :3], self._T_d[:3, 3], np.asarray(self._d))
+        return T_v
 
 
 class GICController:
@@ -136,35 +194,23 @@ class GICController:
     def __init__(self, gains: GICGains | None = None):
         self.gains = gains or GICGains()
         self.posture = None if self.gains.posture is None else np.array(self.gains.posture, dtype=float)
-        self._kc_key: bytes = b""
-        self._KC: tuple[np.ndarray, np.ndarray] = (np.zeros((6, 6)), np.zeros((6, 6)))
-
-    def _stiffness_and_damping(self, k: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """K, C for (k, d), reused while both are unchanged (hold, constant-gain chunks)."""
-        key = k.tobytes() + d.tobytes()
-        if key != self._kc_key:
-            self._KC = stiffness_and_damping(k, d)
-            self._kc_key = key
-        return self._KC
 
     def compute_torque(
         self, state: ArmState, reference: ReferenceLike
     ) -> tuple[np.ndarray, np.ndarray, GICDiagnostics]:
-        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics)."""
-        T_d, d = reference.pose, reference.displacement
-        R_v, p_v = virtual_target(T_d[:3, :3], T_d[:3, 3], d)
-        T_v = np.empty((4, 4))
-        T_v[:3, :3] = R_v
-        T_v[:3, 3] = p_v
-        T_v[3] = _LAST_ROW
-        X_e = pose_error(state.T, T_v)
-        V_e = twist_error(state.V, reference.twist, state.T, T_d)  # = relative to X_v, see twist_error
-        K, C = self._stiffness_and_damping(reference.stiffness, d)
-        F = task_wrench(X_e, V_e, K, C)
+        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics).
+
+        The errors and the wrench are computed on Python floats (`law_errors`, `task_wrench`):
+        at 3x3 and 6-vectors a numpy call costs more than its arithmetic, and this runs at 1 kHz.
+        """
+        T_d = reference.pose
+        d = reference.displacement.tolist()
+        X_e, V_e = law_errors(state.T.tolist(), state.V.tolist(), T_d.tolist(), reference.twist.tolist(), d)
+        F = task_wrench(reference.stiffness.tolist(), d, X_e, V_e)
         tau_task = state.J.T @ F
         g = self.gains
         if self.posture is None:
             self.posture = np.array(state.q, dtype=float)
         tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
         tau_null = nullspace_torque(state.J, state.Minv, tau0, g.singular_damping)
-        return tau_task + tau_null, F, GICDiagnostics(X_e, V_e, T_v, tau_task, tau_null)
+        return tau_task + tau_null, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null)

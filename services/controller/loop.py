@@ -25,6 +25,7 @@ controller at the start of its next tick, stamped with backend time.
 from __future__ import annotations
 
 import collections
+import gc
 import math
 import threading
 import time
@@ -148,8 +149,20 @@ class ControlLoop:
         return out
 
     def run(self, max_ticks: int | None = None, stop: threading.Event | None = None) -> int:
-        """Tick until `stop` (or `self.stop_event`) is set or `max_ticks` ran; returns the ticks run."""
-        stop = stop or self.stop_event
+        """Tick until `stop` (or `self.stop_event`) is set or `max_ticks` ran; returns the ticks run.
+
+        The objects alive at the start (modules, the model, zenoh: ~70k in the service) are frozen
+        out of the garbage collector while it runs: a full collection over them takes ~14 ms here,
+        fourteen missed ticks, and the ticks' own garbage is young and freed by reference counting.
+        """
+        gc.collect()
+        gc.freeze()
+        try:
+            return self._run(max_ticks, stop or self.stop_event)
+        finally:
+            gc.unfreeze()
+
+    def _run(self, max_ticks: int | None, stop: threading.Event) -> int:
         n = 0
         period = self.period_ns
         deadline = time.perf_counter_ns()

@@ -119,6 +119,7 @@ class SafetyLayer:
         self._q_mid = 0.5 * (L.q_max + L.q_min)
         self._q_half = 0.5 * (L.q_max - L.q_min) - L.q_margin
         self._inv_tau_max = 1.0 / L.tau_max
+        self._neg_tau_max = -L.tau_max
         self._cos_rot_max = math.cos(L.tracking_rot_max)
         self._k_min = np.asarray(L.k_min, dtype=float).tolist()
         self._k_max = np.asarray(L.k_max, dtype=float).tolist()
@@ -172,13 +173,18 @@ class SafetyLayer:
         if self.faults:
             self.mode = "fault"
             return None
-        if ref is not None and not self._finite(ref):
-            self.clamps["nonfinite_reference"] += 1
-            ref = None
+        if ref is not None:
+            k, d = ref.stiffness.tolist(), ref.displacement.tolist()
+            # NaN would slip through the clamps' comparisons. Pose and twist come from validated
+            # chunks; were one not finite, the torque would not be either, and `command` faults on that.
+            if not math.isfinite(sum(k) + sum(d) + ref.gripper):
+                self.clamps["nonfinite_reference"] += 1
+                ref = None
         if ref is None:
             if self.mode != "hold":
                 self._enter_hold(T, t_ns)
             ref = self.hold_reference
+            k, d = ref.stiffness.tolist(), ref.displacement.tolist()
         else:
             self.mode = "tracking"
             self.hold_reference = None
@@ -186,7 +192,7 @@ class SafetyLayer:
         if self.faults:
             self.mode = "fault"
             return None
-        return self._bounded(ref)
+        return self._bounded(ref, k, d)
 
     def _enter_hold(self, T: np.ndarray, t_ns: int) -> None:
         L = self.limits
@@ -194,15 +200,6 @@ class SafetyLayer:
         self.hold_reference = Reference(T.copy(), np.zeros(6), L.hold_stiffness.copy(), np.zeros(6), self._gripper)
         self._ramp_start_ns = t_ns
         self._ramp_from = self.tau.copy()
-
-    @staticmethod
-    def _finite(ref: Reference) -> bool:
-        """k, d and gripper are finite (NaN would slip through the clamps' comparisons).
-
-        Pose and twist come from validated chunks; were one not finite, the torque would not be
-        either, and `command` faults on that.
-        """
-        return math.isfinite(float(ref.stiffness.sum() + ref.displacement.sum()) + ref.gripper)
 
     def _check_state(self, q: np.ndarray, dq: np.ndarray) -> None:
         # Written as "all within" so that NaN, which fails every comparison, takes the slow path.
@@ -224,30 +221,30 @@ class SafetyLayer:
     def _check_tracking(self, ref: Reference, T: np.ndarray) -> None:
         """Fault when the TCP is too far from the reference (not the virtual target: |d| is bounded)."""
         L = self.limits
-        P = ref.pose
-        e_pos = math.sqrt((T[0, 3] - P[0, 3]) ** 2 + (T[1, 3] - P[1, 3]) ** 2 + (T[2, 3] - P[2, 3]) ** 2)
+        P, X = ref.pose.tolist(), T.tolist()
+        e_pos = math.sqrt((X[0][3] - P[0][3]) ** 2 + (X[1][3] - P[1][3]) ** 2 + (X[2][3] - P[2][3]) ** 2)
         if e_pos > L.tracking_pos_max:
             self.fault(f"tracking error {e_pos:.3f} m exceeds {L.tracking_pos_max} m")
             return
         # The angle of R_d^T R from its trace, tr = sum(R_d * R) = 1 + 2 cos(angle).
-        if 0.5 * (float((P[:3, :3] * T[:3, :3]).sum()) - 1.0) < self._cos_rot_max:
-            e_rot = _norm3(se3.log_so3(P[:3, :3].T @ T[:3, :3]))
+        trace = sum(P[i][j] * X[i][j] for i in range(3) for j in range(3))
+        if 0.5 * (trace - 1.0) < self._cos_rot_max:
+            e_rot = _norm3(se3.log_so3(ref.pose[:3, :3].T @ T[:3, :3]))
             self.fault(f"tracking error {e_rot:.3f} rad exceeds {L.tracking_rot_max} rad")
 
-    def _bounded(self, ref: Reference) -> Reference:
+    def _bounded(self, ref: Reference, k: list[float], d: list[float]) -> Reference:
         """Copy of ref with k in bounds, |d| bounded, both smoothed, and |k d| bounded.
 
-        On Python floats: at 6 entries a numpy call costs more than the arithmetic it does.
+        On Python floats (k, d: ref's, as lists): at 6 entries a numpy call costs more than the
+        arithmetic it does.
         """
         L = self.limits
-        k = ref.stiffness.tolist()
         if any(v < lo for v, lo in zip(k, self._k_min, strict=True)):
             self.clamps["k_min"] += 1
             k = [max(v, lo) for v, lo in zip(k, self._k_min, strict=True)]
         if any(v > hi for v, hi in zip(k, self._k_max, strict=True)):
             self.clamps["k_max"] += 1
             k = [min(v, hi) for v, hi in zip(k, self._k_max, strict=True)]
-        d = ref.displacement.tolist()
         self._scale(d, 0, L.d_rot_max, 1.0, "d_rot")
         self._scale(d, 3, L.d_pos_max, 1.0, "d_pos")
         if self._k is None:
@@ -303,5 +300,5 @@ class SafetyLayer:
             self.clamps["tau_rate"] += 1
             delta = np.minimum(np.maximum(delta, -step), step)
         # Within the limits already (a step toward a saturated target); the clip guards round-off.
-        self.tau = np.minimum(np.maximum(self.tau + delta, -L.tau_max), L.tau_max)
+        self.tau = np.minimum(np.maximum(self.tau + delta, self._neg_tau_max), L.tau_max)
         return self.tau.copy()

@@ -62,7 +62,7 @@ class ChunkPlan:
         for arr in (self.twists, self.values, self.slopes, *self.knots):
             arr.flags.writeable = False  # references hand out views of these
         self._segment = -1
-        self._xi = np.zeros(6)
+        self._xi = [0.0] * 6  # Log(K_i^-1 K_i+1) of the current segment, as floats
 
     def key(self) -> tuple[int, int]:
         return self.obs_ns, self.seq
@@ -82,9 +82,10 @@ class ChunkPlan:
         if i != self._segment:
             # se3.interpolate_pose(K_i, K_i+1, s) = K_i Exp(s Log(K_i^-1 K_i+1)), with the Log of
             # the segment computed once instead of every tick.
-            self._xi = se3.log_se3(se3.inverse(self.knots[i]) @ self.knots[i + 1])
+            self._xi = se3.log_se3(se3.inverse(self.knots[i]) @ self.knots[i + 1]).tolist()
             self._segment = i
-        return self.knots[i] @ se3.exp_se3(s * self._xi), self.twists[i], self.values[i] + s * self.slopes[i], x
+        step = np.array(se3.exp_se3_rows(*[s * v for v in self._xi]))
+        return self.knots[i] @ step, self.twists[i], self.values[i] + s * self.slopes[i], x
 
 
 def _values(ref: Reference) -> np.ndarray:
@@ -97,8 +98,8 @@ class _Blend:
     def __init__(self, start_ns: int, duration_ns: float, src: Reference, new_pose: np.ndarray, new_values):
         self.start_ns = start_ns
         self.duration_ns = duration_ns
-        self.xi = se3.log_se3(se3.inverse(new_pose) @ src.pose)
-        self.xi_rate = self.xi / (duration_ns * 1e-9)
+        self.xi = se3.log_se3(se3.inverse(new_pose) @ src.pose).tolist()
+        self.xi_rate = [v / (duration_ns * 1e-9) for v in self.xi]
         self.dv = _values(src) - new_values
 
     def weight(self, t_ns: int) -> float:
@@ -106,10 +107,11 @@ class _Blend:
         return 1.0 - max(0.0, (t_ns - self.start_ns) / self.duration_ns)
 
     def apply(self, pose, twist, values, w: float):
-        E = se3.exp_se3(w * self.xi)
+        E = se3.exp_se3_rows(*[w * v for v in self.xi])
         # Body twist of X_new(t) Exp(w(t) xi): Ad_{E^-1} V_new + (dw/dt) xi, with dw/dt = -1/duration.
-        twist = se3.adjoint_inv_apply(E[:3, :3], E[:3, 3], twist) - self.xi_rate
-        return pose @ E, twist, values + w * self.dv
+        V = se3.adjoint_inv_apply_rows(E, (E[0][3], E[1][3], E[2][3]), twist.tolist())
+        twist = np.array([a - b for a, b in zip(V, self.xi_rate, strict=True)])
+        return pose @ np.array(E), twist, values + w * self.dv
 
 
 class ChunkScheduler:
