@@ -24,7 +24,9 @@ preset's resolution and cameras, a 13-value state, language tokens of the preset
 the time pi0 spends in its expert; with the prefix shared it should be about 1 (the compliance
 expert has the action expert's size and step count), the issue's bound is 1.15.
 The last line printed is one JSON object. `--preset paper` (bfloat16, three cameras, 224x224)
-needs a CUDA GPU; without one it builds the model on the meta device and exits with an error.
+needs a CUDA GPU; without one it builds the model on the meta device and exits with an error,
+unless `--device cpu` asks for it: then it builds both models for real (about 13 GB) and runs
+one chunk of each on the CPU, a check that the paper preset runs end to end, not a figure.
 """
 
 from __future__ import annotations
@@ -101,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    if args.preset == "paper" and not device.startswith("cuda"):
+    if args.preset == "paper" and args.device is None and not device.startswith("cuda"):
         from services.policy.compvla import CompVLAConfig
         from services.policy.compvla.modeling_compvla import CompVLAFlowMatching
 
@@ -111,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"benchmarks/policy.py: --preset paper needs a CUDA GPU (bfloat16, 3 cameras, 224x224; "
             f"{n / 1e9:.2f}B parameters: built on the meta device only); torch.cuda.is_available() is False "
-            "here. Run --preset tiny on the CPU.",
+            "here. Run --preset tiny on the CPU, or --device cpu to build it for real and time a few "
+            "chunks on the CPU (about 13 GB of memory, minutes per chunk: a check that it runs, not a figure).",
             file=sys.stderr,
         )
         return 2
@@ -121,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
 
     iters = args.iters or (10 if args.quick else 50)
     warmup = 2 if args.quick else 5
+    if args.preset == "paper" and not device.startswith("cuda"):
+        iters, warmup = args.iters or 1, 0  # minutes per chunk on a CPU: a check that it runs
+        print(f"paper preset on {device}: {iters} iteration(s) of each, no warmup; expect minutes", flush=True)
     t0 = time.perf_counter()
     policy = build(args.preset, device)
     pi0 = pi0_baseline_of(policy, args.preset, device)

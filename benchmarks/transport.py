@@ -17,6 +17,11 @@ RobotState at 100 Hz back to the policy host while chunks flow. The gRPC peer ge
 100 Hz return traffic the way LeRobot's robot client sends it (one `SendObservations`
 stream of pickled bytes per observation).
 
+The platform's floor, in the same run and under both link conditions: 30 raw bytes (a
+timestamp) on their own key, same session, same pacing, no codec and no validation. What the
+chunk path costs above it (`paced_p99_over_floor`) is ours; the floor itself is the machine's
+wake-up and zenoh's loopback path.
+
 gRPC peer, in the same run: LeRobot 0.6.1's own AsyncInference stubs. A policy-server
 process answers `GetActions` with `pickle.dumps(list[TimedAction])`, the actions being row
 views of one tensor holding the same chunk numbers, as LeRobot's server builds them; this
@@ -46,7 +51,8 @@ from shared.codec import encode  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
 
 T = 25
-PHASES = ("warmup", "idle", "loaded-warmup", "loaded", "burst", "flood")
+PHASES = ("warmup", "idle", "floor-idle", "loaded-warmup", "loaded", "floor-loaded", "burst", "flood")
+FLOOR_KEY = "bench/floor"
 
 
 def make_chunk() -> MotionChunk:
@@ -141,6 +147,15 @@ def zenoh_subscriber(expected: int, timeout_s: float) -> None:
         if count[0] >= expected:
             done.set()
 
+    def on_floor(sample) -> None:
+        # The platform's floor: 30 bytes, no codec, no pydantic, same link and pacing.
+        now = time.time_ns()
+        phase, stamp = bytes(sample.payload.to_bytes()).split(b" ")
+        lat[phase.decode()].append((now - int(stamp)) / 1e3)
+        count[0] += 1
+        if count[0] >= expected:
+            done.set()
+
     def state_stream(pub: MessagePublisher) -> None:
         loaded.wait()
         z7 = np.zeros(7)
@@ -163,11 +178,13 @@ def zenoh_subscriber(expected: int, timeout_s: float) -> None:
     with session_scope() as s:
         ack = s.declare_publisher(keys.key("bench", "ack"), express=True)
         sub = subscribe(s, keys.policy_chunk, MotionChunk, on_chunk)
+        floor_sub = s.declare_subscriber(keys.key(*FLOOR_KEY.split("/")), on_floor)
         state_pub = MessagePublisher(s, keys.robot_state, first_put_wait_s=0)
         threading.Thread(target=state_stream, args=(state_pub,), daemon=True).start()
         print("ready", flush=True)
         done.wait(timeout_s)
         sub.undeclare()
+        floor_sub.undeclare()
     lat["flood_rate"] = [(len(flood_t) - 1) / ((flood_t[-1] - flood_t[0]) / 1e9)] if len(flood_t) > 1 else [0.0]
     print(json.dumps(lat), flush=True)
 
@@ -183,7 +200,7 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
     from shared.session import session_scope
 
     env = dict(os.environ)
-    total = 2 * (warmup_n + paced_n) + burst_n + flood_n
+    total = 2 * (warmup_n + 2 * paced_n) + burst_n + flood_n
     child = subprocess.Popen(
         [sys.executable, __file__, "--role", "zenoh-sub", "--expected", str(total)],
         stdout=subprocess.PIPE,
@@ -205,6 +222,9 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
             congestion_control=zenoh.CongestionControl.BLOCK,
             express=True,
         )
+        floor_pub = s.declare_publisher(
+            Keys.for_robot().key(*FLOOR_KEY.split("/")), congestion_control=zenoh.CongestionControl.BLOCK, express=True
+        )
         acked = threading.Event()
         ack_sub = s.declare_subscriber(Keys.for_robot().key("bench", "ack"), lambda _s: acked.set())
         if not pub.wait_for_subscriber(10.0):
@@ -219,9 +239,20 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
             pub.put_bytes(encode(msg))
             seq += 1
 
-        for phase, n in (("warmup", warmup_n), ("idle", paced_n), ("loaded-warmup", warmup_n), ("loaded", paced_n)):
+        phases = (
+            ("warmup", warmup_n),
+            ("idle", paced_n),
+            ("floor-idle", paced_n),
+            ("loaded-warmup", warmup_n),
+            ("loaded", paced_n),
+            ("floor-loaded", paced_n),
+        )
+        for phase, n in phases:
             for _ in pace(0.1, n):
-                send(phase)
+                if phase.startswith("floor"):
+                    floor_pub.put(f"{phase} {time.time_ns()}".encode())
+                else:
+                    send(phase)
         for _ in range(burst_n):
             acked.clear()
             send("burst")
@@ -231,6 +262,7 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
             send("flood")
         out, _ = child.communicate(timeout=120)
         pub.close()
+        floor_pub.undeclare()
         state_sub.undeclare()
         ack_sub.undeclare()
     lat = json.loads(out.strip().splitlines()[-1])
@@ -239,6 +271,8 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
     return {
         "idle": percentiles(lat["idle"]),
         "loaded": percentiles(lat["loaded"]),
+        "floor-idle": percentiles(lat["floor-idle"]),
+        "floor-loaded": percentiles(lat["floor-loaded"]),
         "burst": percentiles(lat["burst"]),
         "flood_rate": lat["flood_rate"][0],
         "payload_bytes": len(encode(template)),
@@ -373,6 +407,9 @@ def main() -> int:
     z = bench_zenoh(paced_n, burst_n, warmup_n, flood_n)
     for name in ("idle", "loaded", "burst"):
         show(name, z[name])
+    print("  the platform's floor: 30 raw bytes on the same link, same pacing (no codec):")
+    for name in ("floor-idle", "floor-loaded"):
+        show(name.removeprefix("floor-"), z[name])
     print(f"  flood   {z['flood_rate']:.0f} chunks/s sustained ({flood_n} sent unpaced)")
     print("pickle over gRPC (LeRobot AsyncInference.GetActions), same conditions ...", flush=True)
     g = bench_grpc(paced_n, warmup_n)
@@ -396,6 +433,10 @@ def main() -> int:
         "grpc_idle_paced_p50_us": r2(g["idle"]["p50"]),
         "grpc_idle_paced_p99_us": r2(g["idle"]["p99"]),
         "ratio_idle_p99_vs_grpc": round(z["idle"]["p99"] / g["idle"]["p99"], 3),
+        "floor_paced_p50_us": r2(z["floor-loaded"]["p50"]),
+        "floor_paced_p99_us": r2(z["floor-loaded"]["p99"]),
+        "floor_idle_paced_p99_us": r2(z["floor-idle"]["p99"]),
+        "paced_p99_over_floor": round(z["loaded"]["p99"] / z["floor-loaded"]["p99"], 3),
         "decode_warm_us": r2(c["warm_us"]),
         "decode_cold_p50_us": r2(c["cold"]["p50"]),
         "zenoh_payload_bytes": z["payload_bytes"],

@@ -75,7 +75,9 @@ def test_replay_reproduces_the_demonstrations_and_position_control_does_markedly
                 f[ablation] = np.array([float(r["fz"]) for r in csv.DictReader(fh)])
         n = min(len(f["none"]), len(f["position"]))
         wiping = f["none"][:n] > 2.0  # the none replay presses there, as the demonstration did
-        assert wiping.sum() >= 20
+        # at least 1 s of pressing; recorded demonstrations vary (operator and controller meet over
+        # zenoh), and the two seeds' replays pressed for 1.5 to 2.8 s over repeated recordings
+        assert wiping.sum() >= 10, wiping.sum()
         pressed, position_force = np.median(f["none"][:n][wiping]), np.median(f["position"][:n][wiping])
         assert 4.0 < pressed < 25.0, pressed  # the demonstrations pressed with 6-10 N
         assert position_force < 0.25 * pressed, (position_force, pressed)
