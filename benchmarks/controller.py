@@ -35,8 +35,10 @@ The last line printed is a JSON object. Its parts (issue 4, "Benchmark"):
 4. `fr3_*`: the same against franky-sim's libfranka-protocol server through the `fr3` backend,
    when that backend exists (see `measure_fr3`); otherwise null, with the reason printed.
 
-Timings are wall-clock (`time.perf_counter_ns`) with the garbage collector left on, as in the
-loop. On a loaded 2-core machine expect the p99s to move between runs.
+Timings are wall-clock (`time.perf_counter_ns`) with the garbage collector left on (the loop
+freezes its start-up objects out of it; the compute part here does not). `fixed_work_*` times a
+fixed workload of a tick's size in the same loop: `host_p99_over_p50` is the host's own spread,
+to read `tick_p99_over_p50` against. On a loaded 2-core machine expect the p99s to move between runs.
 """
 
 from __future__ import annotations
@@ -295,6 +297,21 @@ def pct(a, q: float) -> float:
     return float(np.percentile(np.asarray(a, dtype=float), q)) if len(a) else float("nan")
 
 
+_CAL_A = np.random.default_rng(0).random((6, 6))
+_CAL_V = np.ones(6)
+
+
+def fixed_work() -> float:
+    """The machine's own noise: the same small numpy calls every time (~60 us here, a tick's size).
+
+    Its p99 / p50 in the same loop as the ticks says how much of the tick's p99 is the host
+    (preemption, cache and frequency noise of a shared VM) rather than the tick's code paths."""
+    s = 0.0
+    for _ in range(40):
+        s += float((_CAL_A @ _CAL_V).sum())
+    return s
+
+
 def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     ctrl = EdgeController()
     shadow = EdgeController()  # same inputs, its kinematics updated outside the timer
@@ -307,7 +324,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     total = hold + warmup + n_ticks
     path = None
     observed: dict[int, tuple[int, np.ndarray]] = {}
-    rec = {k: np.zeros(n_ticks) for k in ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update")}
+    rec = {k: np.zeros(n_ticks) for k in ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update", "fixed")}
     offers, switches, modes = [], [], set()
     goal = fk.forward(plant.q)
     seq = 0
@@ -353,6 +370,8 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
         d = time.perf_counter_ns()
         osc.run_controller()
         e = time.perf_counter_ns()
+        fixed_work()
+        f = time.perf_counter_ns()
         assert np.array_equal(out.tau, out2.tau)  # the shadow really ran the same ticks
         j = i - hold - warmup
         if j >= 0:
@@ -363,6 +382,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
                 ("tick_law", c - b),
                 ("osc_update", d - c),
                 ("osc_law", e - d),
+                ("fixed", f - e),
             ):
                 rec[key][j] = v * 1e-3
             modes.add(out.mode)
@@ -625,6 +645,12 @@ def main() -> int:
         f"offer_chunk p50 {c['offer_p50_us']} us (on the loop's thread: {c['switch_p50_us']} us)",
         flush=True,
     )
+    noise = c["fixed_p99_us"] / c["fixed_p50_us"]
+    print(
+        f"  the host's noise: a fixed workload in the same loop, p50 {c['fixed_p50_us']} / p99 "
+        f"{c['fixed_p99_us']} us (p99/p50 {noise:.2f}; the tick's {c['tick_p99_us'] / c['tick_p50_us']:.2f})",
+        flush=True,
+    )
     print(
         f"  modes {c['compute_modes']}, clamps {c['compute_clamps']}, "
         f"final TCP to virtual target {c['compute_final_ref_error_mm']} mm",
@@ -646,6 +672,10 @@ def main() -> int:
             "osc_update_p50_us": c["osc_update_p50_us"],
             "offer_chunk_p50_us": c["offer_p50_us"],
             "offer_on_loop_p50_us": c["switch_p50_us"],
+            "fixed_work_p50_us": c["fixed_p50_us"],
+            "fixed_work_p99_us": c["fixed_p99_us"],
+            "host_p99_over_p50": round(noise, 2),
+            "tick_p99_over_p50": round(c["tick_p99_us"] / c["tick_p50_us"], 2),
             "compute_ticks": n_ticks,
         }
     )

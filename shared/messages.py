@@ -41,7 +41,9 @@ class ArraySpec:
 def _to_array(dtype: np.dtype):
     def convert(value: Any) -> np.ndarray:
         if isinstance(value, np.ndarray):
-            if value.dtype != dtype and not np.can_cast(value.dtype, dtype, "safe"):
+            if value.dtype == dtype:
+                return value  # what the codec hands over: no call into numpy
+            if not np.can_cast(value.dtype, dtype, "safe"):
                 raise ValueError(f"dtype {value.dtype} cannot be cast safely to {dtype}")
             return value.astype(dtype, copy=False)
         if isinstance(value, (bytes, bytearray, memoryview)) and dtype == np.uint8:
@@ -94,11 +96,24 @@ class Message(BaseModel):
         return self
 
 
+# |norm - 1| <= tol as bounds on the squared norm: fewer numpy calls, each of which costs ~20 us
+# in a process that has just woken up (every 10 Hz consumer), where the arithmetic costs nothing.
+_QUAT_N2_MIN, _QUAT_N2_MAX = (1.0 - QUAT_NORM_TOL) ** 2, (1.0 + QUAT_NORM_TOL) ** 2
+
+
 def _check_quaternions(name: str, poses: np.ndarray) -> None:
-    q = poses[..., 3:7]
-    norms = np.sqrt((q * q).sum(axis=-1))
-    if np.abs(norms - 1.0).max() > QUAT_NORM_TOL:
-        raise ValueError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {norms.min():.4g}")
+    if poses.ndim == 1:
+        w, x, y, z = poses[3:7].tolist()
+        lo = hi = w * w + x * x + y * y + z * z
+    elif len(poses) == 0:
+        return
+    else:
+        q = poses[:, 3:7]
+        n2 = (q * q).sum(axis=-1)
+        lo, hi = float(n2.min()), float(n2.max())
+    if not (_QUAT_N2_MIN <= lo and hi <= _QUAT_N2_MAX):
+        bad = lo if abs(math.sqrt(lo) - 1.0) > abs(math.sqrt(hi) - 1.0) else hi
+        raise ValueError(f"{name}: quaternion (w, x, y, z) must have unit norm, got norm {math.sqrt(bad):.4g}")
 
 
 class MotionChunk(Message):
@@ -128,7 +143,7 @@ class MotionChunk(Message):
     def _check_chunk(self) -> MotionChunk:
         _check_quaternions("start_pose", self.start_pose)
         _check_quaternions("poses", self.poses)
-        if np.any(self.stiffness < 0.0):
+        if self.stiffness.min() < 0.0:
             raise ValueError("stiffness: must be non-negative (N/m, Nm/rad)")
         return self
 
