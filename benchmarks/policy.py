@@ -25,8 +25,9 @@ the time pi0 spends in its expert; with the prefix shared it should be about 1 (
 expert has the action expert's size and step count), the issue's bound is 1.15.
 The last line printed is one JSON object. `--preset paper` (bfloat16, three cameras, 224x224)
 needs a CUDA GPU; without one it builds the model on the meta device and exits with an error,
-unless `--device cpu` asks for it: then it builds both models for real (about 13 GB) and runs
-one chunk of each on the CPU, a check that the paper preset runs end to end, not a figure.
+unless `--device cpu` asks for it: then it builds CompVLA for real (float32 while building,
+then bfloat16: about 19 GB at the peak) and runs one chunk on the CPU, a check that the paper
+preset runs end to end, not a figure.
 """
 
 from __future__ import annotations
@@ -92,6 +93,40 @@ def make_batch(cfg, device: str) -> dict:
     return batch
 
 
+def check_paper_on_cpu(device: str) -> int:
+    """Build the paper preset for real and run one chunk: the real architecture end to end.
+
+    CompVLA only (pi0 beside it does not fit 24 GB while the first is still built in float32);
+    one chunk takes minutes on a CPU, so this prints no latency figure."""
+    import torch
+
+    print(f"paper preset on {device}: building CompVLA and running one chunk (minutes; not a figure)", flush=True)
+    t0 = time.perf_counter()
+    policy = build("paper", device)
+    built = time.perf_counter() - t0
+    batch = make_batch(policy.config, device)
+    t1 = time.perf_counter()
+    with torch.inference_mode():
+        chunk = policy.predict_action_chunk(batch)
+    ran = time.perf_counter() - t1
+    n = sum(p.numel() for p in policy.parameters())
+    dtypes = sorted({str(p.dtype).removeprefix("torch.") for p in policy.parameters()})
+    finite = bool(torch.isfinite(chunk).all())
+    print(f"built in {built:.0f} s ({n / 1e9:.2f}B parameters, {dtypes}); one chunk {tuple(chunk.shape)}, {ran:.0f} s")
+    result = {
+        "preset": "paper",
+        "device": f"cpu ({torch.get_num_threads()} threads)",
+        "check_only": True,
+        "parameters_b": round(n / 1e9, 3),
+        "chunk_shape": list(chunk.shape),
+        "chunk_finite": finite,
+        "build_s": round(built, 1),
+        "chunk_s": round(ran, 1),
+    }
+    print(json.dumps(result))
+    return 0 if finite else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="few iterations (a smoke run)")
@@ -113,8 +148,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"benchmarks/policy.py: --preset paper needs a CUDA GPU (bfloat16, 3 cameras, 224x224; "
             f"{n / 1e9:.2f}B parameters: built on the meta device only); torch.cuda.is_available() is False "
-            "here. Run --preset tiny on the CPU, or --device cpu to build it for real and time a few "
-            "chunks on the CPU (about 13 GB of memory, minutes per chunk: a check that it runs, not a figure).",
+            "here. Run --preset tiny on the CPU, or --device cpu to build it for real and run one chunk "
+            "on the CPU (about 19 GB of memory, minutes: a check that it runs, not a figure).",
             file=sys.stderr,
         )
         return 2
@@ -125,8 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     iters = args.iters or (10 if args.quick else 50)
     warmup = 2 if args.quick else 5
     if args.preset == "paper" and not device.startswith("cuda"):
-        iters, warmup = args.iters or 1, 0  # minutes per chunk on a CPU: a check that it runs
-        print(f"paper preset on {device}: {iters} iteration(s) of each, no warmup; expect minutes", flush=True)
+        return check_paper_on_cpu(device)
     t0 = time.perf_counter()
     policy = build(args.preset, device)
     pi0 = pi0_baseline_of(policy, args.preset, device)
