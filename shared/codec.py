@@ -25,6 +25,7 @@ DEFAULT_MAX_BYTES = 16 * 1024 * 1024
 _ND = "__nd__"
 # Only plain numeric dtypes travel; anything else (object, structured, datetime) is refused.
 _WIRE_DTYPES = {"|u1", "|i1", "|b1", "<u2", "<i2", "<u4", "<i4", "<u8", "<i8", "<f4", "<f8"}
+_NUMPY_DTYPES = {name: np.dtype(name) for name in _WIRE_DTYPES}
 
 M = TypeVar("M", bound=Message)
 
@@ -41,10 +42,14 @@ def _little_endian(a: np.ndarray) -> np.ndarray:
 
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        a = _little_endian(obj)
-        if a.dtype.str not in _WIRE_DTYPES:
-            raise CodecError(f"array dtype {a.dtype} cannot travel on the wire")
-        return {_ND: 1, "dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+        dtype = obj.dtype.str
+        if dtype not in _WIRE_DTYPES:  # '<f8' etc.: little-endian already, nothing to convert
+            obj = _little_endian(obj)
+            dtype = obj.dtype.str
+            if dtype not in _WIRE_DTYPES:
+                raise CodecError(f"array dtype {obj.dtype} cannot travel on the wire")
+        # tobytes() is C order whatever the array's layout: no contiguous copy needed first
+        return {_ND: 1, "dtype": dtype, "shape": list(obj.shape), "data": obj.tobytes()}
     if isinstance(obj, np.generic):
         return obj.item()
     raise TypeError(f"cannot encode {type(obj).__name__}")
@@ -69,7 +74,7 @@ def _unpack_array(obj: dict) -> Any:
         raise CodecError(f"array shape {shape!r} is not a list of non-negative ints")
     if not isinstance(data, bytes):
         raise CodecError("array data is not raw bytes")
-    dt = np.dtype(dtype)
+    dt = _NUMPY_DTYPES[dtype]
     count = math.prod(shape)
     if count * dt.itemsize != len(data):
         raise CodecError(f"array of dtype {dtype} and shape {shape} needs {count * dt.itemsize} bytes, got {len(data)}")
