@@ -174,6 +174,24 @@ def test_twist_error_relative_to_the_virtual_target():
     assert float(F @ V) < 0.0
 
 
+def test_law_errors_match_the_explicit_virtual_target():
+    """The per-tick form (one relative transform, D composed in floats) against the definitions."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        T = pose(rng.normal(size=3), rng.normal(size=3))
+        T_d = T @ pose(0.4 * rng.normal(size=3), 0.1 * rng.normal(size=3))
+        d = rng.normal(scale=0.2, size=6) * (rng.random(6) < 0.8)
+        V, V_d = rng.normal(size=6), rng.normal(size=6)
+        R_v, p_v = gic.virtual_target(T_d[:3, :3], T_d[:3, 3], d)
+        T_v = np.eye(4)
+        T_v[:3, :3], T_v[:3, 3] = R_v, p_v
+        X_e, V_e = gic.law_errors(T.tolist(), V.tolist(), T_d.tolist(), V_d.tolist(), d.tolist())
+        assert np.allclose(se3.exp_so3(np.array(X_e[:3])), R_v.T @ T[:3, :3], atol=1e-10)
+        assert np.allclose(X_e[3:], T[:3, :3].T @ (T[:3, 3] - p_v), atol=1e-12)
+        G = se3.inverse(T) @ T_d
+        assert np.allclose(V_e, V - se3.adjoint(G) @ V_d, atol=1e-12)
+
+
 def test_adjoint_action_matches_the_matrix():
     rng = np.random.default_rng(5)
     for _ in range(20):

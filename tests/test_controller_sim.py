@@ -317,3 +317,21 @@ def test_continuity_through_switches_a_late_chunk_an_invalid_chunk_and_a_killed_
     # The law itself is smooth through all of it: the 1 Nm/ms limiter hardly ever had to act.
     assert ctrl.safety.clamps["tau_rate"] <= 5
     assert drift < 1e-3  # the arm holds
+
+
+def test_the_loop_keeps_its_start_up_objects_out_of_the_garbage_collector():
+    """A full collection over a service's start-up objects takes ~14 ms: many missed ticks."""
+    import gc
+
+    env = SimEnv("erase", 0, cameras=())
+    frozen = []
+    loop = ControlLoop(
+        SimInprocBackend(env=env),
+        EdgeController(),
+        clock="lockstep",
+        on_tick=lambda *_: frozen.append(gc.get_freeze_count()),
+    )
+    gc.unfreeze()  # whatever froze before (a library, an earlier test)
+    assert loop.run(max_ticks=20) == 20
+    assert min(frozen) > 1000  # the model, the sim, the modules: frozen while it ran
+    assert gc.get_freeze_count() == 0  # and given back to the collector afterwards

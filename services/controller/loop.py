@@ -155,12 +155,14 @@ class ControlLoop:
         out of the garbage collector while it runs: a full collection over them takes ~14 ms here,
         fourteen missed ticks, and the ticks' own garbage is young and freed by reference counting.
         """
+        frozen_by_others = gc.get_freeze_count() > 0
         gc.collect()
         gc.freeze()
         try:
             return self._run(max_ticks, stop or self.stop_event)
         finally:
-            gc.unfreeze()
+            if not frozen_by_others:  # unfreeze thaws everything: leave others' freeze standing
+                gc.unfreeze()
 
     def _run(self, max_ticks: int | None, stop: threading.Event) -> int:
         n = 0
