@@ -182,9 +182,9 @@ def test_law_errors_match_the_explicit_virtual_target():
         T_d = T @ pose(0.4 * rng.normal(size=3), 0.1 * rng.normal(size=3))
         d = rng.normal(scale=0.2, size=6) * (rng.random(6) < 0.8)
         V, V_d = rng.normal(size=6), rng.normal(size=6)
-        R_v, p_v = gic.virtual_target(T_d[:3, :3], T_d[:3, 3], d)
-        T_v = np.eye(4)
-        T_v[:3, :3], T_v[:3, 3] = R_v, p_v
+        T_v = T_d @ pose(d[:3], d[3:])  # X_v = X_d D, built independently of gic
+        R_v, p_v = T_v[:3, :3], T_v[:3, 3]
+        assert np.allclose(np.hstack(gic.virtual_target(T_d[:3, :3], T_d[:3, 3], d)), T_v[:3], atol=1e-12)
         X_e, V_e = gic.law_errors(T.tolist(), V.tolist(), T_d.tolist(), V_d.tolist(), d.tolist())
         assert np.allclose(se3.exp_so3(np.array(X_e[:3])), R_v.T @ T[:3, :3], atol=1e-10)
         assert np.allclose(X_e[3:], T[:3, :3].T @ (T[:3, 3] - p_v), atol=1e-12)

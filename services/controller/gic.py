@@ -44,13 +44,15 @@ def virtual_target(R: np.ndarray, p: np.ndarray, d: np.ndarray) -> tuple[np.ndar
 
     d lives in the reference's TCP frame, hence R d_p for the base-frame offset.
     """
-    if d[0] == 0.0 and d[1] == 0.0 and d[2] == 0.0:
-        return R, p + R @ d[3:6]  # Exp(0) = I, the common case of a purely translational d
-    return R @ se3.exp_so3(d[:3]), p + R @ d[3:6]
+    rows = [[*r, t] for r, t in zip(np.asarray(R).tolist(), np.asarray(p).tolist(), strict=True)]
+    X_v = np.array(_compose_displacement(rows, np.asarray(d, dtype=float).tolist()))
+    return X_v[:, :3], X_v[:, 3]
 
 
 def _compose_displacement(E: list[list[float]], d: list[float]) -> list[list[float]]:
-    """E D for E as 3 rows of 4 and D = (Exp(d_R), d_p): rows of the product (3 of 4)."""
+    """E D for E as 3 rows of 4 and D = (Exp(d_R), d_p): rows of the product (3 of 4).
+
+    With E = X_d this is the virtual target; the law uses it with E = X^-1 X_d."""
     (e00, e01, e02, ex), (e10, e11, e12, ey), (e20, e21, e22, ez) = E
     px, py, pz = d[3], d[4], d[5]
     t = (ex + e00 * px + e01 * py + e02 * pz, ey + e10 * px + e11 * py + e12 * pz, ez + e20 * px + e21 * py + e22 * pz)
