@@ -184,7 +184,8 @@ def test_law_errors_match_the_explicit_virtual_target():
         V, V_d = rng.normal(size=6), rng.normal(size=6)
         T_v = T_d @ pose(d[:3], d[3:])  # X_v = X_d D, built independently of gic
         R_v, p_v = T_v[:3, :3], T_v[:3, 3]
-        assert np.allclose(np.hstack(gic.virtual_target(T_d[:3, :3], T_d[:3, 3], d)), T_v[:3], atol=1e-12)
+        R_g, p_g = gic.virtual_target(T_d[:3, :3], T_d[:3, 3], d)
+        assert np.allclose(R_g, R_v, atol=1e-12) and np.allclose(p_g, p_v, atol=1e-12)
         X_e, V_e = gic.law_errors(T.tolist(), V.tolist(), T_d.tolist(), V_d.tolist(), d.tolist())
         assert np.allclose(se3.exp_so3(np.array(X_e[:3])), R_v.T @ T[:3, :3], atol=1e-10)
         assert np.allclose(X_e[3:], T[:3, :3].T @ (T[:3, 3] - p_v), atol=1e-12)
