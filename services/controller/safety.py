@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from shared import limits as shared_limits
 from shared import se3
 from shared.fr3 import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
@@ -35,12 +36,13 @@ def _vec(*values: float) -> np.ndarray:
 class SafetyLimits:
     """Bounds for the FR3 (SI units; 6-vectors rotation first)."""
 
-    k_min: np.ndarray = field(default_factory=lambda: _vec(1, 1, 1, 10, 10, 10))  # Nm/rad, N/m
-    k_max: np.ndarray = field(default_factory=lambda: _vec(300, 300, 300, 3000, 3000, 3000))
-    d_rot_max: float = 0.5  # rad, |d_R|
-    d_pos_max: float = 0.1  # m, |d_p|
-    moment_max: float = 10.0  # Nm, |K_R d_R|
-    force_max: float = 40.0  # N, |K_p d_p|
+    # The compliance bounds come from `shared.limits`: every label the converter emits passes them.
+    k_min: np.ndarray = field(default_factory=lambda: _vec(*shared_limits.K_MIN))  # Nm/rad, N/m
+    k_max: np.ndarray = field(default_factory=lambda: _vec(*shared_limits.K_MAX))
+    d_rot_max: float = shared_limits.D_ROT_MAX  # rad, |d_R|
+    d_pos_max: float = shared_limits.D_POS_MAX  # m, |d_p|
+    moment_max: float = shared_limits.MOMENT_MAX  # Nm, |K_R d_R|
+    force_max: float = shared_limits.FORCE_MAX  # N, |K_p d_p|
     gripper_min: float = 0.0  # m
     gripper_max: float = 0.08  # m
     tau_max: np.ndarray = field(default_factory=lambda: np.array(TAU_MAX))  # Nm per joint

@@ -28,9 +28,11 @@ from typing import Any
 
 import numpy as np
 
+from shared import limits
+
 ABLATIONS = ("none", "no_virtual", "position", "fixed_k")
-FIXED_K = np.array([30.0, 30.0, 30.0, 500.0, 500.0, 500.0])  # Nm/rad, N/m: the paper's Fixed K
-POSITION_K = np.array([300.0, 300.0, 300.0, 3000.0, 3000.0, 3000.0])  # FR3 Cartesian impedance limits
+FIXED_K = np.array(limits.FIXED_K)  # Nm/rad, N/m: the paper's Fixed K
+POSITION_K = np.array(limits.POSITION_K)  # FR3 Cartesian impedance limits (= the safety layer's k_max)
 
 
 def check(name: str) -> str:

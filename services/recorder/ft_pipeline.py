@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from shared import limits
 from shared.wrench import contact_wrench_from_reading, transform_wrench
 
 
@@ -25,8 +26,8 @@ class ToolLoad:
 class FTConfig:
     cutoff_hz: float = 5.0
     order: int = 2
-    max_force: float = 30.0  # N, clip larger magnitudes
-    max_torque: float = 5.0  # Nm
+    max_force: float = limits.LABEL_FORCE_MAX  # N, clip larger magnitudes
+    max_torque: float = limits.LABEL_TORQUE_MAX  # Nm
 
 
 def compensate(readings: np.ndarray, R_ws: np.ndarray, load: ToolLoad, accel_w: np.ndarray | None = None) -> np.ndarray:

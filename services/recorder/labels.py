@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared import limits
+
 
 @dataclass(frozen=True)
 class StiffnessRule:
@@ -34,8 +36,8 @@ class StiffnessRule:
 
 
 # The paper's parameters: (k_max, k_min, f_min, f_max).
-TRANSLATIONAL = StiffnessRule(500.0, 200.0, 1.0, 15.0)  # N/m, N
-ROTATIONAL = StiffnessRule(30.0, 10.0, 0.1, 2.5)  # Nm/rad, Nm
+TRANSLATIONAL = StiffnessRule(*limits.LABEL_RULE_P)  # N/m, N
+ROTATIONAL = StiffnessRule(*limits.LABEL_RULE_R)  # Nm/rad, Nm
 
 
 def compliance_labels(
