@@ -5,11 +5,19 @@ A converted demonstration is a LeRobot dataset at `FPS` (10 Hz, the chunk step o
 - ``observation.images.<camera>``: video features of the cameras in `CAMERAS` (rgb, H x W x 3).
 - ``observation.state`` (13): TCP rotation matrix flattened row-major (9), TCP position in the
   base frame (3), gripper width (1).
-- ``action`` (26): at step t, the TCP body twist (omega, v) that takes the pose of step t to
-  that of step t+1 in one step (6), the gripper width of step t+1 (1), the compliance labels
-  k (6) and d (6) of step t, and the joint angles of step t+1 (7, the auxiliary target).
-  One packed feature because lerobot's data loader gives future windows (the chunk) to
-  ``action`` only; `ACTION_NAMES` names every channel.
+- ``action`` (26): at step t, everything of the instant t+1 that the step reaches: the TCP body
+  twist (omega, v) that takes the pose of step t to that of step t+1 in one step (6), the
+  gripper width of step t+1 (1), the compliance labels k (6) and d (6) of step t+1, and the
+  joint angles of step t+1 (7, the auxiliary target). One packed feature because lerobot's data
+  loader gives future windows (the chunk) to ``action`` only; `ACTION_NAMES` names every channel.
+
+  Why t+1 for k and d too: a window of actions t..t+T-1 becomes a MotionChunk whose ``poses[i]``
+  is the reference at (i+1) dt after the observation and whose ``stiffness[i]``,
+  ``displacement[i]``, ``gripper[i]`` apply at that same time (shared/messages.py). So action i
+  of the window must carry the k and d of the pose X_{t+i+1} it ends at: the paper pairs k, d
+  with the reference pose of the same instant (App. A.1's L_c conditioned on X; App. A.2 builds
+  X_v from the reference of the same t). The labels of frame 0 are in no action (its pose is
+  the observation, never a chunk's target); `labels_per_frame` gives frame 0 those of frame 1.
 
 Per-episode facts lerobot has no field for (scene seed, outcome, metric, source MCAP file) are
 in `EPISODES_META`, one JSON object per line, keyed by ``episode_index``.
@@ -97,12 +105,26 @@ def unpack_action(action: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def actions_from_trajectory(T: np.ndarray, gripper: np.ndarray, q: np.ndarray, k: np.ndarray, d: np.ndarray):
-    """(N, 26) actions of an (N,) trajectory at `FPS`: step t moves pose t to pose t+1 (the
-    last step repeats the last pose: zero twist)."""
+    """(N, 26) actions of an (N,) trajectory at `FPS` with per-frame labels k, d (N, 6): action t
+    moves pose t to pose t+1 and carries gripper, k, d and q of frame t+1 (the last action
+    repeats the last frame: zero twist)."""
     n = len(T)
     nxt = np.minimum(np.arange(n) + 1, n - 1)
     twist = np.stack([se3.body_twist_between(T[i], T[j], DT) for i, j in enumerate(nxt)])
-    return pack_action(twist, gripper[nxt], k, d, q[nxt])
+    return pack_action(twist, np.asarray(gripper)[nxt], np.asarray(k)[nxt], np.asarray(d)[nxt], np.asarray(q)[nxt])
+
+
+def labels_per_frame(first_gripper: float, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """Gripper (N,), k (N, 6) and d (N, 6) of each frame of an episode's (N, 26) actions: frame
+    t's are action t-1's (the inverse of `actions_from_trajectory`). Frame 0's gripper is the
+    measured one (`first_gripper`, from the state); its k and d are in no action and taken
+    from frame 1."""
+    a = unpack_action(actions)
+    prev = np.maximum(np.arange(len(actions)) - 1, 0)
+    gripper = np.asarray(a["gripper"], dtype=float)[prev]
+    if len(gripper):
+        gripper[0] = first_gripper
+    return {"gripper": gripper, "stiffness": a["stiffness"][prev], "displacement": a["displacement"][prev]}
 
 
 def read_episodes_meta(root: str | Path) -> list[dict]:

@@ -38,9 +38,9 @@ from shared.dataset import (
     FPS,
     STATE_DIM,
     STATE_KEY,
+    labels_per_frame,
     pose_from_state,
     read_episodes_meta,
-    unpack_action,
 )
 
 log = logging.getLogger("compvla.policy")
@@ -134,9 +134,8 @@ def load_demonstrations(path: str | Path) -> list[Demonstration]:
     demos = []
     for e, (states, actions) in sorted(_read_frames(root).items()):
         poses, _ = pose_from_state(states)
-        a = unpack_action(actions)
-        # action t holds the gripper of step t + 1; the pose of frame t goes with the gripper of frame t
-        gripper = np.concatenate([states[:1, 12], a["gripper"][:-1]])
+        # action t holds the gripper, k and d of frame t + 1: each frame's pose with its own values
+        lab = labels_per_frame(float(states[0, 12]), actions)
         m = meta.get(e, {})
         seed = m.get("seed")
         demos.append(
@@ -145,9 +144,9 @@ def load_demonstrations(path: str | Path) -> list[Demonstration]:
                 str(m.get("task", "")),
                 None if seed is None else int(seed),
                 poses,
-                gripper,
-                a["stiffness"],
-                a["displacement"],
+                lab["gripper"],
+                lab["stiffness"],
+                lab["displacement"],
             )
         )
     if not demos:

@@ -8,7 +8,8 @@ hidden state (springs, masses, the task's internals). numpy and `shared` only: n
 
 The plans use the paper's idea: directional compliance (soft along the contact axis, stiffer
 across it) and force through the virtual displacement d (force about k d along the soft axis),
-with k and d inside the controller's SafetyLimits (|k_p d_p| <= 40 N, |d_p| <= 0.1 m):
+with k and d inside the limits every side shares (`shared.limits`: |k_p d_p| <= FORCE_MAX,
+|d_p| <= D_POS_MAX):
 
 - erase (`WipePlan`): from the first observed TCP pose, lower the eraser 5 cm onto the board
   and wipe along base +x, soft along the TCP z axis (k_p = 200 N/m) with d = 4 cm into the
@@ -40,7 +41,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
-from shared import chunks, se3
+from shared import chunks, limits, se3
 
 HORIZON, DT = 25, 0.1
 DT_NS = int(DT * 1e9)
@@ -183,7 +184,7 @@ class PressPlan(Plan):
     RAMP_S = 1.5  # s: the goal depth ramps in over this
     K_PRESS, K_SIDE, K_ROT = 400.0, 1000.0, 40.0
     D_MIN = 0.002  # m: a little displacement from the start: the compliance frame stays on the press axis
-    D_MAX = 0.085  # m: k d <= 34 N, inside the 40 N force bound
+    D_MAX = 0.85 * limits.FORCE_MAX / K_PRESS  # m: k d at most 85% of the safety layer's force bound
     GAIN = 4.0  # 1/s: d grows by this times the depth error per second
     FORCE_LIMIT = 24.0  # N: d does not grow above this felt force (the task fails at 30 N)
 
