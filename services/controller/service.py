@@ -116,6 +116,8 @@ class ControllerService:
                 "episode",
                 extra={"command": cmd.command, "task": env.task.name, "seed": env.seed, "task_id": cmd.task_id},
             )
+        elif cmd.command == "stop" and cmd.task_id and cmd.task_id != env.task_id:
+            return  # a stop for another (an earlier, failed) task: it must not end the one running
         elif cmd.command == "stop" and env.task.outcome.state == "running":
             env.task.outcome.state, env.task.outcome.reason = "stopped", "stopped by command"
             ctrl = self.loop.controller
@@ -205,7 +207,9 @@ class ControllerService:
 
     def run(self) -> None:
         log.info("serving", extra={"backend": self.backend.name, "clock": self.loop.clock})
-        self.rt.set_health("ok", backend=self.backend.name, clock=self.loop.clock)
+        # The tasks this scene offers, for the gateway to refuse others with the list.
+        tasks = {"tasks": ",".join(self.env.task_names())} if self.env is not None else {}
+        self.rt.set_health("ok", backend=self.backend.name, clock=self.loop.clock, **tasks)
         self._publish_task(force=True)
         if self.frames is not None:
             self.frames.start()
