@@ -207,6 +207,13 @@ class ControllerStatus(Message):
     reason: str = Field(default="", max_length=MAX_STR)
 
 
+# A `start` with a task_id is acknowledged by the scene's owner (the controller's in-process sim
+# or the sim service: its TaskStatus `running` for that task_id) and by the policy (its own
+# TaskStatus for it) within this long, or the task fails; a `stop` naming a task_id concerns that
+# task only.
+TASK_ACK_TIMEOUT_S = 3.0
+
+
 class TaskCommand(Message):
     """Start an episode with an instruction, stop it, or reset the scene."""
 
