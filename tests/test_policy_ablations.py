@@ -37,7 +37,8 @@ def test_each_ablation_replaces_only_the_compliance_channels():
 
     nv = ablations.apply("no_virtual", out)
     np.testing.assert_array_equal(nv["stiffness"], out["stiffness"])
-    assert nv["displacement"].shape == (25, 6) and not nv["displacement"].any()
+    assert nv["displacement"].shape == (25, 6)
+    assert np.linalg.norm(nv["displacement"][:, 3:], axis=1).max() <= ablations.NO_VIRTUAL_NORM * (1 + 1e-9)
 
     fk = ablations.apply("fixed_k", out)
     np.testing.assert_array_equal(fk["stiffness"], np.tile([30.0, 30.0, 30.0, 500.0, 500.0, 500.0], (25, 1)))
@@ -47,12 +48,53 @@ def test_each_ablation_replaces_only_the_compliance_channels():
     assert not pos["displacement"].any()
     np.testing.assert_array_equal(pos["stiffness"], np.tile(ablations.POSITION_K, (25, 1)))
 
-    for res in (none, nv, fk, pos):
+    fkf = ablations.apply("fixed_k_force", out)
+    np.testing.assert_array_equal(fkf["stiffness"], fk["stiffness"])
+    for res in (none, nv, fk, pos, fkf):
         for key in ("start", "twists", "gripper"):
             np.testing.assert_array_equal(res[key], out[key])  # the motion is never touched
         assert res["dt"] == out["dt"]
     for key, value in frozen.items():  # and the backend's own dict is left as it was
         np.testing.assert_array_equal(out[key], value)
+
+
+def test_no_virtual_keeps_the_soft_axis_on_the_contact_normal_and_presses_with_nothing():
+    """The predicted frame (soft along d, here the board normal, TCP z) survives the ablation;
+    only the displacement goes (issue 12 fix 5: zeroing d put the soft axis on TCP x)."""
+    from shared.compliance import stiffness_and_damping
+
+    out = plan_output()
+    # An oblique contact normal too, and a rotational d, so the frame is not a TCP axis by chance.
+    out["displacement"][:, 3:] = np.array([0.01, -0.02, 0.03])
+    out["displacement"][:, :3] = np.array([0.0, 0.2, 0.1])
+    nv = ablations.apply("no_virtual", out)
+    for i in (0, 12, 24):
+        k, d = out["stiffness"][i], out["displacement"][i]
+        K, _ = stiffness_and_damping(k, nv["displacement"][i])
+        n_p, n_r = d[3:] / np.linalg.norm(d[3:]), d[:3] / np.linalg.norm(d[:3])
+        np.testing.assert_allclose(K[3:, 3:] @ n_p, k[3] * n_p, atol=1e-9)  # soft along the predicted normal
+        np.testing.assert_allclose(K[:3, :3] @ n_r, k[0] * n_r, atol=1e-9)
+        np.testing.assert_allclose(K, stiffness_and_damping(k, d)[0], atol=1e-9)  # the very same K
+        spring = K @ nv["displacement"][i]
+        assert np.linalg.norm(spring[3:]) < 0.01 and np.linalg.norm(spring[:3]) < 0.001  # N, Nm: no pressing
+    # Where nothing was predicted there is no direction: d stays zero.
+    free = dict(out, displacement=np.zeros((25, 6)))
+    assert not ablations.apply("no_virtual", free)["displacement"].any()
+
+
+def test_fixed_k_keeps_d_and_fixed_k_force_keeps_the_force():
+    out = plan_output()
+    k_soft = out["stiffness"][-1, 3]
+    d = out["displacement"][-1, 3:]
+    fk, fkf = ablations.apply("fixed_k", out), ablations.apply("fixed_k_force", out)
+    force = k_soft * np.linalg.norm(d)
+    assert ablations.FIXED_K[3] * np.linalg.norm(fk["displacement"][-1, 3:]) == pytest.approx(
+        force * ablations.FIXED_K[3] / k_soft
+    )  # the pressing force scales by k_fixed / k_predicted
+    assert ablations.FIXED_K[3] * np.linalg.norm(fkf["displacement"][-1, 3:]) == pytest.approx(force)
+    np.testing.assert_allclose(
+        fkf["displacement"][-1, 3:] / np.linalg.norm(fkf["displacement"][-1, 3:]), d / np.linalg.norm(d)
+    )
 
 
 def test_position_stiffness_is_the_stiffest_the_safety_layer_passes():

@@ -336,7 +336,7 @@ def test_processor_normalisation_round_trip(mode):
 
 
 def test_loss_decreases_on_a_tiny_batch():
-    """Smoke check: with the flow noise and times held fixed, 40 AdamW steps on one batch cut
+    """Smoke check: with the flow noise and times held fixed, 60 AdamW steps on one batch cut
     both experts' losses (gradients reach the VLM, the action and the compliance expert)."""
     p = tiny_policy(seed=3).train()
     cfg = p.config
@@ -349,7 +349,7 @@ def test_loss_decreases_on_a_tiny_batch():
     time = (torch.tensor([0.2, 0.7]), torch.tensor([0.5, 0.9]))
     opt = torch.optim.AdamW(p.parameters(), lr=3e-3)
     history = []
-    for _ in range(40):
+    for _ in range(60):
         loss, info = p.forward(batch, noise=noise, time=time)
         opt.zero_grad()
         loss.backward()

@@ -59,6 +59,7 @@ ABLATION_TITLES = {
     "no_virtual": "w/o virtual (no_virtual)",
     "position": "position control (position)",
     "fixed_k": "fixed K (fixed_k)",
+    "fixed_k_force": "fixed K, predicted force (fixed_k_force)",
 }
 PROFILE_COLUMNS = (
     ["t_s"]

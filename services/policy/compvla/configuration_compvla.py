@@ -30,7 +30,10 @@ executed by stiff position control, as the paper's position-only baselines are: 
 Cartesian impedance limits and d = 0 (`services.policy.ablations.POSITION_K`, the ``position``
 ablation's gains, "Comp w/o K & virtual ... identical to pure position control").
 
-Training: the optimiser and schedule presets are the paper's (AdamW, peak 2.5e-5, 1000 warmup
+Training: L = L_a + L_c (App. A.1), each the squared norm summed over its channels (motion 7,
+compliance 12; the auxiliary joints add their 7 to L_a with ``aux_joint_loss_weight``), averaged
+over the valid steps of the chunk and the batch; flow time ``time_sampling`` (U(0, 1) as in the
+paper, pi0's Beta optional). The optimiser and schedule presets are the paper's (AdamW, peak 2.5e-5, 1000 warmup
 steps, cosine decay to 2.5e-6 over 30000 steps); ``init_from_pi0`` loads a lerobot pi0 checkpoint
 (pi0_base) into a freshly built policy (`pi0_init`).
 """
@@ -50,6 +53,7 @@ from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM,
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
 VARIANTS = ("compvla", "pi0")
+TIME_SAMPLING = ("uniform", "beta")  # the paper's U(0, 1), pi0's Beta
 
 # Sizes per preset. Gemma sizes of the paper preset come from lerobot's own variant table
 # (pi0's `get_gemma_config`), filled in __post_init__ through the *_variant fields.
@@ -172,9 +176,18 @@ class CompVLAConfig(PreTrainedConfig):
     # learned as signal. Applied to the stats given to the model and to its processors alike.
     action_min_std: float = 0.01
 
-    # Flow matching (pi0's defaults); 10 Euler steps per expert at inference.
+    # Flow matching; 10 Euler steps per expert at inference.
     num_inference_steps: int = 10
     num_compliance_inference_steps: int | None = None  # None: num_inference_steps
+    # Flow time tau in training: "uniform" is the paper's tau ~ U(0, 1) (App. A.1, L_a and L_c);
+    # "beta" is pi0's tau = scale * Beta(alpha, beta) + offset (lerobot's pi0 default, which
+    # weights the noisy end), kept for comparison. The two experts draw their tau independently,
+    # one per sample each: the paper is silent, and nothing couples them while training, since
+    # the compliance tokens never attend to the action tokens and are conditioned on the clean
+    # reference poses (the target motion), not on the noisy actions; at inference the action
+    # expert finishes its integration before the compliance expert starts, so every pairing
+    # (tau_a, tau_c) is one the model meets, and one shared tau would train only the diagonal.
+    time_sampling: str = "uniform"
     time_sampling_beta_alpha: float = 1.5
     time_sampling_beta_beta: float = 1.0
     time_sampling_scale: float = 0.999
@@ -256,6 +269,8 @@ class CompVLAConfig(PreTrainedConfig):
     def _validate(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"Unknown CompVLA variant {self.variant!r}; choose one of {VARIANTS}")
+        if self.time_sampling not in TIME_SAMPLING:
+            raise ValueError(f"Unknown time_sampling {self.time_sampling!r}; choose one of {TIME_SAMPLING}")
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps ({self.n_action_steps}) > chunk_size ({self.chunk_size})")
         if self.dtype not in ("bfloat16", "float32"):

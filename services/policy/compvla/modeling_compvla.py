@@ -8,7 +8,8 @@ Built on lerobot 0.6.1's pi0 pieces:
   lerobot's `PaliGemmaWithExpertModel`, every size comes from the config (`build_vlm_config`,
   `build_expert_config`); with the paper preset the VLM and the action expert are exactly pi0's.
 - Prefix and action-suffix embedding are pi0's own (`PI0Pytorch.embed_prefix`/`embed_suffix`),
-  flow matching uses `common.flow_matching` (beta time sampling, Euler integration) and masks
+  flow matching uses `common.flow_matching` (noise, Euler integration; tau ~ U(0, 1) as in the
+  paper, or pi0's beta time sampling) and masks
   use `common.vla_utils`.
 
 One joint forward (training) runs the three token streams through each layer together: every
@@ -324,7 +325,10 @@ class CompVLAFlowMatching(nn.Module):
         return sample_noise(shape, device)
 
     def sample_time(self, bsize: int, device) -> Tensor:
+        """Flow times (bsize,): tau ~ U(0, 1) as in the paper, or pi0's Beta (`time_sampling`)."""
         c = self.config
+        if c.time_sampling == "uniform":
+            return torch.rand(bsize, dtype=torch.float32, device=device)
         return sample_time_beta(
             bsize,
             device,
@@ -796,7 +800,9 @@ class CompVLAPolicy(PreTrainedPolicy):
         n_valid = valid.sum(dim=1).clamp(min=1.0)
 
         def per_sample(loss, channels):
-            return (loss[:, :, channels].mean(dim=-1) * valid).sum(dim=1) / n_valid
+            # A.1: the squared norm of each step's error, summed over its channels (every channel
+            # of either expert weighs the same), averaged over the chunk's valid steps.
+            return (loss[:, :, channels].sum(dim=-1) * valid).sum(dim=1) / n_valid
 
         m = c.motion_dim
         la_motion = per_sample(loss_a, slice(0, m))
