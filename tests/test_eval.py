@@ -22,7 +22,7 @@ from shared.messages import MotionChunk, RobotState
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
-FIGURES = {"task", "policy", "ablation", "episodes", "success_rate", "metric_mean", "safety_stops"}
+FIGURES = {"task", "policy", "ablation", "episodes", "success_rate", "metric_mean", "safety_stops", "failure_modes"}
 
 
 def run_json(capsys, *args: str) -> tuple[int, dict, str]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import subprocess
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from services.controller.safety import SafetyLimits
 from services.policy import ablations
 from services.policy.scripted import WipePlan
 from shared import se3
-from shared.messages import MotionChunk
+from shared.messages import MotionChunk, SceneObjects
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -22,9 +23,35 @@ DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 def plan_output(t_s: float = 3.0) -> dict:
-    T0 = np.eye(4)
-    T0[:3, :3], T0[:3, 3] = DOWN, [0.45, 0.0, 0.08]
-    return WipePlan(T0, 0).chunk_arrays(int(t_s * 1e9))  # pressing: d > 0 along TCP z
+    """The erase plan's chunk t_s into an episode over a level board (pressing: d > 0 along TCP z)."""
+    from services.policy.serve import Observation
+    from shared.messages import RobotState, SceneObjects
+
+    def obs(t: float) -> Observation:
+        z7 = np.zeros(7)
+        pose = se3.matrix_to_pose(np.block([[DOWN, np.array([[0.45], [0.0], [0.08]])], [np.zeros((1, 3)), 1.0]]))
+        state = RobotState(
+            stamp_ns=int(t * 1e9),
+            q=z7,
+            dq=z7,
+            tau_measured=z7,
+            tcp_pose=pose,
+            tcp_twist=np.zeros(6),
+            wrench_tcp=np.zeros(6),
+            gripper_width=0.04,
+            mode="test",
+        )
+        board = SceneObjects(
+            stamp_ns=int(t * 1e9),
+            count=1,
+            names=["board"],
+            poses=np.array([[0.55, 0.0, 0.025, 1.0, 0, 0, 0]]),
+            sizes=np.array([[0.16, 0.11, 0.005]]),
+        )
+        return Observation(state, {}, "", "erase", 0.0, board)
+
+    plan = WipePlan.start(obs(0.0))
+    return plan.chunk(obs(t_s))
 
 
 def test_each_ablation_replaces_only_the_compliance_channels():
@@ -127,8 +154,24 @@ def test_served_chunks_carry_the_ablation(procs):
     with session_scope(settings) as session:
         sub = subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m))
         pub = MessagePublisher(session, keys.robot_state, first_put_wait_s=0)
+        scene_pub = MessagePublisher(session, keys.scene_objects, first_put_wait_s=0)
         pose = se3.matrix_to_pose(np.block([[DOWN, np.array([[0.45], [0.0], [0.08]])], [np.zeros((1, 3)), 1.0]]))
 
+        def board() -> None:  # the erase plan plans from the board it sees
+            while not stop.is_set():
+                scene_pub.put(
+                    SceneObjects(
+                        stamp_ns=time.time_ns(),
+                        count=1,
+                        names=["board"],
+                        sizes=np.array([[0.16, 0.11, 0.005]]),
+                        poses=np.array([[0.55, 0.0, 0.025, 1.0, 0.0, 0.0, 0.0]]),
+                    )
+                )
+                stop.wait(0.1)
+
+        scene_thread = threading.Thread(target=board, daemon=True)
+        scene_thread.start()
         thread = stream_states(pub, stop, pose)
         try:
             ok = wait_until(lambda: len(chunks) >= 3 or service.poll() is not None, timeout=30)
@@ -136,8 +179,10 @@ def test_served_chunks_carry_the_ablation(procs):
         finally:
             stop.set()
             thread.join(2)
+            scene_thread.join(2)
             sub.undeclare()
             pub.close()
+            scene_pub.close()
     for c in chunks:
         np.testing.assert_array_equal(c.stiffness, np.tile(ablations.POSITION_K, (c.T, 1)))
         assert not c.displacement.any()

@@ -49,8 +49,7 @@ def button_scene(stamp_ns: int) -> SceneObjects:
 def test_every_sim_task_has_a_script_and_the_object_tasks_need_the_scene():
     assert set(SCRIPTS) == {"erase", *SCENE_TASKS}
     backend = ScriptedBackend()
-    assert not backend.needs_scene("erase")  # the task starts the eraser over the letters
-    assert all(backend.needs_scene(t) for t in SCENE_TASKS)
+    assert all(backend.needs_scene(t) for t in ("erase", *SCENE_TASKS))  # erase: the board's height and tilt
     assert "no scripted policy for task 'juggle' yet" in backend.check_task("juggle")
 
 

@@ -49,14 +49,16 @@ def press_and_sweep(env, force, height=0.0, seconds=5.0):
     arm, task = ScriptedArm(env), env.task
     T0 = env.robot.tcp_pose()
     R, p = T0[:3, :3], T0[:3, 3].copy()
-    z = task.board_top + 0.01 + height
+    z = task.board_top + 0.01 + height  # the board under the start (it is tilted: follow its plane)
     arm.move(p, [p[0], p[1], z + 0.01], R, 1.0)
     arm.move([p[0], p[1], z + 0.01], [p[0], p[1], z], R, 1.0)
     for i in range(500):
         env.step(arm.torque([p[0], p[1], z], R, DOWN * force * (i + 1) / 500))
         if env.status().state != "running":
             return
-    arm.move([p[0], p[1], z], [task.cells[:, 0].max() + 0.04, p[1], z], R, seconds, force=DOWN * force)
+    x_end = task.cells[:, 0].max() + 0.04
+    z_end = task.surface_z(x_end, p[1]) + 0.01 + height
+    arm.move([p[0], p[1], z], [x_end, p[1], z_end], R, seconds, force=DOWN * force)
 
 
 def test_erase_succeeds_with_a_firm_wipe(env):
@@ -70,7 +72,7 @@ def test_erase_succeeds_with_a_firm_wipe(env):
 def test_erase_hovering_erases_nothing_and_times_out(env):
     env.reset("erase", seed=4)
     env.task.time_limit_s = 6.0
-    press_and_sweep(env, force=0.0, height=0.005)
+    press_and_sweep(env, force=0.0, height=0.01)  # clear of the tilted board's edges
     for _ in range(2000):
         env.step()
         if env.status().state != "running":

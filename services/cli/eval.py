@@ -51,6 +51,16 @@ import numpy as np
 
 CHUNK_PERIOD_TICKS = 100  # 0.1 s at 1 kHz: a new chunk every chunk step, as `compvla-policy serve`
 PEAK_EVERY_TICKS = 10  # peak force at 100 Hz, the rate of RobotState (what the gateway's peak sees)
+# Failure modes, counted separately per run: the paper's two for position control (pressing into a
+# safety stop, losing contact), the time running out, anything else. "safety_stop" is the robot's
+# reflex or the task's own "pressed too hard"; "lost_contact" an episode that, while its policy
+# meant to press (the policy's own k_1 |d| >= INTENT_N before any ablation), felt a contact force
+# of CONTACT_N or more less than KEPT_CONTACT of that time; "timeout" the task's or the eval's
+# time limit, or a replayed demonstration that ran out.
+FAILURE_MODES = ("safety_stop", "lost_contact", "timeout", "other")
+INTENT_N = 2.0  # N
+CONTACT_N = 1.0  # N
+KEPT_CONTACT = 0.5
 CONTACT_RICH = ("erase", "pivot", "cup_dispense")
 ERASE_ABLATIONS = ("none", "no_virtual", "position")
 PIVOT_ABLATIONS = ("none", "fixed_k")
@@ -92,6 +102,9 @@ class EpisodeResult:
     wall_s: float
     chunks: int
     demonstration: int | None = None  # dataset episode_index of a replay
+    failure_mode: str = ""  # one of FAILURE_MODES for a failed episode, "" for a success
+    contact_kept: float | None = None  # fraction of the time meant to press that had contact
+    perturbation: dict[str, list[float]] = field(default_factory=dict)  # name -> [seed's, perturbed]
     profile: list[list[float]] = field(default_factory=list, repr=False)  # rows of PROFILE_COLUMNS at 10 Hz
 
     def record(self) -> dict[str, Any]:
@@ -129,6 +142,11 @@ class RunResult:
     def safety_stops(self) -> int:
         return sum(e.safety_stop for e in self.episodes)
 
+    @property
+    def failure_modes(self) -> dict[str, int]:
+        counts = Counter(e.failure_mode for e in self.episodes if not e.success)
+        return {mode: counts.get(mode, 0) for mode in FAILURE_MODES}
+
     def summary(self) -> dict[str, Any]:
         """The figures of `--json`: exactly these keys."""
         return {
@@ -139,6 +157,7 @@ class RunResult:
             "success_rate": _num(self.success_rate),
             "metric_mean": _num(self.metric_mean),
             "safety_stops": self.safety_stops,
+            "failure_modes": self.failure_modes,
         }
 
     def record(self) -> dict[str, Any]:
@@ -153,6 +172,17 @@ class RunResult:
             "max_torque_step_nm": _num(max((e.max_torque_step_nm for e in self.episodes), default=0.0)),
             "per_episode": [e.record() for e in self.episodes],
         }
+
+
+def failure_mode(reason: str, safety_stop: bool, contact_kept: float | None) -> str:
+    """The failure mode (FAILURE_MODES) of a failed episode from its reason and contact record."""
+    if safety_stop or reason.startswith("safety_stop") or reason == "pressed too hard":
+        return "safety_stop"
+    if contact_kept is not None and contact_kept < KEPT_CONTACT:
+        return "lost_contact"
+    if reason.startswith(("timeout", "replay ended")):
+        return "timeout"
+    return "other"
 
 
 def _num(x: float) -> float | None:
@@ -194,11 +224,12 @@ def load_policy(spec: str, device: str | None = None):
 class EpisodeRunner:
     """Runs episodes of one policy backend; the EdgeController (and its kinematics) is built once."""
 
-    def __init__(self, backend, spec: str, *, max_seconds: float | None = None) -> None:
+    def __init__(self, backend, spec: str, *, max_seconds: float | None = None, perturb: bool = False) -> None:
         from services.controller.core import EdgeController
 
         self.backend, self.spec = backend, spec
         self.max_seconds = max_seconds
+        self.perturb = perturb  # displace each episode's scene within its task's declared uncertainty
         self.controller = EdgeController()
 
     def run(
@@ -225,7 +256,9 @@ class EpisodeRunner:
             demo_index = demo.index
             if demo.seed is not None:
                 seed = demo.seed
-        env = SimEnv(task, seed, cameras=tuple(backend.cameras))
+        # --perturb: the seed's scene (a replay's: its demonstration's) with the task's uncertain
+        # parameters re-drawn, a different draw for every evaluation episode.
+        env = SimEnv(task, seed, cameras=tuple(backend.cameras), perturb=episode if self.perturb else None)
         t_wall = time.perf_counter()
         try:
             ctrl.restart()
@@ -237,6 +270,7 @@ class EpisodeRunner:
             reason, seq, peak, max_step = "", 0, 0.0, 0.0
             prev_tau = np.zeros(7)
             profile: list[list[float]] = []
+            intent_until, wanted, kept = -1, 0, 0  # ticks up to which the policy meant to press; samples
             while env.task.outcome.state == "running":
                 if ctrl.safety.faults:
                     reason = f"controller fault: {ctrl.safety.faults[0]}"
@@ -252,7 +286,10 @@ class EpisodeRunner:
                     images = {cam: env.render(cam).data for cam in backend.cameras}
                     obs = Observation(state, images, instruction, task, 0.0, env.scene())
                     try:
-                        out = ablations.apply(ablation, backend.infer(obs))
+                        own = backend.infer(obs)
+                        if _presses(own):
+                            intent_until = loop.ticks + CHUNK_PERIOD_TICKS
+                        out = ablations.apply(ablation, own)
                         chunk = chunks.from_twists(
                             np.asarray(out["start"], dtype=float),
                             out["twists"],
@@ -280,6 +317,9 @@ class EpisodeRunner:
                     w = env.robot.wrench_tcp()
                     f = math.sqrt(float(w[3] ** 2 + w[4] ** 2 + w[5] ** 2))
                     peak = max(peak, f)
+                    if loop.ticks <= intent_until:
+                        wanted += 1
+                        kept += f >= CONTACT_N
                     if loop.ticks % CHUNK_PERIOD_TICKS == 0:
                         profile.append(_profile_row(env, out_tick, w, f))
                 if on_tick is not None:
@@ -290,12 +330,14 @@ class EpisodeRunner:
             if o.state != "running":
                 reason = o.reason or o.state
             success = o.state == "succeeded"
+            safety_stop = bool(env.robot.reflex) or reason.startswith("safety_stop")
+            contact_kept = kept / wanted if wanted else None
             return EpisodeResult(
                 episode=episode,
                 seed=int(seed),
                 success=success,
                 metric=float(o.metric),
-                safety_stop=bool(env.robot.reflex) or reason.startswith("safety_stop"),
+                safety_stop=safety_stop,
                 reason=reason,
                 peak_force_n=round(peak, 3),
                 max_torque_step_nm=round(max_step, 4),
@@ -303,10 +345,20 @@ class EpisodeRunner:
                 wall_s=round(time.perf_counter() - t_wall, 3),
                 chunks=seq,
                 demonstration=demo_index,
+                failure_mode="" if success else failure_mode(reason, safety_stop, contact_kept),
+                contact_kept=None if contact_kept is None else round(contact_kept, 3),
+                perturbation={k: [round(a, 6), round(b, 6)] for k, (a, b) in env.perturbation.items()},
                 profile=profile,
             )
         finally:
             env.close()
+
+
+def _presses(out: dict) -> bool:
+    """Whether a chunk (before any ablation) means to press now: the spring k_1 |d_p| of its first
+    step (first compliance axis along d) is at least INTENT_N."""
+    k, d = np.asarray(out["stiffness"], dtype=float), np.asarray(out["displacement"], dtype=float)
+    return bool(len(k)) and float(k[0, 3]) * float(np.linalg.norm(d[0, 3:])) >= INTENT_N
 
 
 def _profile_row(env, out, wrench: np.ndarray, f_norm: float) -> list[float]:
@@ -339,7 +391,7 @@ def run_policy(
         print(
             f"[{runner.spec} {task} {ablation}] episode {i + 1}/{episodes} seed {ep.seed}{demo}: {outcome}, "
             f"metric {ep.metric:.2f}, peak force {ep.peak_force_n:.1f} N, {ep.sim_s:.1f} s sim in "
-            f"{ep.wall_s:.1f} s ({ep.reason})",
+            f"{ep.wall_s:.1f} s ({ep.reason}{'; ' + ep.failure_mode if ep.failure_mode else ''})",
             file=progress,
             flush=True,
         )
@@ -367,9 +419,10 @@ def format_run(run: RunResult) -> str:
             f"{e.reason}"
         )
     metric = "erased fraction" if run.task == "erase" else "metric"
+    modes = ", ".join(f"{m.replace('_', ' ')} {n}" for m, n in run.failure_modes.items())
     lines.append(
         f"success {100 * run.success_rate:.1f}% ({sum(e.success for e in run.episodes)}/{run.n}), "
-        f"{metric} {run.metric_mean:.3f}, safety stops {run.safety_stops}"
+        f"{metric} {run.metric_mean:.3f}, safety stops {run.safety_stops}; failures: {modes}"
     )
     return "\n".join(lines)
 
@@ -419,6 +472,15 @@ def format_tables(runs: dict[tuple[str, str, str], RunResult], policies: list[st
                 "Table 3: pivot, variable vs fixed stiffness (success rate)",
                 ["method"] + ["variable K (none)", ABLATION_TITLES["fixed_k"]],
                 rows,
+            )
+        )
+    ran = [r for r in runs.values() if not r.unsupported and r.n]
+    if ran:
+        parts.append(
+            _table(
+                "Failure modes per run (episodes)",
+                ["method", "task", "ablation", *(m.replace("_", " ") for m in FAILURE_MODES)],
+                [[r.policy, r.task, r.ablation, *(str(v) for v in r.failure_modes.values())] for r in ran],
             )
         )
     notes = sorted({f"n/a {r.policy} on {r.task}: {r.unsupported}" for r in runs.values() if r.unsupported})
@@ -561,6 +623,12 @@ def add_arguments(ev) -> None:
     ev.add_argument("--episodes", type=int, default=10, metavar="N", help="episodes per task and method (default 10)")
     ev.add_argument("--seed", type=int, default=0, metavar="S", help="episode i runs scene seed S + i (default 0)")
     ev.add_argument("--ablation", choices=ABLATIONS, default="none", help="serve-time ablation (paper Sec. 5.3)")
+    ev.add_argument(
+        "--perturb",
+        action="store_true",
+        help="displace every episode's scene within its task's declared uncertainty (Task.uncertain: "
+        "erase's board height and tilt, ...); a replay keeps its demonstration",
+    )
     ev.add_argument("--table", action="store_true", help="run the paper's Table 1 grid and its two ablations")
     ev.add_argument("--out", metavar="DIR", default=None, help="write results.json, profiles/ and plots/ here")
     ev.add_argument("--json", action="store_true", help="print one JSON object of the figures as the last line")
@@ -607,7 +675,9 @@ def run_eval(args, out=None, progress=None) -> int:
                 reason = backend.check_task(args.task)
                 if reason:
                     raise EvalError(f"policy {spec} cannot run task {args.task!r}: {reason}")
-            runners[spec] = EpisodeRunner(backend, spec, max_seconds=args.max_seconds)
+            runners[spec] = EpisodeRunner(
+                backend, spec, max_seconds=args.max_seconds, perturb=bool(getattr(args, "perturb", False))
+            )
     except EvalError as exc:
         print(f"compvla eval: {exc}", file=progress)
         return 2
@@ -630,6 +700,7 @@ def run_eval(args, out=None, progress=None) -> int:
             "episodes": args.episodes,
             "seed": args.seed,
             "max_seconds": args.max_seconds,
+            "perturb": bool(getattr(args, "perturb", False)),
             "wall_s": round(time.perf_counter() - t0, 2),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

@@ -11,11 +11,12 @@ across it) and force through the virtual displacement d (force about k d along t
 with k and d inside the limits every side shares (`shared.limits`: |k_p d_p| <= FORCE_MAX,
 |d_p| <= D_POS_MAX):
 
-- erase (`WipePlan`): from the first observed TCP pose, lower the eraser 5 cm onto the board
-  and wipe along base +x, soft along the TCP z axis (k_p = 200 N/m) with d = 4 cm into the
-  board, i.e. about 8 N of pressing force. Its reference is absolute (the plan's pose at the
-  observation time, not the measured pose), so tracking lag under friction does not accumulate
-  from chunk to chunk.
+- erase (`WipePlan`): turn the eraser flat to the board seen in the scene, lower it onto the
+  seen surface and wipe along base +x following the seen slope, soft along the TCP z axis
+  (k_p = 200 N/m) with d into the board integrated on the felt force towards 10 N (the board's
+  height and tilt vary per episode and the scene estimate is a few mm off: the feel corrects
+  it). Its reference is absolute (the plan's pose at the observation time, not the measured
+  pose), so tracking lag under friction does not accumulate from chunk to chunk.
 - cup_dispense (`PressPlan`): over the button seen in the scene, come down slowly until the
   felt force says "touch" (the touch height is the TCP height then), then press to 15 mm
   below it: the reference goes to that depth and the displacement d along the press axis
@@ -115,52 +116,62 @@ class Plan(ABC):
 
 # --- erase --------------------------------------------------------------------------------------
 
-DESCENT_M, DESCENT_S = 0.05, 2.0  # the task starts the eraser 5 cm above the board
-PRESS_S = 0.6  # then the virtual displacement grows: the pressing force ramps in
-SWEEP_M, SWEEP_S = 0.24, 7.0  # along base +x, over the letters
-K = np.array([30.0, 30.0, 30.0, 200.0, 500.0, 500.0])  # soft along d (the contact axis)
-D = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.04])  # 4 cm into the board, along TCP z (down)
-GRIPPER = 0.04
 
+class WipePlan(Plan):
+    """Erase: the eraser turned flat to the board it sees, lowered onto it, then pressed with a
+    regulated force while wiping along the board's x over the letters.
 
-class WipePlan:
-    """The reference TCP pose as a function of time since the start, from the first observed pose."""
+    The board is seen through the scene estimate (…/scene/objects: a few mm and about a degree
+    off) and its height and tilt vary per episode, so the plan never trusts a height: its
+    reference goes down to the *seen* surface and follows its seen slope, and the force comes
+    from the virtual displacement d along the soft TCP z axis (k_p = 200 N/m), integrated on
+    the felt force along TCP z towards FORCE (10 N): the estimate's error becomes a few N of
+    force error that the integrator removes, as an operator regulates on what they feel.
+    """
 
-    needs_scene = False  # the task starts the eraser over the first letter: the pose is enough
+    FACE = 0.01  # m: the eraser's wiping face below the TCP (the tool the arm holds)
+    ALIGN_S = 0.8  # s: turned flat to the seen board
+    DESCENT_S = 2.0  # s: the reference down onto the seen surface
+    PRESS_S = 0.6  # s: then d ramps in to D0...
+    SWEEP_M, SWEEP_S = 0.24, 7.0  # ...and the wipe along the board's x, over the letters
+    K = np.array([30.0, 30.0, 30.0, 200.0, 500.0, 500.0])  # soft along d (the contact axis)
+    FORCE = 10.0  # N: the press the plan regulates to
+    D0 = FORCE / 200.0  # m: the press of the seen surface, before any feel
+    GAIN = 0.002  # m of d per N of force error per s
+    D_MAX = 0.85 * limits.FORCE_MAX / 200.0  # m: k d at most 85% of the safety layer's force bound
+    GRIPPER = 0.04
 
-    def __init__(self, T0: np.ndarray, t0_ns: int) -> None:
-        self.T0, self.t0_ns = T0, t0_ns
+    def __init__(self, obs) -> None:
+        super().__init__(obs)
+        from services.recorder.operators import Board  # the plane the operator sees, one definition
 
-    @classmethod
-    def start(cls, obs) -> WipePlan:
-        return cls(se3.pose_to_matrix(obs.state.tcp_pose), obs.state.stamp_ns)
+        self.board = Board(obs.scene)
+        self.R = self.board.R @ self.T0[:3, :3]
+        self.d = self.D0
+        self._t_last = 0.0
 
-    def chunk(self, obs) -> dict[str, np.ndarray]:
-        return self.chunk_arrays(obs.state.stamp_ns)
+    def _surface(self, x: float, y: float) -> float:
+        return self.board.z(x, y) + self.FACE
 
-    def pose(self, t_ns: int) -> np.ndarray:
-        t = (t_ns - self.t0_ns) / 1e9
+    def observe(self, obs, t: float) -> None:
+        dt, self._t_last = max(0.0, t - self._t_last), t
+        if t > self.DESCENT_S + self.PRESS_S:
+            felt = float(obs.state.wrench_tcp[5])
+            self.d = float(np.clip(self.d + self.GAIN * (self.FORCE - felt) * dt, 0.0, self.D_MAX))
+
+    def sample(self, t: float):
         T = self.T0.copy()
-        T[2, 3] -= DESCENT_M * chunks.smoothstep(t / DESCENT_S)
-        T[0, 3] += SWEEP_M * chunks.smoothstep((t - DESCENT_S - PRESS_S) / SWEEP_S)
-        return T
-
-    def displacement(self, t_ns: int) -> np.ndarray:
-        """Zero while the eraser comes down onto the board (touch without impact), then pressing."""
-        t = (t_ns - self.t0_ns) / 1e9
-        return D * chunks.smoothstep((t - DESCENT_S) / PRESS_S)
-
-    def chunk_arrays(self, obs_ns: int) -> dict[str, np.ndarray]:
-        """The chunk of the plan at observation time `obs_ns` (the server builds the MotionChunk)."""
-        knots = [self.pose(obs_ns + int(i * DT * 1e9)) for i in range(HORIZON + 1)]
-        return {
-            "start": knots[0],
-            "twists": chunks.twists_through(knots, DT),
-            "gripper": np.full(HORIZON, GRIPPER),
-            "stiffness": np.tile(K, (HORIZON, 1)),
-            "displacement": np.stack([self.displacement(obs_ns + int(i * DT * 1e9)) for i in range(1, HORIZON + 1)]),
-            "dt": DT,
-        }
+        T[:3, :3] = se3.interpolate_pose(self.T0, _pose(self.R, self.T0[:3, 3]), chunks.smoothstep(t / self.ALIGN_S))[
+            :3, :3
+        ]
+        T[0, 3] += self.SWEEP_M * chunks.smoothstep((t - self.DESCENT_S - self.PRESS_S) / self.SWEEP_S)
+        z0, surface = float(self.T0[2, 3]), self._surface(T[0, 3], T[1, 3])
+        T[2, 3] = z0 + (surface - z0) * chunks.smoothstep(t / self.DESCENT_S)
+        ramp = chunks.smoothstep((t - self.DESCENT_S) / self.PRESS_S)
+        d = np.zeros(6)
+        # Zero while the eraser comes down onto the board (touch without impact), then pressing.
+        d[5] = self.d if t > self.DESCENT_S + self.PRESS_S else self.D0 * ramp
+        return T, self.GRIPPER, self.K, d
 
 
 # --- cup_dispense -------------------------------------------------------------------------------

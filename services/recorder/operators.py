@@ -19,25 +19,51 @@ from shared import chunks, se3
 from shared.messages import RobotState, SceneObjects
 
 
+class Board:
+    """The board's top plane as the operator sees it (…/scene/objects: a noisy estimate)."""
+
+    def __init__(self, scene: SceneObjects | None) -> None:
+        if scene is None or "board" not in scene.names:
+            raise ValueError("erase: the operator needs to see the board (…/scene/objects)")
+        T = scene.pose("board")
+        half = scene.sizes[scene.names.index("board")]
+        self.R = T[:3, :3]
+        self.normal = self.R[:, 2]
+        self.top = T[:3, 3] + self.normal * float(half[2])
+
+    def z(self, x: float, y: float) -> float:
+        n, t = self.normal, self.top
+        return float(t[2] - (n[0] * (x - t[0]) + n[1] * (y - t[1])) / n[2])
+
+
 class EraseOperator:
     """Erase: come down onto the board, press with a steady force, wipe along the letters, lift.
 
-    The task starts the eraser about 5 cm above the board before the first letter, the letters
-    in a row along base +x (the scene the operator sees).
+    The task starts the eraser above the nominal board before the first letter, the letters in
+    a row along the board's x. The operator sees the board through the scene estimate (a few
+    mm and a degree off, `services.sim.tasks.base.PERCEPTION_POS_M`): it turns the eraser flat
+    to the board it sees, slows down before the surface it expects, and feels for the touch;
+    from then on it follows the board's seen slope, corrected by where the touch really was,
+    and regulates the press on the felt force.
     """
 
     task = "erase"
     CONTACT_N = 1.5  # felt force that says "touching"...
     CONTACT_STATES = 3  # ...over this many consecutive states (30 ms at 100 Hz)
+    ALIGN_S = 0.8  # s: the eraser turned flat to the seen board first
     DESCENT_SPEED = 0.025  # m/s
     TOUCH_SPEED = 0.008  # m/s, the last centimetres: touch, don't hit
-    SLOW_AFTER_M = 0.035  # the board is about 5 cm below the start
+    SLOW_ABOVE = 0.02  # m above the expected surface: slow down
+    REACH_BELOW = 0.03  # m below the expected surface: no board there
+    FACE = 0.01  # m: the eraser's face below the TCP (the tool the operator holds)
     FORCE_GAIN = 0.004  # m of overshoot per N of force error per second
     MAX_OVERSHOOT = 0.03  # m past the surface
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
         self.T0 = np.array(T0, dtype=float)
-        self.force = float(rng.uniform(6.0, 10.0))  # N
+        self.board = Board(scene)
+        self.R = self.board.R @ self.T0[:3, :3]  # tilted with the board it sees
+        self.force = float(rng.uniform(10.0, 14.0))  # N
         self.sweep_m = float(0.24 + rng.uniform(0.0, 0.02))
         self.sweep_s = float(rng.uniform(6.0, 8.0))
         self.wobble_m = float(rng.uniform(0.0, 0.004))  # a hand does not wipe in a straight line
@@ -45,52 +71,69 @@ class EraseOperator:
         self.gripper = 0.04
         self.phase = "descend"
         self.z = self.T0[2, 3]
-        self.contact_z: float | None = None
+        self.offset = 0.0  # m: where the touch was against the expected surface
         self.overshoot = 0.0
         self._t_phase = 0.0
         self._t_last = 0.0
         self._last_stamp = -1
         self._touching = 0  # consecutive states with a felt force above CONTACT_N
 
+    def _surface(self, x: float, y: float) -> float:
+        """TCP height with the eraser face on the seen board at (x, y)."""
+        return self.board.z(x, y) + self.FACE
+
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
         """The leader's TCP target (4x4) at t seconds into the episode, or None when done."""
         # A stalled operator resumes where it was: no leap of the target after a pause.
         dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
-        felt = float(state.wrench_tcp[5])  # force along TCP z (pointing down, into the board)
+        felt = float(state.wrench_tcp[5])  # force along TCP z (pointing into the board)
         if state.stamp_ns != self._last_stamp:  # a new state: count how long the touch lasts
             self._last_stamp = state.stamp_ns
             self._touching = self._touching + 1 if felt > self.CONTACT_N else 0
         T = self.T0.copy()
+        T[:3, :3] = se3.interpolate_pose(self.T0, _with_rotation(self.T0, self.R), chunks.smoothstep(t / self.ALIGN_S))[
+            :3, :3
+        ]
+        x, y = T[0, 3], T[1, 3]
         if self.phase == "descend":
-            near = self.T0[2, 3] - self.z > self.SLOW_AFTER_M  # slow down where the board should be
-            self.z -= (self.TOUCH_SPEED if near else self.DESCENT_SPEED) * dt
+            expected = self._surface(x, y)
+            near = self.z < expected + self.SLOW_ABOVE  # slow down where the board should be
+            if t > self.ALIGN_S * 0.5:
+                self.z -= (self.TOUCH_SPEED if near else self.DESCENT_SPEED) * dt
             # A touch is a force that lasts (a jolt of the hand is not), and not below the reach.
-            if self._touching >= self.CONTACT_STATES or self.z < self.T0[2, 3] - 0.08:
-                self.contact_z = float(state.tcp_pose[2]) if self._touching else self.z
+            if self._touching >= self.CONTACT_STATES or self.z < expected - self.REACH_BELOW:
+                contact = float(state.tcp_pose[2]) if self._touching else self.z
+                self.offset = contact - expected
                 self.phase, self._t_phase = "wipe", t
         elif self.phase == "wipe" and self.overshoot >= self.MAX_OVERSHOOT - 1e-4 and felt < 0.3:
             self.phase, self.overshoot = "descend", 0.0  # pressed through to the limit and felt nothing: no board
-            self.z, self._touching = self.contact_z - self.MAX_OVERSHOOT, 0
+            self.z, self._touching = self._surface(x, y) + self.offset - self.MAX_OVERSHOOT, 0
         if self.phase in ("wipe", "lift"):
             s = (t - self._t_phase) / 0.6  # the force ramps in over 0.6 s
             goal = self.force * chunks.smoothstep(s)
             if self.phase == "wipe":
                 step = self.FORCE_GAIN * (goal - felt) * dt
                 self.overshoot = float(np.clip(self.overshoot + step, 0.0, self.MAX_OVERSHOOT))
-            self.z = self.contact_z - self.overshoot
             u = (t - self._t_phase - 0.6) / self.sweep_s
             T[0, 3] += self.sweep_m * chunks.smoothstep(u)
             T[1, 3] += self.wobble_m * np.sin(2 * np.pi * self.wobble_hz * max(0.0, t - self._t_phase))
+            self.z = self._surface(T[0, 3], T[1, 3]) + self.offset - self.overshoot  # along the seen slope
             if self.phase == "wipe" and u >= 1.0:
                 self.phase, self._t_lift = "lift", t
             if self.phase == "lift":
                 lift = chunks.smoothstep((t - self._t_lift) / 1.0)
                 self.overshoot *= 1.0 - lift
-                self.z = self.contact_z - self.overshoot + 0.05 * lift
+                self.z = self._surface(T[0, 3], T[1, 3]) + self.offset - self.overshoot + 0.05 * lift
                 if lift >= 1.0:
                     return None
         T[2, 3] = self.z
         return T
+
+
+def _with_rotation(T: np.ndarray, R: np.ndarray) -> np.ndarray:
+    out = np.array(T, dtype=float)
+    out[:3, :3] = R
+    return out
 
 
 class Touch:

@@ -14,8 +14,12 @@ import numpy as np
 from services.sim.model import CAMERAS, READY_Q, SceneOptions, fr3_spec
 from services.sim.robot import RobotInterface, SafetyThresholds
 from services.sim.tasks import TASKS, Task, task_class
+from services.sim.tasks.base import PERCEPTION_POS_M, PERCEPTION_ROT_DEG
 from shared import se3
 from shared.messages import CameraFrame, RobotState, SceneObjects, TaskStatus
+
+PERTURB_STREAM = 1_000_003  # seed-stream tags: perturbation and perception draw apart from the scene
+PERCEPTION_STREAM = 1_000_033
 
 
 class SimEnv:
@@ -28,6 +32,7 @@ class SimEnv:
         safety: SafetyThresholds | None = None,
         camera_hz: float = 10.0,
         cameras: tuple[str, ...] = CAMERAS,
+        perturb: int | None = None,
     ) -> None:
         unknown = set(cameras) - set(CAMERAS)
         if unknown:
@@ -40,14 +45,28 @@ class SimEnv:
         self.cameras = tuple(cameras)
         self._renderer: mujoco.Renderer | None = None
         self.task_id = ""
-        self.reset(task, seed)
+        self.reset(task, seed, perturb=perturb)
 
     # --- lifecycle ----------------------------------------------------------------------
-    def reset(self, task: str | None = None, seed: int | None = None, task_id: str = "") -> RobotState:
+    def reset(
+        self, task: str | None = None, seed: int | None = None, task_id: str = "", perturb: int | None = None
+    ) -> RobotState:
+        """A fresh scene of `task` from `seed`. `perturb` (an integer) re-draws the task's uncertain
+        parameters (`Task.uncertain`, inside their declared bounds) from its own stream: the
+        seed's scene displaced as far as the task declares it can be, the arm's start unchanged.
+        What changed is in `self.perturbation` (name -> (seed's value, perturbed value))."""
         name = task or self.task.name
         cls = task_class(name)
         self.seed = int(seed if seed is not None else getattr(self, "seed", 0))
         self.task: Task = cls(np.random.default_rng(self.seed))
+        self.perturbation: dict[str, tuple[float, float]] = {}
+        if perturb is not None:
+            self.perturbation = self.task.perturb(np.random.default_rng([self.seed, PERTURB_STREAM, int(perturb)]))
+        # The perception error of this episode (its own stream: the scene is the seed's either way).
+        noise = np.random.default_rng([self.seed, PERCEPTION_STREAM])
+        self._scene_bias = np.eye(4)
+        self._scene_bias[:3, :3] = se3.exp_so3(np.radians(noise.uniform(-PERCEPTION_ROT_DEG, PERCEPTION_ROT_DEG, 3)))
+        self._scene_bias[:3, 3] = noise.uniform(-PERCEPTION_POS_M, PERCEPTION_POS_M, 3)
         self.task_id = task_id
         spec = fr3_spec(self.options)
         self.task.build(spec)
@@ -141,7 +160,23 @@ class SimEnv:
         )
 
     def scene(self) -> SceneObjects:
-        """The task's visible objects (`Task.visible` geoms): poses and sizes, as a camera sees them."""
+        """The task's visible objects (`Task.visible` geoms): poses and sizes, as a perception system
+        estimates them: every pose off by this episode's constant error (up to
+        `PERCEPTION_POS_M` per axis and `PERCEPTION_ROT_DEG` about each axis, rotated about the
+        object's centre; sizes exact). What …/scene/objects carries and operators and scripted
+        policies plan from; `true_scene` is the exact one."""
+        exact = self.true_scene()
+        B = self._scene_bias
+        poses = []
+        for pose in exact.poses:
+            T = se3.pose_to_matrix(pose)
+            T[:3, :3] = B[:3, :3] @ T[:3, :3]
+            T[:3, 3] = T[:3, 3] + B[:3, 3]
+            poses.append(se3.matrix_to_pose(T))
+        return exact.model_copy(update={"poses": np.array(poses).reshape(exact.count, 7)})
+
+    def true_scene(self) -> SceneObjects:
+        """The visible objects' exact poses and sizes (tests, figures; no policy sees this)."""
         m, d = self.model, self.data
         names, poses, sizes = [], [], []
         for name in self.task.visible:

@@ -19,16 +19,45 @@ class Outcome:
     reason: str = ""
 
 
+# What a perception system gets wrong about the scene (…/scene/objects, `SimEnv.scene`): a
+# constant error per episode, as a camera calibration error is, on every visible object alike:
+# up to PERCEPTION_POS_M per base axis and PERCEPTION_ROT_DEG about each base axis (uniform).
+PERCEPTION_POS_M = 0.003
+PERCEPTION_ROT_DEG = 1.0
+
+
 class Task(ABC):
     name: str = ""
     instruction: str = ""
     time_limit_s: float = 60.0
     # Geoms a camera (and an operator) sees, reported on …/scene/objects: poses and sizes only.
     visible: tuple[str, ...] = ()
+    # The declared randomisation: parameter -> (low, high), each drawn uniformly per seed, in
+    # this order, into `params` (SI units, angles in rad). `uncertain` names those a policy
+    # knows only through its sensing (cameras, felt contact): what `SimEnv(perturb=...)` (and
+    # `compvla eval --perturb`) re-draws inside the same bounds while the rest of the scene
+    # (and the arm's start) stays the seed's.
+    randomisation: dict[str, tuple[float, float]] = {}
+    uncertain: tuple[str, ...] = ()
 
     def __init__(self, rng: np.random.Generator) -> None:
         self.rng = rng
         self.outcome = Outcome()
+        self.params = {name: float(rng.uniform(lo, hi)) for name, (lo, hi) in self.randomisation.items()}
+
+    def perturb(self, rng: np.random.Generator) -> dict[str, tuple[float, float]]:
+        """Re-draw the uncertain parameters inside their declared bounds (before `build`);
+        returns name -> (seed's value, perturbed value)."""
+        changed = {}
+        for name in self.uncertain:
+            lo, hi = self.randomisation[name]
+            old, self.params[name] = self.params[name], float(rng.uniform(lo, hi))
+            changed[name] = (old, self.params[name])
+        self.derive()
+        return changed
+
+    def derive(self) -> None:  # noqa: B027 (optional hook)
+        """Recompute what follows from `params` (called after `perturb`)."""
 
     @abstractmethod
     def build(self, spec: mujoco.MjSpec) -> None:
