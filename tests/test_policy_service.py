@@ -13,7 +13,15 @@ from compvla_test_support import wait_until
 
 from shared import se3
 from shared.codec import decode
-from shared.messages import CameraFrame, MotionChunk, RobotState, ServiceHealth, TaskCommand, TaskStatus
+from shared.messages import (
+    CameraFrame,
+    MotionChunk,
+    RobotState,
+    SceneObjects,
+    ServiceHealth,
+    TaskCommand,
+    TaskStatus,
+)
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -45,6 +53,8 @@ class Observations:
         self.state_pub = MessagePublisher(session, keys.robot_state, first_put_wait_s=0)
         self.cam_pubs = {c: MessagePublisher(session, keys.camera(c), first_put_wait_s=0) for c in CAMERAS}
         self.cameras: list[str] = []
+        self.scene_pub = MessagePublisher(session, keys.scene_objects, first_put_wait_s=0)
+        self.scene: SceneObjects | None = None  # republished at 10 Hz with a fresh stamp when set
         self.stale = False
         self.states: dict[int, RobotState] = {}
         self.stop = threading.Event()
@@ -61,6 +71,8 @@ class Observations:
             self.states[stamp] = st
             self.state_pub.put(st)
             if i % 5 == 0:
+                if self.scene is not None:
+                    self.scene_pub.put(self.scene.model_copy(update={"stamp_ns": time.time_ns()}))
                 for cam in list(self.cameras):
                     img = rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8)
                     self.cam_pubs[cam].put(CameraFrame(stamp_ns=time.time_ns(), name=cam, width=w, height=h, data=img))
@@ -69,7 +81,7 @@ class Observations:
     def close(self) -> None:
         self.stop.set()
         self.thread.join(2)
-        for pub in (self.state_pub, *self.cam_pubs.values()):
+        for pub in (self.state_pub, self.scene_pub, *self.cam_pubs.values()):
             pub.close()
 
 
@@ -269,6 +281,18 @@ runpy.run_module('services.policy.cli', run_name='__main__')
 """
 
 
+def erase_scene() -> SceneObjects:
+    """The erase scene's objects as the sim shows them (the scripted erase plans from the board)."""
+    pytest.importorskip("mujoco")
+    from services.sim.env import SimEnv
+
+    env = SimEnv("erase", 0, cameras=())
+    try:
+        return env.scene()
+    finally:
+        env.close()
+
+
 def test_scripted_service_without_torch(procs):
     """The scripted path imports no torch; a task without a script is answered with a clear status;
     erase gets chunks from the observed pose."""
@@ -285,6 +309,7 @@ def test_scripted_service_without_torch(procs):
             ),
         ]
         obs = Observations(session, keys, (8, 8))
+        obs.scene = erase_scene()
         try:
             commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
             assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
@@ -295,12 +320,66 @@ def test_scripted_service_without_torch(procs):
             assert not chunks
 
             commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="e1", task="erase"))
+            scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
+            scene.put(TaskStatus(stamp_ns=time.time_ns(), task_id="e1", task="erase", state="running", source="sim"))
             assert wait_until(lambda: len(chunks) >= 2, timeout=10)
             c = chunks[0]
             assert c.obs_stamp_ns in obs.states and c.task_id == "e1" and c.policy == "scripted:erase"
             np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-9)
         finally:
             obs.close()
+            for sub in subs:
+                sub.undeclare()
+    assert service.poll() is None, service.stderr.read()
+
+
+def test_policy_runs_only_episodes_the_controller_acknowledged(procs):
+    """A start that no controller takes (one restarting missed it) gets no chunk and fails, naming
+    the task, within the acknowledgement timeout; an acknowledged one runs, and a stop naming
+    another task leaves it running."""
+    settings = settings_from_env()
+    keys = settings.keys
+    service = procs.python("-c", BLOCK_TORCH)
+    statuses: list[TaskStatus] = []
+    chunks: list[MotionChunk] = []
+    with session_scope(settings) as session:
+        subs = [
+            subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m)),
+            subscribe(
+                session, keys.task_status, TaskStatus, lambda m, _: statuses.append(m) if m.source == "policy" else None
+            ),
+        ]
+        obs = Observations(session, keys, (8, 8))
+        obs.scene = erase_scene()
+        scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
+        try:
+            commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
+            assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
+            t0 = time.monotonic()
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="u1", task="erase"))
+            assert wait_until(lambda: any(s.task_id == "u1" and s.state == "running" for s in statuses), 5)
+            assert wait_until(lambda: any(s.task_id == "u1" and s.state == "failed" for s in statuses), 10)
+            failed = next(s for s in statuses if s.task_id == "u1" and s.state == "failed")
+            assert "not acknowledged" in failed.reason and "u1" in failed.reason, failed
+            assert 2.5 < time.monotonic() - t0 < 6.0
+            assert not chunks  # it never ran
+
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="a1", task="erase"))
+            scene.put(TaskStatus(stamp_ns=time.time_ns(), task_id="a1", task="erase", state="running", source="sim"))
+            assert wait_until(lambda: len(chunks) >= 2, timeout=10), statuses[-1]
+            assert {c.task_id for c in chunks} == {"a1"}
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id="u1", task="erase"))
+            n = len(chunks)
+            assert wait_until(lambda: len(chunks) >= n + 5, timeout=10), "a stop for another task ended the episode"
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id="a1", task="erase"))
+            assert wait_until(lambda: statuses[-1].state == "stopped", timeout=5)
+            time.sleep(0.3)
+            n = len(chunks)
+            time.sleep(0.5)
+            assert len(chunks) == n
+        finally:
+            obs.close()
+            scene.close()
             for sub in subs:
                 sub.undeclare()
     assert service.poll() is None, service.stderr.read()

@@ -9,7 +9,9 @@ import sys
 import threading
 from pathlib import Path
 
+from services.gateway.defaults import MAX_TASKS, POST_BURST, POST_RATE_PER_S
 from shared.logs import add_logging_arguments, setup_logging
+from shared.messages import TASK_ACK_TIMEOUT_S
 from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
 
 TOKEN_ENV = "COMPVLA_GATEWAY_TOKEN"
@@ -29,6 +31,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--http-port", type=int, default=8080, help="HTTP port")
     p.add_argument("--token-file", type=Path, help=f"file holding the bearer token (else ${TOKEN_ENV})")
     p.add_argument("--insecure", action="store_true", help="serve without a token (loopback tests only)")
+    p.add_argument(
+        "--robots",
+        default="",
+        help="comma list of robots served besides --robot (robots with a live controller are served too)",
+    )
+    p.add_argument(
+        "--ack-timeout",
+        type=float,
+        default=TASK_ACK_TIMEOUT_S,
+        metavar="S",
+        help="a started task that its controller (scene) and policy do not acknowledge within S seconds fails",
+    )
+    p.add_argument("--post-rate", type=float, default=POST_RATE_PER_S, help="POSTs a second per token (average)")
+    p.add_argument("--post-burst", type=int, default=POST_BURST, help="POSTs per token in a burst")
+    p.add_argument("--max-tasks", type=int, default=MAX_TASKS, help="tasks kept in the table (oldest finished go)")
     add_zenoh_arguments(p)
     add_logging_arguments(p)
     return p
@@ -55,6 +72,12 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"compvla-gateway: {exc}", file=sys.stderr)
         return 2
+    if not (args.ack_timeout > 0 and args.post_rate > 0 and args.post_burst >= 1 and args.max_tasks >= 1):
+        print(
+            "compvla-gateway: --ack-timeout and --post-rate must be > 0, --post-burst and --max-tasks >= 1",
+            file=sys.stderr,
+        )
+        return 2
     import uvicorn
 
     from services.gateway.app import Gateway, create_app
@@ -70,7 +93,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = settings_from_args(args)
         with ServiceRuntime("gateway", settings) as rt:
-            gateway = Gateway(rt.session, settings)
+            gateway = Gateway(
+                rt.session,
+                settings,
+                robots=tuple(r for r in args.robots.split(",") if r),
+                ack_timeout_s=args.ack_timeout,
+                max_tasks=args.max_tasks,
+                post_rate_per_s=args.post_rate,
+                post_burst=args.post_burst,
+            )
             config = uvicorn.Config(
                 create_app(gateway, token), host=args.host, port=args.http_port, log_level="warning", access_log=False
             )
@@ -84,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             gateway.close()
             if not rt.stop_event.is_set() and not server.started:
                 raise OSError(f"cannot serve HTTP on {args.host}:{args.http_port}")
-    except (ConfigError, OSError) as exc:
+    except (ConfigError, OSError, ValueError) as exc:
         print(f"compvla-gateway: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -46,7 +46,15 @@ from typing import Any, Protocol
 import numpy as np
 
 from shared import chunks
-from shared.messages import CameraFrame, MotionChunk, RobotState, SceneObjects, TaskCommand, TaskStatus
+from shared.messages import (
+    TASK_ACK_TIMEOUT_S,
+    CameraFrame,
+    MotionChunk,
+    RobotState,
+    SceneObjects,
+    TaskCommand,
+    TaskStatus,
+)
 from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
 from shared.service import ServiceRuntime
 
@@ -137,16 +145,15 @@ def _percentiles(values) -> tuple[float, float]:
     return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
 
 
-SCENE_ACK_TIMEOUT_S = 2.0  # how long to wait for the scene to confirm a started task
-
-
 @dataclass
 class Episode:
     task_id: str
     task: str
     instruction: str
-    # A task started by a TaskCommand waits until the scene's owner (sim or controller) reports
-    # it running: states from before its reset would plan from where the last episode ended.
+    # A task started by a TaskCommand runs only once the scene's owner (sim or controller) has
+    # acknowledged it by reporting it running: before that its start may never have reached a
+    # controller (one restarting), and states from before the reset would plan from where the
+    # last episode ended. Unacknowledged after TASK_ACK_TIMEOUT_S, the episode fails.
     ready: bool = True
     started: float = field(default_factory=time.monotonic)
 
@@ -176,6 +183,7 @@ class PolicyServer:
         task: str = "",
         instruction: str = "",
         ablation: str = "none",
+        ack_timeout_s: float = TASK_ACK_TIMEOUT_S,
     ) -> None:
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
@@ -184,6 +192,7 @@ class PolicyServer:
             raise ValueError("max_age_s must be > 0 and period_s >= 0")
         self.backend, self.rt, self.keys = backend, rt, rt.keys
         self.max_age_s, self.period_s, self.clock = max_age_s, period_s, clock
+        self.ack_timeout_s = ack_timeout_s
         self.default_instruction = instruction
         self.lock = threading.Lock()
         self.status = Status()
@@ -193,6 +202,7 @@ class PolicyServer:
         self._scene: SceneObjects | None = None  # newest …/scene/objects (only when the backend needs it)
         self._task_instructions: dict[str, str] = {}  # task -> instruction seen in others' TaskStatus
         self._seq = 0
+        self._acked: deque[str] = deque(maxlen=16)  # task ids the scene reported running
         self._last_logged_reason = None
         s = rt.session
         self.chunk_pub = MessagePublisher(s, self.keys.policy_chunk, first_put_wait_s=1.0, stop_event=rt.stop_event)
@@ -225,7 +235,10 @@ class PolicyServer:
 
     def _on_command(self, cmd: TaskCommand, _sample) -> None:
         if cmd.command == "start":
-            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=not cmd.task_id))
+            ready = not cmd.task_id or cmd.task_id in self._acked
+            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=ready))
+        elif cmd.command == "stop" and cmd.task_id and (ep := self.episode) is not None and ep.task_id != cmd.task_id:
+            return  # a stop for another (an earlier, failed) task: the running episode goes on
         else:
             self.end_episode("stopped" if cmd.command == "stop" else "idle", f"task command {cmd.command}")
 
@@ -235,6 +248,8 @@ class PolicyServer:
         if st.task and st.instruction:
             self._task_instructions[st.task] = st.instruction
         ep = self.episode
+        if st.task_id and st.state == "running" and st.task_id not in self._acked:
+            self._acked.append(st.task_id)  # an acknowledgement may overtake its start (another key)
         if ep is not None and not ep.ready and st.task_id == ep.task_id and st.state == "running":
             self._state = self._scene = None  # only states (and scenes) from after the reset from now on
             ep.ready = True
@@ -253,20 +268,25 @@ class PolicyServer:
                 return
             self.backend.start_episode(ep.task, ep.instruction)
             self.episode = ep
-            self._set_status("running", "", ep)
+            # Always published: it is the policy's acknowledgement of this task id.
+            waiting = "" if ep.ready else f"waiting for the scene to start task {ep.task_id}"
+            self._set_status("running", waiting, ep, force=True)
         log.info("episode", extra={"task": ep.task, "task_id": ep.task_id, "instruction": ep.instruction})
 
-    def end_episode(self, state: str, reason: str) -> None:
+    def end_episode(self, state: str, reason: str, ep: Episode | None = None) -> None:
+        """With `ep` (only if it is still the current one), the status names its task id."""
         with self.lock:
             if self.episode is None and self.status.state != "running":
                 return
+            if ep is not None and self.episode is not ep:
+                return
             self.episode = None
-            self._set_status(state, reason, None)
+            self._set_status(state, reason, ep)
         log.info("episode over", extra={"reason": reason})
 
-    def _set_status(self, state: str, reason: str, ep: Episode | None) -> None:
+    def _set_status(self, state: str, reason: str, ep: Episode | None, force: bool = False) -> None:
         st = self.status
-        changed = (st.state, st.reason) != (state, reason)
+        changed = force or (st.state, st.reason) != (state, reason)
         st.state, st.reason = state, reason
         if ep is not None or state != "running":
             # A status after the episode ended carries no task_id: it must not overwrite the
@@ -366,8 +386,11 @@ class PolicyServer:
         ep = self.episode
         if ep is None:
             return False
-        if not ep.ready and time.monotonic() - ep.started > SCENE_ACK_TIMEOUT_S:
-            ep.ready = True  # nobody owns a scene (a real robot): go on with the current state
+        if not ep.ready and time.monotonic() - ep.started > self.ack_timeout_s:
+            reason = f"not acknowledged: no controller started task {ep.task_id} within {self.ack_timeout_s:g} s"
+            log.warning("task not acknowledged", extra={"task_id": ep.task_id})
+            self.end_episode("failed", reason, ep)
+            return False
         obs, reason = self.snapshot(ep) if ep.ready else (None, f"waiting for the scene to start task {ep.task_id}")
         if obs is not None:
             t0 = time.perf_counter()
