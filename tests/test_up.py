@@ -6,11 +6,12 @@ import os
 import signal
 import subprocess
 import time
+import urllib.error
 import urllib.request
 
 from compvla_test_support import free_port, script, wait_until
 
-from shared.messages import ControllerStatus
+from shared.messages import ControllerStatus, MotionChunk
 from shared.pubsub import subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -24,6 +25,14 @@ def http(method, url, body=None):
     )
     with urllib.request.urlopen(req, timeout=5) as r:
         return r.status, json.loads(r.read())
+
+
+def http_status(method, url, body=None):
+    """(status, decoded body) for any answer, errors included."""
+    try:
+        return http(method, url, body)
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
 
 
 def test_rest_episode_through_the_whole_stack(procs):
@@ -99,6 +108,45 @@ def test_rest_episode_through_the_whole_stack(procs):
     time.sleep(1.0)
     run = subprocess.run(
         [script("compvla"), "run", "--task", "erase", "--seed", "5", "--gateway", base, "--token", TOKEN],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    # The controller restart race: SIGKILL the controller mid-task and post a task at once. The
+    # running task fails saying why; the new one is refused (503: no live controller) or, if the
+    # gateway has not seen the kill yet, fails within the acknowledgement timeout with that reason;
+    # the policy streams no chunk for it; once the controller is back the next task succeeds.
+    chunk_tasks: set[str] = set()
+    with session_scope(settings) as session:
+        sub = subscribe(session, settings.keys.policy_chunk, MotionChunk, lambda m, _: chunk_tasks.add(m.task_id))
+        _, fifth = http("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 6})
+        url = f"{base}/v1/tasks/{fifth['task_id']}"
+        assert wait_until(lambda: http("GET", url)[1]["state"] == "running", 30, step=0.2)
+        time.sleep(1.0)
+        os.kill(http("GET", f"{base}/v1/health")[1]["services"]["controller"]["pid"], signal.SIGKILL)
+        t_kill = time.monotonic()
+        code, raced = http_status("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 7})
+        assert code in (202, 409, 503), (code, raced)  # 409: the kill not seen yet, the robot still busy
+        assert wait_until(lambda: http("GET", url)[1]["state"] == "failed", 10, step=0.1)
+        assert "controller service went away" in http("GET", url)[1]["reason"]
+        if code == 409:  # again, right after the failure, while the controller restarts
+            code, raced = http_status("POST", f"{base}/v1/tasks", {"task": "erase", "seed": 7})
+        if code == 202:
+            raced_url = f"{base}/v1/tasks/{raced['task_id']}"
+            assert wait_until(lambda: http("GET", raced_url)[1]["state"] == "failed", 10, step=0.1)
+            assert time.monotonic() - t_kill < 6.0
+            reason = http("GET", raced_url)[1]["reason"]
+            assert "not acknowledged" in reason or "went away" in reason, reason
+            time.sleep(1.0)
+            assert raced["task_id"] not in chunk_tasks, "the policy ran a task no controller acknowledged"
+        else:
+            assert code == 503 and "no live controller" in raced["detail"], (code, raced)
+        print(f"posted right after the controller was killed: HTTP {code}: {raced}")
+        sub.undeclare()
+    assert wait_until(healthy, 90, step=0.5), "the controller was not restarted"
+    run = subprocess.run(
+        [script("compvla"), "run", "--task", "erase", "--seed", "8", "--gateway", base, "--token", TOKEN],
         capture_output=True,
         text=True,
         timeout=120,

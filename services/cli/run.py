@@ -17,7 +17,12 @@ import urllib.request
 
 
 class GatewayError(RuntimeError):
-    pass
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+RETRY_503_S = 15.0  # a 503 (a service of the robot restarting) is retried this long
 
 
 class GatewayClient:
@@ -42,7 +47,7 @@ class GatewayClient:
                 detail = json.loads(exc.read()).get("detail")
             except Exception:
                 detail = exc.reason
-            raise GatewayError(f"{method} {path}: HTTP {exc.code}: {detail}") from None
+            raise GatewayError(f"{method} {path}: HTTP {exc.code}: {detail}", exc.code) from None
         except OSError as exc:
             raise GatewayError(f"cannot reach the gateway at {self.url}: {exc}") from None
 
@@ -56,15 +61,18 @@ def run_task(
     stop: threading.Event,
     out=sys.stdout,
 ) -> int:
-    try:
-        started = client.call(
-            "POST",
-            "/v1/tasks",
-            {"instruction": instruction, "task": task, "seed": seed, "max_duration_s": max_duration_s},
-        )
-    except GatewayError as exc:
-        print(f"compvla run: {exc}", file=sys.stderr)
-        return 2
+    body = {"instruction": instruction, "task": task, "seed": seed, "max_duration_s": max_duration_s}
+    deadline = time.monotonic() + RETRY_503_S
+    while True:
+        try:
+            started = client.call("POST", "/v1/tasks", body)
+            break
+        except GatewayError as exc:
+            if exc.status == 503 and time.monotonic() < deadline and not stop.wait(1.0):
+                print(f"compvla run: {exc}; retrying", file=sys.stderr, flush=True)
+                continue
+            print(f"compvla run: {exc}", file=sys.stderr)
+            return 2
     task_id = started["task_id"]
     print(f"task {task_id}: {task} - {instruction or '(the task default instruction)'}", file=out, flush=True)
     last_line, info = "", started
