@@ -63,17 +63,50 @@ def _in_frame_rows(R: list[list[float]], a: float, b: float, c: float) -> tuple[
     )
 
 
-def stiffness_and_damping(k: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+DAMPING_FORMS = ("critical", "unit-mass")
+
+
+def damping_coefficients(k, d, Lambda=None, xi: float = 1.0) -> list[float]:
+    """The diagonal damping c (6 floats) in the compliance frames of (k, d).
+
+    - `Lambda` None: App. A.2's form, c_i = 2 sqrt(k_i) ("unit-mass"): critical only for a unit
+      mass. On the FR3 the operational-space inertia is 5-14 kg translationally, so this leaves
+      the arm underdamped (ratios 0.27-0.42 at its home pose).
+    - `Lambda` (6x6 operational-space inertia in the TCP frame, rotation first): Sec. 3's
+      D = 2 xi sqrt(Lambda K), per compliance axis a_i: c_i = 2 xi sqrt(k_i m_i) with
+      m_i = a_i^T Lambda a_i, the inertia the arm shows along that axis ("critical" for xi = 1).
+      The mass along a_i with the other directions held is a_i^T Lambda a_i; with them free it is
+      1 / (a_i^T Lambda^-1 a_i), smaller. Taking the larger errs towards overdamping, so a step
+      response does not overshoot whichever way the other axes are loaded.
+    """
+    if Lambda is None:
+        return [2.0 * math.sqrt(v) for v in k]  # NaN stays NaN, as np.sqrt would give
+    c = []
+    for i in (0, 3):
+        R = _frame_rows(float(d[i]), float(d[i + 1]), float(d[i + 2]))
+        L = Lambda[i : i + 3, i : i + 3].tolist()
+        for j in range(3):
+            a0, a1, a2 = R[0][j], R[1][j], R[2][j]
+            m = (
+                a0 * (L[0][0] * a0 + L[0][1] * a1 + L[0][2] * a2)
+                + a1 * (L[1][0] * a0 + L[1][1] * a1 + L[1][2] * a2)
+                + a2 * (L[2][0] * a0 + L[2][1] * a1 + L[2][2] * a2)
+            )
+            c.append(2.0 * xi * math.sqrt(k[i + j] * max(m, 0.0)))
+    return c
+
+
+def stiffness_and_damping(k: np.ndarray, d: np.ndarray, Lambda=None, xi: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """K and C (6x6, TCP frame) from the diagonal stiffness k = (k_R, k_p) and displacement d.
 
-    The rotational and translational compliance frames are aligned with d_R and d_p. Damping
-    follows the paper, c_i = 2 sqrt(k_i), in the same frames.
+    The rotational and translational compliance frames are aligned with d_R and d_p. Damping is
+    `damping_coefficients` (the paper's c_i = 2 sqrt(k_i) without `Lambda`) in the same frames.
     """
     k = np.asarray(k, dtype=float).tolist()
     if any(v < 0.0 for v in k):
         raise ValueError(f"stiffness must be non-negative, got {k}")
-    c = [2.0 * math.sqrt(v) for v in k]  # NaN stays NaN, as np.sqrt would give
     d = np.asarray(d, dtype=float).tolist()
+    c = damping_coefficients(k, d, Lambda, xi)
     R_rot, R_pos = _frame_rows(*d[0:3]), _frame_rows(*d[3:6])
     flat = []  # K's 36 entries, then C's, row by row: one array built at the end
     for g in (k, c):
@@ -95,17 +128,28 @@ def _block_apply(R: list[list[float]], k: list[float], c: list[float], x: list[f
     return r00 * f0 + r01 * f1 + r02 * f2, r10 * f0 + r11 * f1 + r12 * f2, r20 * f0 + r21 * f1 + r22 * f2
 
 
-def stiffness_damping_apply(k, d, x, v) -> list[float]:
+def stiffness_damping_apply(k, d, x, v, c=None) -> list[float]:
     """K x + C v (6 floats) for the K, C of `stiffness_and_damping(k, d)`, without forming them.
 
     The controller's per-tick form: k and d change every tick, and applying the gains in the
     compliance frames (R~^T, scale, R~) costs a third of building the two 6x6 matrices.
-    Arguments are 6-sequences of floats (lists are fastest).
+    Arguments are 6-sequences of floats (lists are fastest); `c` the damping coefficients in the
+    compliance frames (`damping_coefficients`), by default the unit-mass form 2 sqrt(k).
     """
     if min(k) < 0.0:
         raise ValueError(f"stiffness must be non-negative, got {list(k)}")
-    c = [2.0 * math.sqrt(g) for g in k]
+    if c is None:
+        c = [2.0 * math.sqrt(g) for g in k]
     return [
         *_block_apply(_frame_rows(d[0], d[1], d[2]), k, c, x, v, 0),
         *_block_apply(_frame_rows(d[3], d[4], d[5]), k, c, x, v, 3),
     ]
+
+
+def spring_energy(k, d, x) -> float:
+    """The spring's potential 1/2 x^T K x (J) for the pose error x and the K of (k, d)."""
+    Kx = stiffness_damping_apply(k, d, x, _ZERO6, _ZERO6)
+    return 0.5 * sum(a * b for a, b in zip(Kx, x, strict=True))
+
+
+_ZERO6 = (0.0,) * 6

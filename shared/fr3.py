@@ -2,7 +2,8 @@
 
 Values are those of franky-sim's `fr3.urdf` (a test checks them against the URDF pinocchio loads).
 Note the MuJoCo model (fr3.xml) and Franka's FR3 datasheet use tighter joint ranges on joints
-1, 2, 4, 6 and 7; `safety.SafetyLimits` takes these URDF values by default.
+1, 2, 4, 6 and 7 (`Q_MIN_DATASHEET`, `Q_MAX_DATASHEET`); `safety.SafetyLimits` takes those, so a
+joint faults before the robot's own limit.
 """
 
 from __future__ import annotations
@@ -12,6 +13,9 @@ import math
 JOINT_NAMES = tuple(f"fr3_joint{i}" for i in range(1, 8))
 Q_MIN = (-2.9007, -1.8361, -2.9007, -3.077, -2.8763, 0.4398, -3.0508)  # rad
 Q_MAX = (2.9007, 1.8361, 2.9007, -0.1169, 2.8763, 4.6216, 3.0508)  # rad
+# Franka's FR3 datasheet ranges (and the MuJoCo model's): the safety layer faults before these.
+Q_MIN_DATASHEET = (-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159)  # rad
+Q_MAX_DATASHEET = (2.7437, 1.7837, 2.9007, -0.1518, 2.8065, 4.5169, 3.0159)  # rad
 DQ_MAX = (2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26)  # rad/s
 TAU_MAX = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Nm
 # Reflected rotor inertia per joint (kg m^2), as franky-sim's fr3.xml models it. The URDF has

@@ -29,6 +29,9 @@ URDF_RESOURCE = "assets/fr3.urdf"
 TCP_FRAME = "fr3_hand_tcp"
 
 
+_ZERO7 = np.zeros(7)
+
+
 def _symmetric(A: np.ndarray) -> np.ndarray:
     """The symmetric matrix whose upper triangle is A's."""
     return np.triu(A) + np.triu(A, 1).T
@@ -63,6 +66,13 @@ class FR3Kinematics:
     def __init__(self, urdf: str | Path | None = None, tcp_frame: str = TCP_FRAME, armature=ARMATURE):
         self.model = build_arm_model(urdf, armature)
         self.data = self.model.createData()
+        # C(q, dq) dq is RNEA at zero acceleration on a model without gravity (one pass); off until
+        # a user asks (`with_coriolis`): the recorder needs poses only.
+        self._model_no_gravity = self.model.copy()
+        self._model_no_gravity.gravity.setZero()
+        self._data_no_gravity = self._model_no_gravity.createData()
+        self.with_coriolis = False
+        self.coriolis: np.ndarray | None = None
         if not self.model.existFrame(tcp_frame):
             raise ValueError(f"frame {tcp_frame!r} not in the URDF")
         self.tcp_id = self.model.getFrameId(tcp_frame)
@@ -81,8 +91,11 @@ class FR3Kinematics:
         Minv = pin.computeMinverse(self.model, self.data, probe)
         self._mirror = not np.allclose(Minv, Minv.T)
 
-    def update(self, q, dq) -> FR3Kinematics:
-        """Recompute everything for joint positions q and velocities dq (7 each)."""
+    def update(self, q, dq, coriolis=None) -> FR3Kinematics:
+        """Recompute everything for joint positions q and velocities dq (7 each).
+
+        `coriolis`: C(q, dq) dq as the robot's own model gives it (libfranka); otherwise, with
+        `with_coriolis`, pinocchio computes it from the URDF."""
         model, data = self.model, self.data
         q = np.asarray(q, dtype=float)
         dq = np.asarray(dq, dtype=float)
@@ -99,6 +112,12 @@ class FR3Kinematics:
         self.Minv = _symmetric(Minv) if self._mirror else Minv
         self.q = q
         self.dq = dq
+        if coriolis is not None:
+            self.coriolis = np.asarray(coriolis, dtype=float)
+        elif self.with_coriolis:
+            self.coriolis = pin.rnea(self._model_no_gravity, self._data_no_gravity, q, dq, _ZERO7)
+        else:
+            self.coriolis = None
         return self
 
     def mass_matrix(self) -> np.ndarray:

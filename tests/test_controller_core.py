@@ -76,8 +76,8 @@ def test_holds_at_start_up_then_tracks_a_chunk_then_holds_again(setup):
     assert outs[-1].mode == "hold"
     T_start = ctrl.kinematics.forward(plant.q)
     # 5 cm along the TCP's y axis in 1 s (body twist), then still for 1.5 s
-    chunk = make_chunk(0, 200 * MS, T_start, [0, 0, 0, 0, 0.05, 0])
-    now = 230 * MS  # arrives 30 ms after its observation
+    chunk = make_chunk(0, 170 * MS, T_start, [0, 0, 0, 0, 0.05, 0])
+    now = 200 * MS  # arrives 30 ms after its observation, on the next tick
     assert ctrl.offer_chunk(chunk, now) is None
     taus1, outs = run(ctrl, plant, now, 2600)
     modes = [o.mode for o in outs]

@@ -46,8 +46,11 @@ class EdgeController:
 
     def restart(self) -> None:
         """Forget chunks, faults and the posture: a new episode starts from a hold where the arm is."""
-        self.law = GICController(self._gains)
         self.safety = SafetyLayer(self._limits)
+        L = self.safety.limits
+        self.law = GICController(self._gains, error_bound=(L.target_pos_max, L.target_rot_max))
+        self.kinematics.with_coriolis = self.law.gains.coriolis
+        self._have_state = False
         self.scheduler = ChunkScheduler(self._blend_s)
         self.teleop = TeleopFollower(self._teleop) if self._teleop is not None else None
         self.last_reference: Reference | None = None
@@ -67,7 +70,13 @@ class EdgeController:
         if isinstance(prepared, str):
             reason = prepared
         else:
-            reason = self.scheduler.offer(prepared, now_ns, current=self.last_reference)
+            reason = None
+            if self._have_state:  # where the reference would be at the switch, against the arm
+                sample = prepared.sample(now_ns)
+                if sample is not None:
+                    reason = self.safety.check_switch(sample[0], self.kinematics.T)
+            if reason is None:
+                reason = self.scheduler.offer(prepared, now_ns, current=self.last_reference)
         if reason is not None:
             self.last_rejection = reason
         return reason
@@ -87,14 +96,23 @@ class EdgeController:
         """Where the reference comes from: `seq`, `obs_stamp_ns`, `reason` and `sample(t_ns)`."""
         return self.teleop if self.teleop is not None else self.scheduler
 
-    def step(self, q, dq, t_ns: int) -> TickOutput:
-        kin = self.kinematics.update(q, dq)
+    def step(self, q, dq, t_ns: int, coriolis=None) -> TickOutput:
+        """One tick; `coriolis` C(q, dq) dq from the robot's own model when the backend has one."""
+        kin = self.kinematics.update(q, dq, coriolis)
+        self._have_state = True
+        safety = self.safety
         ref = self.source.sample(t_ns)
-        ref = self.safety.reference(ref, kin.q, kin.dq, kin.T, t_ns)
+        ref = safety.reference(ref, kin.q, kin.dq, kin.T, t_ns)
         if ref is None:
             tau, wrench = None, np.zeros(6)
         else:
-            tau, wrench, _ = self.law.compute_torque(kin, ref)
+            tau, wrench, diag = self.law.compute_torque(kin, ref, safety.dt)
+            if diag.bounded:
+                safety.clamps["target_distance"] += 1
+            safety.refill(diag.dissipation)
+            extra = safety.speed_damping(kin.J, kin.V, wrench, ref.speed)
+            if extra is not None:
+                tau = tau + extra
         self.last_reference = ref
         tau = self.safety.command(tau, kin.dq, t_ns)
         gripper = ref.gripper if ref is not None else self.safety.hold_gripper

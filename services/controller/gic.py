@@ -5,10 +5,21 @@ virtual target X_v = (R_v, p_v), pose error X_e, twist error V_e, wrench F = -K 
 tau = J^T F. Everything is in the TCP frame, rotation first. K and C are applied by
 `shared.compliance.stiffness_damping_apply` (the per-tick form of `stiffness_and_damping`), so
 the controller and the recorder's labels share one definition of the compliance frames.
+
+Beyond App. A.2's tau = J^T F, the law has the terms of Sec. 3's Eq. (imp-law) that the FR3 does
+not provide itself (it compensates gravity only):
+- damping D = 2 xi sqrt(Lambda K) with the operational-space inertia Lambda = (J M^-1 J^T)^-1,
+  critically damped by default; App. A.2's c_i = 2 sqrt(k_i) stays as `damping="unit-mass"`;
+- the Coriolis/centrifugal torque C(q, dq) dq (eta without gravity), from the robot's model
+  when the backend has one (libfranka) and from pinocchio otherwise;
+- optionally the feed-forward Lambda dV_d/dt.
+The stretch of the spring, the virtual target's distance from the measured pose, is bounded
+(`error_bound`): a reference walked away from the arm cannot make the spring pull harder.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -16,7 +27,7 @@ import numpy as np
 from scipy.linalg.lapack import dposv
 
 from shared import se3
-from shared.compliance import stiffness_damping_apply
+from shared.compliance import DAMPING_FORMS, damping_coefficients, spring_energy, stiffness_damping_apply
 
 
 class ArmState(Protocol):
@@ -28,6 +39,7 @@ class ArmState(Protocol):
     J: np.ndarray  # (6, 7) body Jacobian at the TCP, rotation first
     V: np.ndarray  # (6,) TCP body twist J dq
     Minv: np.ndarray  # (7, 7) inverse joint-space inertia
+    coriolis: np.ndarray | None  # (7,) C(q, dq) dq, when computed
 
 
 class ReferenceLike(Protocol):
@@ -118,30 +130,70 @@ def twist_error(V_b: np.ndarray, V_v: np.ndarray, T: np.ndarray, T_v: np.ndarray
     return np.array(law_errors(T.tolist(), V_b.tolist(), T_v.tolist(), V_v.tolist(), _NO_DISPLACEMENT)[1])
 
 
-def task_wrench(k, d, X_e, V_e) -> np.ndarray:
+def task_wrench(k, d, X_e, V_e, c=None) -> np.ndarray:
     """F = -K X_e - C V_e (TCP frame, (torque, force)), K and C of (k, d) as in
-    `shared.compliance.stiffness_and_damping`. All arguments are 6-sequences of floats."""
-    return -np.array(stiffness_damping_apply(k, d, X_e, V_e))
+    `shared.compliance.stiffness_and_damping`; `c` the damping coefficients (default 2 sqrt(k)).
+    k, d, X_e, V_e are 6-sequences of floats."""
+    return -np.array(stiffness_damping_apply(k, d, X_e, V_e, c))
 
 
-def nullspace_torque(J: np.ndarray, Minv: np.ndarray, tau0: np.ndarray, damping: float = 1e-3) -> np.ndarray:
-    """N tau0 with the dynamically consistent projector N = I - J^T (J^+)^T, J^+ = M^-1 J^T Lambda.
+def bound_error(X_e: list[float], pos_max: float, rot_max: float) -> bool:
+    """Shrink X_e in place to |X_e,R| <= rot_max, |X_e,p| <= pos_max; True when it did.
 
-    Dynamic consistency (Khatib) means the posture torque causes no TCP acceleration, so it
-    does not disturb the compliant behaviour or the contact force the chunk asks for; a plain
-    pseudo-inverse would only be statically consistent. Lambda^-1 = J M^-1 J^T gets `damping`
-    on its diagonal to stay invertible at singularities. Written without forming N:
-    N tau0 = tau0 - J^T Lambda (J M^-1 tau0), Lambda^-1 being symmetric positive definite, solved
-    by Cholesky (LAPACK's dposv: a fifth of np.linalg.solve's call overhead at 6x6).
+    |X_e,p| = |p - p_v| is the virtual target's distance from the measured TCP, so this bounds
+    how far the spring is stretched however the reference and d place the target."""
+    hit = False
+    for i, bound in ((0, rot_max), (3, pos_max)):
+        x, y, z = X_e[i], X_e[i + 1], X_e[i + 2]
+        n = math.sqrt(x * x + y * y + z * z)
+        if n > bound:
+            f = bound / n
+            X_e[i], X_e[i + 1], X_e[i + 2] = x * f, y * f, z * f
+            hit = True
+    return hit
+
+
+def spring_potential(T, T_d, k, d, error_bound: tuple[float, float] | None = None) -> float:
+    """The spring's potential 1/2 X_e^T K X_e (J) at pose T (rows) for the reference T_d (rows),
+    k and d (6 floats each), with the law's bound on X_e: what the energy tank meters."""
+    X_e, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, d)
+    if error_bound is not None:
+        bound_error(X_e, *error_bound)
+    return spring_energy(k, d, X_e)
+
+
+def operational_inertia(J: np.ndarray, Minv: np.ndarray, damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """(J M^-1, Lambda): the operational-space inertia Lambda = (J M^-1 J^T)^-1 at the TCP.
+
+    Lambda^-1 gets `damping` on its diagonal to stay invertible at singularities; it is symmetric
+    positive definite, so LAPACK's Cholesky solve (dposv) inverts it at a fifth of
+    np.linalg.inv's call overhead at 6x6, with a least-squares fallback when exactly singular.
     """
     JMinv = J @ Minv
     Lambda_inv = JMinv @ J.T
     Lambda_inv.flat[::7] += damping  # the diagonal of the 6x6
-    b = JMinv @ tau0
-    _, y, info = dposv(Lambda_inv, b)
+    _, Lambda, info = dposv(Lambda_inv, _EYE6)
     if info != 0:  # not positive definite: exactly singular without damping
-        y = np.linalg.lstsq(Lambda_inv, b, rcond=None)[0]
-    return tau0 - J.T @ y
+        Lambda = np.linalg.pinv(Lambda_inv)
+    return JMinv, Lambda
+
+
+_EYE6 = np.eye(6)
+
+
+def nullspace_torque(
+    J: np.ndarray, Minv: np.ndarray, tau0: np.ndarray, damping: float = 1e-3, inertia=None
+) -> np.ndarray:
+    """N tau0 with the dynamically consistent projector N = I - J^T (J^+)^T, J^+ = M^-1 J^T Lambda.
+
+    Dynamic consistency (Khatib) means the posture torque causes no TCP acceleration, so it
+    does not disturb the compliant behaviour or the contact force the chunk asks for; a plain
+    pseudo-inverse would only be statically consistent. Written without forming N:
+    N tau0 = tau0 - J^T Lambda (J M^-1 tau0). `inertia`: `operational_inertia(J, Minv, damping)`
+    when the caller has it already.
+    """
+    JMinv, Lambda = inertia if inertia is not None else operational_inertia(J, Minv, damping)
+    return tau0 - J.T @ (Lambda @ (JMinv @ tau0))
 
 
 @dataclass
@@ -157,17 +209,36 @@ class GICGains:
     posture_stiffness: float = 5.0  # Nm/rad
     posture_damping: float = 1.0  # Nm s/rad
     singular_damping: float = 1e-3  # added to Lambda^-1's diagonal
+    damping: str = "critical"  # "critical": D = 2 xi sqrt(Lambda K) (Sec. 3); "unit-mass": c = 2 sqrt(k) (A.2)
+    xi: float = 1.0  # damping ratio of the "critical" form
+    coriolis: bool = True  # add C(q, dq) dq (the robot compensates gravity only)
+    feedforward: bool = False  # add Lambda dV_d/dt (V_d differentiated per tick, low-passed)
+    feedforward_tau_s: float = 0.02  # s, the low-pass on dV_d/dt
+    # s: low-pass on the reference twist the damper compares against. A chunk's twist is constant
+    # per step and jumps at its knots; a critically damped law (c ~ 2 sqrt(10 kg k)) would turn
+    # each jump into a torque step beyond the FCI's 1 Nm/ms.
+    twist_filter_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.damping not in DAMPING_FORMS:
+            raise ValueError(f"damping must be one of {', '.join(DAMPING_FORMS)}, got {self.damping!r}")
+        if not (math.isfinite(self.xi) and self.xi > 0.0):
+            raise ValueError(f"xi must be positive, got {self.xi}")
 
 
 class GICDiagnostics:
     """What the law computed on one tick, as arrays built on first access (the tick never reads them)."""
 
-    __slots__ = ("_X_e", "_V_e", "_T_d", "_d", "tau_task", "tau_null")
+    __slots__ = ("_X_e", "_V_e", "_T_d", "_d", "tau_task", "tau_null", "tau_dyn", "damping", "dissipation", "bounded")
 
-    def __init__(self, X_e, V_e, T_d, d, tau_task, tau_null):
+    def __init__(self, X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn=None, damping=(), dissipation=0.0, bounded=False):
         self._X_e, self._V_e, self._T_d, self._d = X_e, V_e, T_d, d
         self.tau_task = tau_task  # J^T F (7,)
         self.tau_null = tau_null  # nullspace posture torque (7,)
+        self.tau_dyn = tau_dyn  # Coriolis (+ feed-forward) torque (7,), None when off
+        self.damping = damping  # c, 6 floats in the compliance frames
+        self.dissipation = dissipation  # W: V_e^T C V_e, the power the damper takes out (tank refill)
+        self.bounded = bounded  # True when the spring's stretch hit the error bound
 
     @property
     def pose_error(self) -> np.ndarray:
@@ -190,29 +261,61 @@ class GICDiagnostics:
 class GICController:
     """The per-tick law: reference (X_d, V_d, k, d) and arm state -> joint torque.
 
-    Gravity and the arm's own dynamics are left to the robot (FR3) or the sim, as in the paper.
+    Gravity is left to the robot (FR3) or the sim, as in the paper; the Coriolis term and the
+    damping's inertia come from the arm state (`ArmState.coriolis`, `J`, `Minv`).
+    `error_bound` (m, rad): the largest spring stretch |X_e| (None: unbounded).
     """
 
-    def __init__(self, gains: GICGains | None = None):
+    def __init__(self, gains: GICGains | None = None, error_bound: tuple[float, float] | None = None):
         self.gains = gains or GICGains()
+        self.error_bound = error_bound
         self.posture = None if self.gains.posture is None else np.array(self.gains.posture, dtype=float)
+        self._V_d_prev: np.ndarray | None = None
+        self._A_d = np.zeros(6)  # low-passed dV_d/dt (feed-forward)
+        self._V_f: list[float] | None = None  # low-passed V_d (the damper's reference twist)
 
     def compute_torque(
-        self, state: ArmState, reference: ReferenceLike
+        self, state: ArmState, reference: ReferenceLike, dt: float = 1e-3
     ) -> tuple[np.ndarray, np.ndarray, GICDiagnostics]:
-        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics).
+        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics); `dt` the tick (feed-forward only).
 
         The errors and the wrench are computed on Python floats (`law_errors`, `task_wrench`):
         at 3x3 and 6-vectors a numpy call costs more than its arithmetic, and this runs at 1 kHz.
         """
-        T_d = reference.pose
-        d = reference.displacement.tolist()
-        X_e, V_e = law_errors(state.T.tolist(), state.V.tolist(), T_d.tolist(), reference.twist.tolist(), d)
-        F = task_wrench(reference.stiffness.tolist(), d, X_e, V_e)
-        tau_task = state.J.T @ F
         g = self.gains
+        T_d = reference.pose
+        k = reference.stiffness.tolist()
+        d = reference.displacement.tolist()
+        V_d = reference.twist.tolist()
+        if g.twist_filter_s > 0.0:
+            if self._V_f is None:
+                self._V_f = V_d
+            else:
+                a = dt / (g.twist_filter_s + dt)
+                self._V_f = V_d = [x + a * (v - x) for x, v in zip(self._V_f, V_d, strict=True)]
+        X_e, V_e = law_errors(state.T.tolist(), state.V.tolist(), T_d.tolist(), V_d, d)
+        bounded = self.error_bound is not None and bound_error(X_e, *self.error_bound)
+        inertia = operational_inertia(state.J, state.Minv, g.singular_damping)
+        Lambda = inertia[1]
+        c = damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi)
+        F = task_wrench(k, d, X_e, V_e, c)
+        # Power the damper dissipates: V_e^T C V_e, with C applied in the compliance frames.
+        CV = stiffness_damping_apply(_NO_TWIST, d, _NO_TWIST, V_e, c)
+        dissipation = sum(a * b for a, b in zip(CV, V_e, strict=True))
+        tau_dyn = None
+        if g.feedforward:
+            V_d = reference.twist
+            if self._V_d_prev is not None and dt > 0.0:
+                a = dt / (g.feedforward_tau_s + dt)
+                self._A_d += a * ((V_d - self._V_d_prev) / dt - self._A_d)
+            self._V_d_prev = np.array(V_d, dtype=float)
+            F = F + Lambda @ self._A_d
+        tau_task = state.J.T @ F
+        if g.coriolis and getattr(state, "coriolis", None) is not None:
+            tau_dyn = state.coriolis
         if self.posture is None:
             self.posture = np.array(state.q, dtype=float)
         tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
-        tau_null = nullspace_torque(state.J, state.Minv, tau0, g.singular_damping)
-        return tau_task + tau_null, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null)
+        tau_null = nullspace_torque(state.J, state.Minv, tau0, inertia=inertia)
+        tau = tau_task + tau_null if tau_dyn is None else tau_task + tau_null + tau_dyn
+        return tau, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded)

@@ -1,9 +1,31 @@
-"""Per-tick safety layer: chunk validation, reference bounds, hold, faults, torque limits.
+"""Per-tick safety layer: chunk validation, motion bounds, energy tank, hold, faults, torque limits.
 
-It wraps the law on both sides. Before: the reference's k and d are clamped and smoothed and
-the implied force |k d| is bounded; with no valid reference it holds the current pose. After:
-the torque is saturated and rate-limited to what the FCI accepts (1000 Nm/s, 1 Nm per 1 ms
-tick), so no path through here (switch, hold, fault, bad input) can make the command jump.
+It wraps the law on both sides. Before: the reference's k and d are clamped and smoothed, the
+implied force |k d| is bounded, and the energy tank meters what changes of k and d may inject;
+with no valid reference it holds the current pose. After: damping is injected beyond the TCP
+speed limit, and the torque is saturated and rate-limited to what the FCI accepts (1000 Nm/s,
+1 Nm per 1 ms tick), so no path through here (switch, hold, fault, bad input) can make the
+command jump.
+
+Motion bounds, each refused or clamped with its reason (ControllerStatus `reason` / `clamps`):
+- a chunk whose reference moves faster or accelerates harder than `ref_speed_max` /
+  `ref_accel_max` (from its poses and its twists), leaves the workspace box, or whose
+  reference at the switch lies further than `switch_jump_max` from the measured TCP, is refused
+  (`validate_chunk`, `check_switch`): never scheduled, never clipped silently;
+- the spring's stretch, the virtual target's distance from the *measured* TCP, is bounded by
+  `target_pos_max` / `target_rot_max` (in the law, `gic.bound_error`): re-anchored or walked
+  references cannot pull harder than the largest label;
+- beyond `tcp_speed_soft` of `tcp_speed_max` the TCP speed meets injected damping, whatever
+  the law asks (`speed_damping`): a stream of chunks at the d clamps moves the arm at most at
+  the speed limit, so it meets a surface without an impact.
+
+Energy tank (Ferraguti et al., ICRA 2013; Kronander and Billard, T-RO 2016): a variable
+stiffness or a moving virtual displacement can inject energy that a fixed spring could not.
+The tank holds at most `tank_max_j`; each tick the change of the spring's potential that the new
+(k, d) cause at the current pose is drawn from it (a release gives it back), and the damper's
+dissipation V_e^T C V_e refills it. When it cannot pay, only the affordable fraction of the
+change is applied. So the energy the learned k and d put into the arm is bounded by the tank
+(`energy_tank=False` to compare).
 
 Faults (non-finite state, joint-limit proximity, joint speed, tracking error, an error the
 backend reports) latch until `reset`. A faulted controller stops commanding motion: it ramps,
@@ -22,9 +44,10 @@ import numpy as np
 
 from shared import limits as shared_limits
 from shared import se3
-from shared.fr3 import DQ_MAX, Q_MAX, Q_MIN, TAU_MAX
+from shared.fr3 import DQ_MAX, Q_MAX_DATASHEET, Q_MIN_DATASHEET, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
 
+from .gic import spring_potential
 from .scheduler import Reference
 
 
@@ -54,12 +77,44 @@ class SafetyLimits:
     hold_ramp_s: float = 0.2  # s, blend from the last command into the hold law
     tracking_pos_max: float = 0.15  # m, |p - p_d| before a fault
     tracking_rot_max: float = 0.8  # rad, |Log(R_d^T R)| before a fault
-    q_min: np.ndarray = field(default_factory=lambda: np.array(Q_MIN))
-    q_max: np.ndarray = field(default_factory=lambda: np.array(Q_MAX))
+    q_min: np.ndarray = field(default_factory=lambda: np.array(Q_MIN_DATASHEET))
+    q_max: np.ndarray = field(default_factory=lambda: np.array(Q_MAX_DATASHEET))
     q_margin: float = 0.03  # rad: closer than this to a joint limit is a fault
     dq_max: np.ndarray = field(default_factory=lambda: np.array(DQ_MAX))  # rad/s
     fault_damping: np.ndarray = field(default_factory=lambda: _vec(5, 5, 5, 5, 2, 2, 2))  # Nm s/rad
     chunk_future_max_s: float = 0.5  # s: obs_stamp further ahead than this is a clock problem
+    # Motion bounds on a chunk's reference (refused beyond them).
+    ref_speed_max: float = 0.5  # m/s, TCP speed between knots and in the twists
+    ref_rot_speed_max: float = 2.0  # rad/s
+    ref_accel_max: float = 5.0  # m/s^2, between consecutive steps
+    ref_rot_accel_max: float = 20.0  # rad/s^2
+    switch_jump_max: float = 0.1  # m: the new reference at its switch, from the measured TCP
+    switch_rot_jump_max: float = 0.5  # rad
+    # Workspace box of the reference TCP position in the base frame (m): the FR3's reach
+    # (0.855 m from the shoulder) above its mounting plane, the space behind the base excluded.
+    workspace_min: np.ndarray = field(default_factory=lambda: _vec(-0.2, -0.85, 0.0))
+    workspace_max: np.ndarray = field(default_factory=lambda: _vec(0.9, 0.85, 1.2))
+    # The spring's stretch: the virtual target's distance from the measured TCP.
+    target_pos_max: float = shared_limits.D_POS_MAX  # m
+    target_rot_max: float = shared_limits.D_ROT_MAX  # rad
+    # The TCP speed the law may produce: damping injected beyond soft * max.
+    tcp_speed_max: float = 0.25  # m/s
+    tcp_rot_speed_max: float = 1.0  # rad/s
+    tcp_speed_soft: float = 0.8  # fraction of the limit where the injection starts
+    speed_damping: float = 1000.0  # N s/m beyond the soft limit: 50 N at the limit
+    rot_speed_damping: float = 40.0  # Nm s/rad: 8 Nm at the limit
+    # Speed beyond the reference's planned speed (its chunk's twists, not a switch's blend): what
+    # the spring alone (d, a stretched reference) makes the arm do. d exists to press, not to
+    # transport, and a surface met at this speed gives an impact inside the force bound. The TCP
+    # speed limit becomes min(soft * max, planned + drift) with `drift_damping` beyond it.
+    drift_speed_max: float = 0.01  # m/s
+    drift_rot_speed_max: float = 0.1  # rad/s
+    drift_damping: float = 3000.0  # N s/m
+    drift_rot_damping: float = 30.0  # Nm s/rad
+    # Energy tank (J).
+    energy_tank: bool = True
+    tank_max_j: float = 2.0
+    tank_initial_j: float = 2.0
 
 
 def validate_chunk(chunk: object, now_ns: int, limits: SafetyLimits | None = None) -> str | None:
@@ -100,6 +155,53 @@ def validate_chunk(chunk: object, now_ns: int, limits: SafetyLimits | None = Non
         return f"stale: horizon ended {(now_ns - end_ns) / 1e6:.1f} ms ago"
     if chunk.obs_stamp_ns - now_ns > limits.chunk_future_max_s * 1e9:
         return f"obs_stamp {(chunk.obs_stamp_ns - now_ns) / 1e6:.1f} ms in the future (clock skew?)"
+    return check_motion(chunk, limits)
+
+
+def check_motion(chunk: MotionChunk, limits: SafetyLimits) -> str | None:
+    """None when the chunk's reference keeps to the motion bounds, else the first it breaks.
+
+    Speeds are checked on both what the controller tracks (the knots, between which it
+    interpolates) and what it feeds forward (the twists); accelerations on the knots' finite
+    differences. Vectorised: a chunk at the horizon limit (T = 1000) costs ~0.2 ms here.
+    """
+    L, dt = limits, float(chunk.dt)
+    knots = np.vstack([chunk.start_pose[None], chunk.poses])
+    p = knots[:, :3]
+    lo, hi = L.workspace_min, L.workspace_max
+    outside = ((p < lo) | (p > hi)).any(axis=1)
+    if outside.any():
+        i = int(np.argmax(outside))
+        where = "start_pose" if i == 0 else f"poses[{i - 1}]"
+        return (
+            f"workspace: {where} at ({p[i, 0]:.3f}, {p[i, 1]:.3f}, {p[i, 2]:.3f}) m leaves the box "
+            f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
+        )
+    v = np.diff(p, axis=0) / dt  # (T, 3) base-frame velocity over each step
+    speed = np.sqrt((v * v).sum(axis=1))
+    # Rotation between knots from the quaternions: angle = 2 acos |q_i . q_i+1|.
+    q = knots[:, 3:7] / np.sqrt((knots[:, 3:7] ** 2).sum(axis=1, keepdims=True))
+    dots = np.minimum(np.abs((q[:-1] * q[1:]).sum(axis=1)), 1.0)
+    rot_speed = 2.0 * np.arccos(dots) / dt
+    tw = chunk.twists
+    speeds = (
+        ("reference speed", speed, L.ref_speed_max, "m/s"),
+        ("twist speed", np.sqrt((tw[:, 3:] ** 2).sum(axis=1)), L.ref_speed_max, "m/s"),
+        ("reference rotation speed", rot_speed, L.ref_rot_speed_max, "rad/s"),
+        ("twist rotation speed", np.sqrt((tw[:, :3] ** 2).sum(axis=1)), L.ref_rot_speed_max, "rad/s"),
+    )
+    if len(v) > 1:
+        a = np.diff(v, axis=0) / dt
+        w = np.diff(tw[:, :3], axis=0) / dt
+        speeds += (
+            ("reference acceleration", np.sqrt((a * a).sum(axis=1)), L.ref_accel_max, "m/s^2"),
+            ("twist angular acceleration", np.sqrt((w * w).sum(axis=1)), L.ref_rot_accel_max, "rad/s^2"),
+        )
+    for what, values, bound, unit in speeds:
+        over = values > bound * (1.0 + 1e-9)
+        if over.any():
+            i = int(np.argmax(over))
+            return f"{what} {values[i]:.3g} {unit} at step {i} exceeds {bound:g} {unit}"
     return None
 
 
@@ -137,10 +239,20 @@ class SafetyLayer:
         self._dt = self.limits.dt_nominal
         self._ramp_start_ns = 0
         self._ramp_from = np.zeros(7)
+        self._k_out: list[float] | None = None  # (k, d) the law got last tick (after the tank)
+        self._d_out: list[float] | None = None
+        self._error_bound = (L.target_pos_max, L.target_rot_max)
+        self.energy_j = min(L.tank_initial_j, L.tank_max_j)  # the tank's level
+        self.energy_drawn_j = 0.0  # what (k, d) changes put into the spring since the start (J)
 
     @property
     def faulted(self) -> bool:
         return bool(self.faults)
+
+    @property
+    def dt(self) -> float:
+        """The current tick's duration (s), as the torque rate limit uses it."""
+        return self._dt
 
     @property
     def hold_gripper(self) -> float:
@@ -194,7 +306,26 @@ class SafetyLayer:
         if self.faults:
             self.mode = "fault"
             return None
-        return self._bounded(ref, k, d)
+        return self._metered(self._bounded(ref, k, d), T)
+
+    def check_switch(self, pose: np.ndarray, T: np.ndarray) -> str | None:
+        """None when a new chunk's reference `pose` (at the switch) lies within the jump bounds of
+        the measured TCP pose T, else why not: the blend would drag the reference that far in
+        `blend_s`, and a far start means the chunk was planned for another state of the arm."""
+        L = self.limits
+        e_pos = float(np.linalg.norm(pose[:3, 3] - T[:3, 3]))
+        if e_pos > L.switch_jump_max:
+            return (
+                f"switch jump: the chunk's reference lies {e_pos:.3f} m from the measured TCP "
+                f"(max {L.switch_jump_max} m)"
+            )
+        e_rot = _norm3(se3.log_so3(T[:3, :3].T @ pose[:3, :3]))
+        if e_rot > L.switch_rot_jump_max:
+            return (
+                f"switch jump: the chunk's reference is turned {e_rot:.3f} rad from the measured TCP "
+                f"(max {L.switch_rot_jump_max} rad)"
+            )
+        return None
 
     def _enter_hold(self, T: np.ndarray, t_ns: int) -> None:
         L = self.limits
@@ -264,7 +395,93 @@ class SafetyLayer:
             self.clamps["gripper"] += 1
             g = min(max(g, L.gripper_min), L.gripper_max)
         self._gripper = g
-        return Reference(ref.pose, ref.twist, np.array(self._k), np.array(d), g, ref.seq, ref.step, ref.blend)
+        return Reference(
+            ref.pose, ref.twist, np.array(self._k), np.array(d), g, ref.seq, ref.step, ref.blend, ref.speed
+        )
+
+    def _metered(self, ref: Reference, T: np.ndarray) -> Reference:
+        """ref with its (k, d) change since the last tick paid from the energy tank, or the part of
+        it the tank can pay. The change's energy is that of the spring at the current pose and
+        reference: Delta V = V(k, d) - V(k_last, d_last); a negative one refills the tank. With the
+        tank off the change is applied whole and only counted (`energy_drawn_j`)."""
+        L = self.limits
+        k, d = ref.stiffness.tolist(), ref.displacement.tolist()
+        k0, d0 = self._k_out, self._d_out
+        self._k_out, self._d_out = k, d
+        if k0 is None or (k == k0 and d == d0):
+            return ref
+        Tr, Pr, bound = T.tolist(), ref.pose.tolist(), self._error_bound
+        V0 = spring_potential(Tr, Pr, k0, d0, bound)
+        dV = spring_potential(Tr, Pr, k, d, bound) - V0
+        if not L.energy_tank or dV <= self.energy_j:
+            if dV > 0.0:
+                self.energy_drawn_j += dV
+            if L.energy_tank:
+                self.energy_j = min(self.energy_j - dV, L.tank_max_j)
+            return ref
+        # The tank cannot pay the whole change: bisect on the fraction s of it that it can.
+        self.clamps["energy_tank"] += 1
+        lo, hi, dV_lo = 0.0, 1.0, 0.0
+        for _ in range(10):
+            s = 0.5 * (lo + hi)
+            ks = [a + s * (b - a) for a, b in zip(k0, k, strict=True)]
+            ds = [a + s * (b - a) for a, b in zip(d0, d, strict=True)]
+            dV_s = spring_potential(Tr, Pr, ks, ds, bound) - V0
+            if dV_s <= self.energy_j:
+                lo, dV_lo = s, dV_s
+            else:
+                hi = s
+        k = [a + lo * (b - a) for a, b in zip(k0, k, strict=True)]
+        d = [a + lo * (b - a) for a, b in zip(d0, d, strict=True)]
+        self.energy_j = max(self.energy_j - dV_lo, 0.0)
+        if dV_lo > 0.0:
+            self.energy_drawn_j += dV_lo
+        self._k_out, self._d_out = k, d
+        return Reference(
+            ref.pose, ref.twist, np.array(k), np.array(d), ref.gripper, ref.seq, ref.step, ref.blend, ref.speed
+        )
+
+    def refill(self, dissipation_w: float) -> None:
+        """Return the damper's dissipation over this tick (V_e^T C V_e dt) to the tank, up to its bound."""
+        if dissipation_w > 0.0 and self.energy_j < self.limits.tank_max_j:
+            self.energy_j = min(self.energy_j + dissipation_w * self._dt, self.limits.tank_max_j)
+
+    def speed_damping(
+        self, J: np.ndarray, V: np.ndarray, F: np.ndarray | None = None, planned: tuple[float, float] = (0.0, 0.0)
+    ) -> np.ndarray | None:
+        """Joint torque J^T F_inj of the damping injected beyond the TCP speed limits, or None.
+
+        F_inj = -c (|v| - v_lim) v / |v| (and the same for the rotation) opposes the TCP's own
+        motion, so it only ever removes energy, whatever the law and the reference do. Two limits:
+        - the hard one, soft * `tcp_speed_max`, always;
+        - the drift one, the planned speed (`planned` = (m/s, rad/s), the reference's own) plus
+          `drift_speed_max`, while the law's wrench F drives the motion (F . v > 0): the spring
+          may not carry the arm faster than its reference moves, but the arm may still yield to
+          a push at any speed up to the hard limit.
+        """
+        L = self.limits
+        soft_v, soft_w = L.tcp_speed_soft * L.tcp_speed_max, L.tcp_speed_soft * L.tcp_rot_speed_max
+        out = [0.0] * 6
+        V6 = V.tolist()
+        F6 = F.tolist() if F is not None else None
+        hit = False
+        for i, soft, drift, c_drift, c_max, kind in (
+            (0, soft_w, planned[1] + L.drift_rot_speed_max, L.drift_rot_damping, L.rot_speed_damping, "tcp_rot_speed"),
+            (3, soft_v, planned[0] + L.drift_speed_max, L.drift_damping, L.speed_damping, "tcp_speed"),
+        ):
+            x, y, z = V6[i], V6[i + 1], V6[i + 2]
+            n = math.sqrt(x * x + y * y + z * z)
+            driven = F6 is not None and F6[i] * x + F6[i + 1] * y + F6[i + 2] * z > 0.0
+            lim = min(soft, drift) if driven else soft
+            if n <= lim:
+                continue
+            # the drift's (stiff) gain up to the hard limit's soft share, the hard limit's beyond it
+            f = (c_drift * (min(n, soft) - lim) if lim < soft else 0.0) + (c_max * (n - soft) if n > soft else 0.0)
+            f = -f / n
+            out[i], out[i + 1], out[i + 2] = f * x, f * y, f * z
+            self.clamps[kind if n > soft else "drift_" + kind] += 1
+            hit = True
+        return J.T @ np.array(out) if hit else None
 
     def _scale(self, d: list[float], i: int, bound: float, gain: float, kind: str) -> None:
         """Shrink d[i:i+3] in place so that gain |d[i:i+3]| <= bound."""

@@ -42,6 +42,7 @@ class Reference:
     seq: int = -1  # chunk it came from; -1 when not from a chunk (hold)
     step: float = 0.0  # fractional step index into that chunk
     blend: float = 1.0  # weight of the current chunk; < 1 while a switch is blending in
+    speed: tuple[float, float] = (0.0, 0.0)  # planned TCP speed (m/s, rad/s): the source's own, no blend
 
 
 class ChunkPlan:
@@ -55,6 +56,12 @@ class ChunkPlan:
         self.end_ns = self.obs_ns + chunk.T * self.dt_ns
         self.knots = list(se3.poses_to_matrices(np.vstack([chunk.start_pose, chunk.poses])))
         self.twists = np.array(chunk.twists, dtype=float)
+        # Planned speed per step, the larger of the step's and the next one's (entering a faster
+        # step is planned motion too): what the safety layer lets the TCP move at.
+        v = np.sqrt((self.twists[:, 3:] ** 2).sum(axis=1))
+        w = np.sqrt((self.twists[:, :3] ** 2).sum(axis=1))
+        v[:-1], w[:-1] = np.maximum(v[:-1], v[1:]), np.maximum(w[:-1], w[1:])
+        self.speeds = list(zip(v.tolist(), w.tolist(), strict=True))
         # Per knot (k, d, gripper) in one row, knot 0 repeating step 0, so one interpolation does all.
         values = np.hstack([chunk.stiffness, chunk.displacement, chunk.gripper[:, None]]).astype(float)
         self.values = np.vstack([values[:1], values])
@@ -66,6 +73,10 @@ class ChunkPlan:
 
     def key(self) -> tuple[int, int]:
         return self.obs_ns, self.seq
+
+    def speed(self, step: float) -> tuple[float, float]:
+        """The planned (m/s, rad/s) speed at a fractional step (from `sample`)."""
+        return self.speeds[min(max(int(step), 0), self.T - 1)]
 
     def sample(self, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
         """(pose, twist, values, step) at t_ns, or None past the horizon; before obs it rests at knot 0.
@@ -181,6 +192,7 @@ class ChunkScheduler:
                 blend = 1.0 - w
             else:
                 self._blend = None
-        ref = Reference(pose, twist, v[:6], v[6:12], float(v[12]), self._plan.seq, step, blend)
+        speed = self._plan.speed(step)
+        ref = Reference(pose, twist, v[:6], v[6:12], float(v[12]), self._plan.seq, step, blend, speed)
         self._last = ref
         return ref

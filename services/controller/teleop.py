@@ -109,4 +109,5 @@ class TeleopFollower:
             twist = se3.body_twist_between(self._from, self._to, self._interval_ns * 1e-9)
         else:
             pose, twist = self._to, np.zeros(6)
-        return Reference(pose, twist, k, np.zeros(6), self._gripper, self.seq, 0.0, 1.0)
+        speed = (float(np.linalg.norm(twist[3:])), float(np.linalg.norm(twist[:3])))
+        return Reference(pose, twist, k, np.zeros(6), self._gripper, self.seq, 0.0, 1.0, speed)
