@@ -160,6 +160,7 @@ class RobotState(Message):
     wrench_tcp: Array("<f8", 6)
     gripper_width: float = 0.0
     mode: str = Field(default="", max_length=MAX_STR)
+    energy_tank_j: float = Field(default=0.0, ge=0.0)  # the controller's energy tank level, J (0: none)
 
     @model_validator(mode="after")
     def _check_pose(self) -> RobotState:
@@ -205,6 +206,8 @@ class ControllerStatus(Message):
     clamps: dict[str, int] = Field(default_factory=dict)
     faults: list[str] = Field(default_factory=list)
     reason: str = Field(default="", max_length=MAX_STR)
+    energy_tank_j: float = Field(default=0.0, ge=0.0)  # energy tank level, J
+    energy_tank_max_j: float = Field(default=0.0, ge=0.0)  # its bound, J (0: tank off)
 
 
 # A `start` with a task_id is acknowledged by the scene's owner (the controller's in-process sim

@@ -34,6 +34,7 @@ class JointReading:
     q: np.ndarray  # (7,) rad
     dq: np.ndarray  # (7,) rad/s
     wrench: np.ndarray | None = None  # (6,) compensated F/T wrench in the TCP frame, when a sensor exists
+    coriolis: np.ndarray | None = None  # (7,) C(q, dq) dq from the robot's own model, when it has one
 
 
 class Backend(Protocol):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from shared.compliance import DAMPING_FORMS
 from shared.logs import add_logging_arguments, setup_logging
 from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
 
@@ -43,6 +44,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="follow a teleop source's TeleopTargets on …/teleop/target (a leader arm or `compvla-recorder demos`) "
         "with slight compliance, instead of policy chunks; holds when targets stop",
     )
+    p.add_argument(
+        "--damping",
+        choices=DAMPING_FORMS,
+        default="critical",
+        help="critical: D = 2 xi sqrt(Lambda K) with the arm's operational-space inertia (paper Sec. 3, xi = 1); "
+        "unit-mass: c_i = 2 sqrt(k_i) (paper App. A.2), underdamped on the FR3",
+    )
+    p.add_argument("--no-coriolis", action="store_true", help="leave out the Coriolis/centrifugal compensation")
+    p.add_argument("--feedforward", action="store_true", help="add the Lambda dV_d/dt feed-forward of Eq. (imp-law)")
+    p.add_argument(
+        "--no-energy-tank",
+        action="store_true",
+        help="execute every stiffness and displacement change unmetered (for comparison; the tank bounds the "
+        "energy that learned k and d can inject)",
+    )
     p.add_argument("--robot-ip", default="", help="fr3: the robot's (or franky-sim's) address")
     p.add_argument(
         "--enforce-realtime",
@@ -71,9 +87,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from shared.service import ServiceRuntime
 
+    from .gic import GICGains
+    from .safety import SafetyLimits
     from .service import ControllerService
     from .teleop import TeleopGains
 
+    gains = GICGains(damping=args.damping, coriolis=not args.no_coriolis, feedforward=args.feedforward)
+    limits = SafetyLimits(energy_tank=not args.no_energy_tank)
     try:
         settings = settings_from_args(args)
         if args.backend == "fr3":
@@ -81,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
 
             with ServiceRuntime("controller", settings) as rt:
                 teleop = TeleopGains() if args.teleop else None
-                cfg = Fr3LoopConfig(args.robot_ip, enforce_realtime=args.enforce_realtime, teleop=teleop)
+                cfg = Fr3LoopConfig(
+                    args.robot_ip, enforce_realtime=args.enforce_realtime, teleop=teleop, gains=gains, limits=limits
+                )
                 service = Fr3Service(cfg, rt)
                 try:
                     service.run()
@@ -99,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
 
                 cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
                 backend = SimInprocBackend(args.task, args.seed, camera_hz=args.camera_hz, cameras=cameras)
-            service = ControllerService(backend, rt, clock=args.clock, teleop=TeleopGains() if args.teleop else None)
+            teleop = TeleopGains() if args.teleop else None
+            service = ControllerService(backend, rt, clock=args.clock, teleop=teleop, gains=gains, limits=limits)
             try:
                 service.run()
             finally:

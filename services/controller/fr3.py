@@ -94,13 +94,16 @@ class Fr3Backend:
     lockstep_capable = False
     self_paced = True  # read() blocks until the robot's next state: the robot is the clock
 
-    def __init__(self, robot_ip: str, enforce_realtime: bool = False):
+    def __init__(self, robot_ip: str, enforce_realtime: bool = False, coriolis: bool = True):
         import pylibfranka as pf  # lazily: the controller imports without pylibfranka
 
         self._pf = pf
         config = pf.RealtimeConfig.kEnforce if enforce_realtime else pf.RealtimeConfig.kIgnore
         self.robot = pf.Robot(robot_ip, config)
         self.state = self.robot.read_once()
+        # The robot's own dynamic model (identified inertias) for the Coriolis term; the law
+        # falls back to pinocchio's URDF model where this is off.
+        self.model = self.robot.load_model() if coriolis else None
         self._time0_ms = self._robot_ms(self.state)
         self._wall0_ns = time.time_ns()
         self.ctl = None
@@ -126,7 +129,8 @@ class Fr3Backend:
         errors = state.current_errors
         if errors and self._error is None:
             self._error = str(errors)
-        return JointReading(self._t_ns(state), np.array(state.q), np.array(state.dq))
+        coriolis = np.array(self.model.coriolis(state)) if self.model is not None else None
+        return JointReading(self._t_ns(state), np.array(state.q), np.array(state.dq), coriolis=coriolis)
 
     def write(self, tau: np.ndarray, gripper: float) -> None:
         self._tau = tau
@@ -207,7 +211,7 @@ def loop_process_main(cfg: Fr3LoopConfig, chunks, telemetry, stop) -> None:
     dropped = [0]
     parent = os.getppid()
     try:
-        backend = Fr3Backend(cfg.robot_ip, cfg.enforce_realtime)
+        backend = Fr3Backend(cfg.robot_ip, cfg.enforce_realtime, coriolis=getattr(cfg.gains, "coriolis", True))
     except Exception as exc:  # no robot: report it, nothing to stop
         _put(telemetry, ("ended", {"fault": f"robot: cannot connect to {cfg.robot_ip}: {exc}"}), dropped)
         return

@@ -131,7 +131,7 @@ class ControlLoop:
         if error and error not in ctrl.safety.faults:
             ctrl.safety.fault(f"robot: {error}")
         t0 = time.perf_counter_ns()
-        out = ctrl.step(reading.q, reading.dq, reading.t_ns)
+        out = ctrl.step(reading.q, reading.dq, reading.t_ns, reading.coriolis)
         t1 = time.perf_counter_ns()
         backend.write(out.tau, out.gripper)
         i = self.ticks % self._window

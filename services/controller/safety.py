@@ -250,6 +250,11 @@ class SafetyLayer:
         return bool(self.faults)
 
     @property
+    def energy_level_j(self) -> float:
+        """The tank's level for telemetry: 0 when the tank is off."""
+        return self.energy_j if self.limits.energy_tank else 0.0
+
+    @property
     def dt(self) -> float:
         """The current tick's duration (s), as the torque rate limit uses it."""
         return self._dt

@@ -27,7 +27,9 @@ from shared.service import ServiceRuntime
 
 from .backends import Backend, JointReading
 from .core import EdgeController, TickOutput
+from .gic import GICGains
 from .loop import ControlLoop
+from .safety import SafetyLimits
 from .teleop import TeleopGains
 
 log = logging.getLogger("compvla.controller")
@@ -37,12 +39,19 @@ STATUS_EVERY = 100  # ticks: 10 Hz
 
 class ControllerService:
     def __init__(
-        self, backend: Backend, rt: ServiceRuntime, clock: str = "realtime", teleop: TeleopGains | None = None
+        self,
+        backend: Backend,
+        rt: ServiceRuntime,
+        clock: str = "realtime",
+        teleop: TeleopGains | None = None,
+        gains: GICGains | None = None,
+        limits: SafetyLimits | None = None,
     ) -> None:
         self.backend, self.rt = backend, rt
         self.keys = rt.keys
         s = rt.session
-        self.loop = ControlLoop(backend, EdgeController(teleop=teleop), clock=clock, on_tick=self._on_tick)
+        controller = EdgeController(gains=gains, limits=limits, teleop=teleop)
+        self.loop = ControlLoop(backend, controller, clock=clock, on_tick=self._on_tick)
         env = self.env = getattr(backend, "env", None)  # the in-process sim, when there is one
         self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True) if env else None
         self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
@@ -162,6 +171,7 @@ class ControllerService:
             wrench_tcp=b.wrench(),
             gripper_width=b.gripper_width(),
             mode="safety_stop" if b.error() else mode,
+            energy_tank_j=self.loop.controller.safety.energy_level_j,
         )
 
     def status(self) -> ControllerStatus:
@@ -192,6 +202,8 @@ class ControllerService:
             },
             faults=list(ctrl.safety.faults),
             reason=(ctrl.last_rejection or ctrl.source.reason)[:1000],
+            energy_tank_j=ctrl.safety.energy_level_j,
+            energy_tank_max_j=ctrl.safety.limits.tank_max_j if ctrl.safety.limits.energy_tank else 0.0,
         )
 
     def _publish_task(self, force: bool = False) -> None:
