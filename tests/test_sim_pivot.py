@@ -17,7 +17,7 @@ def push(env, height, force, seconds=8.0, follow=True):
     R, p = T0[:3, :3], T0[:3, 3].copy()
     P, L, y = task.pivot_edge, 2 * BOX_HALF[0], task.box_y
     r, phi0, off = math.hypot(L, height), math.atan2(height, L), 0.012
-    start = np.array([P[0] + L + off + 0.01, y, height])
+    start = np.array([P[0] + L + off + 0.01, y, P[1] + height])  # heights above the base plate
     arm.move(p, [start[0], y, p[2]], R, 0.5)
     arm.move([start[0], y, p[2]], start, R, 1.0)
     n = int(seconds / env.model.opt.timestep)
@@ -41,7 +41,7 @@ def env():
 @pytest.mark.parametrize("seed", [1, 2])
 def test_a_push_that_follows_the_face_pivots_the_box_upright(env, seed):
     env.reset("pivot", seed=seed)
-    push(env, height=0.035, force=6.0)
+    push(env, height=0.035, force=10.0)  # the box weighs 0.15-0.35 kg
     st = env.status()
     assert st.state == "succeeded" and st.metric == 1.0, st.reason
     assert math.degrees(env.task.angle) >= 80.0

@@ -63,7 +63,7 @@ class EraseOperator:
         self.T0 = np.array(T0, dtype=float)
         self.board = Board(scene)
         self.R = self.board.R @ self.T0[:3, :3]  # tilted with the board it sees
-        self.force = float(rng.uniform(10.0, 14.0))  # N
+        self.force = float(rng.uniform(11.0, 15.0))  # N: firm, inside the wiping band (4-30 N)
         self.sweep_m = float(0.24 + rng.uniform(0.0, 0.02))
         self.sweep_s = float(rng.uniform(6.0, 8.0))
         self.wobble_m = float(rng.uniform(0.0, 0.004))  # a hand does not wipe in a straight line
@@ -305,7 +305,7 @@ class PivotOperator:
         self.length = 2.0 * float(scene.sizes[scene.names.index("pivot_box")][0])
         self.edge = np.array([lip[0, 3] + lip_size[0], lip[2, 3] - lip_size[2]])  # lip's +x face, on the table
         self.y = float(box[1, 3])
-        self.force = float(rng.uniform(5.0, 7.0))
+        self.force = float(rng.uniform(10.0, 14.0))  # N: a firm push (the box weighs up to 0.35 kg)
         self.push_s = float(rng.uniform(7.0, 9.0))
         self.height = self.HEIGHT + float(rng.uniform(-0.003, 0.003))
         self.gripper = 0.0

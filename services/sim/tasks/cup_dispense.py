@@ -16,6 +16,12 @@ fast jab fails that way: the impact and the dashpot (force grows with speed) pus
 past the limit long before the depth gets deep. Coming down at 5-10 cm/s touches with
 6-13 N; the band then needs a steady 12-23 N, depending on the seed's spring.
 
+The paper's regime for this task is force-regulated pressing to a *precise depth*: the band
+is 6 mm wide and the force bounded, and the force the band takes is not known in advance.
+Declared randomisation (`randomisation`): the dispenser's x, y, its spring stiffness (hidden:
+no camera sees it) and the height of the stand it is on (`uncertain`: `--perturb` re-draws
+it, so a replayed press starts its depth from a different touch height).
+
 The robot presses with its closed fingertips (start width 0, no tool): their lowest point is
 about `FINGERTIP_BELOW_TCP` below the TCP, and their ~2 cm footprint fits the 4 cm button.
 """
@@ -49,22 +55,43 @@ class CupDispenseTask(Task):
     force_max = 30.0  # N
     hold_s = 0.5
 
+    randomisation = {
+        "center_x": (0.52, 0.58),  # m
+        "center_y": (-0.05, 0.05),  # m
+        "stiffness": (700.0, 1000.0),  # N/m: the button's spring
+        "stand": (0.0, 0.01),  # m: the stand under the dispenser
+    }
+    uncertain = ("stand",)
+
     def __init__(self, rng: np.random.Generator) -> None:
         super().__init__(rng)
-        self.center = np.array([0.55 + rng.uniform(-0.03, 0.03), rng.uniform(-0.05, 0.05)])
-        self.stiffness = rng.uniform(700.0, 1000.0)  # N/m
-        self.housing_top = TABLE_HEIGHT + 2 * HOUSING_HALF[2]
-        self.button_top0 = self.housing_top + TRAVEL  # the button top at depth 0
+        self.center = np.array([self.params["center_x"], self.params["center_y"]])
+        self.stiffness = self.params["stiffness"]
+        self.start_offset = np.array([rng.uniform(-0.005, 0.005), rng.uniform(-0.005, 0.005), rng.uniform(0.0, 0.01)])
         self.depth = 0.0
         self.max_depth = 0.0
         self.contact_force = 0.0
         self.max_force = 0.0
         self._held = 0.0
+        self.derive()
+
+    def derive(self) -> None:
+        self.base_z = TABLE_HEIGHT + self.params["stand"]
+        self.housing_top = self.base_z + 2 * HOUSING_HALF[2]
+        self.button_top0 = self.housing_top + TRAVEL  # the button top at depth 0
 
     def build(self, spec: mujoco.MjSpec) -> None:
         world = spec.worldbody
         x, y = self.center
-        housing = world.add_body(name="dispenser", pos=[x, y, TABLE_HEIGHT])
+        if self.params["stand"] > 1e-4:
+            world.add_geom(
+                name="dispenser_stand",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[HOUSING_HALF[0] + 0.01, HOUSING_HALF[1] + 0.01, self.params["stand"] / 2],
+                pos=[x, y, TABLE_HEIGHT + self.params["stand"] / 2],
+                rgba=[0.5, 0.5, 0.55, 1],
+            )
+        housing = world.add_body(name="dispenser", pos=[x, y, self.base_z])
         housing.add_geom(
             name="dispenser",
             type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -92,7 +119,7 @@ class CupDispenseTask(Task):
             conaffinity=0,
             group=3,  # hidden (the renderer shows groups 0-2) until the cup is dispensed
         )
-        button = housing.add_body(name="dispenser_button", pos=[0, 0, self.housing_top - TABLE_HEIGHT])
+        button = housing.add_body(name="dispenser_button", pos=[0, 0, self.housing_top - self.base_z])
         button.add_joint(
             name="dispenser_button",
             type=mujoco.mjtJoint.mjJNT_SLIDE,
@@ -121,10 +148,11 @@ class CupDispenseTask(Task):
     def start_tcp_pose(self) -> np.ndarray:
         T = np.eye(4)
         T[:3, :3] = TCP_DOWN
+        # Above the nominal button (no stand, the highest the stand puts it): a perturbed scene starts the same.
+        nominal_top = TABLE_HEIGHT + self.randomisation["stand"][1] + 2 * HOUSING_HALF[2] + TRAVEL
         T[:3, 3] = [
-            self.center[0] + self.rng.uniform(-0.005, 0.005),
-            self.center[1] + self.rng.uniform(-0.005, 0.005),
-            self.button_top0 + FINGERTIP_BELOW_TCP + 0.04 + self.rng.uniform(0.0, 0.01),
+            *(self.center + self.start_offset[:2]),
+            nominal_top + FINGERTIP_BELOW_TCP + 0.04 + self.start_offset[2],
         ]
         return T
 

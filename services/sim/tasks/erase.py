@@ -1,7 +1,7 @@
 """Erase Whiteboard: wipe letters drawn as ink cells with an eraser held in the gripper.
 
 The paper's regime for this task is surface tracking under *pose uncertainty*: the board
-stands on a riser whose height and tilt vary per episode (`randomisation`: height +-15 mm
+stands on a riser whose height and tilt vary per episode (`randomisation`: height +-20 mm
 about NOMINAL_TOP, pitch and roll +-5 deg each), while the arm always starts at the same
 height above the *nominal* board, so nothing but the cameras (the noisy …/scene/objects
 estimate, `base.PERCEPTION_POS_M`) and the felt contact tells where the surface is. Height and
@@ -41,7 +41,7 @@ CELL = 0.012  # m, edge of one ink cell
 BOARD_HALF = (0.16, 0.11, 0.005)  # m
 ERASER_HALF = (0.04, 0.02, 0.015)  # m, along the hand's x, y, z
 FACE_BELOW_TCP = 0.01
-NOMINAL_TOP = TABLE_HEIGHT + 0.03  # m: the board's top on its riser at zero height offset and tilt
+NOMINAL_TOP = TABLE_HEIGHT + 0.035  # m: the board's top on its riser at zero height offset and tilt
 START_ABOVE = 0.05  # m: the eraser face starts this far above the nominal board top
 # The eraser's felt pad on the board: low sliding friction, and a soft contact (a few mm of
 # give at 10-15 N). With a rigid face and friction 0.3 the sliding contact chattered
@@ -64,13 +64,13 @@ class EraseTask(Task):
     instruction = "erase the whiteboard"
     time_limit_s = 60.0
     visible = ("board",)
-    force_min = 3.0  # N: an eraser needs some pressure
-    force_max = 40.0  # N
+    force_min = 4.0  # N: an eraser needs some pressure...
+    force_max = 30.0  # N: ...and smears, chatters and wears above this
     letter_done = 0.9
     randomisation = {
         "center_x": (0.52, 0.58),  # m, base frame
         "center_y": (-0.03, 0.03),
-        "height": (-0.015, 0.015),  # m, board top above NOMINAL_TOP
+        "height": (-0.02, 0.02),  # m, board top above NOMINAL_TOP
         "pitch": (np.radians(-5.0), np.radians(5.0)),  # rad about base y: slope along the wipe
         "roll": (np.radians(-5.0), np.radians(5.0)),  # rad about base x: slope across it
     }
