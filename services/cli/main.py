@@ -61,6 +61,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_eval_arguments(ev)
 
+    view = sub.add_parser(
+        "view",
+        help="see compliance in rerun: cameras, TCP path, reference, virtual target, stiffness ellipsoid, wrench",
+        description="Live from zenoh, a recorded MCAP episode (--mcap) or a LeRobot dataset with its labels "
+        "(--dataset): the three cameras, the TCP path, the current chunk's reference poses, the virtual target, "
+        "the stiffness as an ellipsoid at the TCP in its compliance frame, the measured wrench as an arrow, and "
+        "k, d, force (and the energy tank when the controller reports it) over time. --save FILE writes an .rrd "
+        "(open it with `rerun FILE`), --web serves rerun's web viewer, otherwise the native viewer is spawned.",
+    )
+    from services.viewer.cli import add_arguments as add_view_arguments
+
+    add_view_arguments(view)
+    add_logging_arguments(view)
+
     demo = sub.add_parser("demo", help="one erase episode end to end: compvla up, then compvla run (scripted policy)")
     demo.add_argument("--seconds", type=float, default=60.0, help="stop the task after this long")
     add_zenoh_arguments(demo)
@@ -93,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
             from services.cli.demo import run_demo
 
             return run_demo(settings, args.seconds, stop)
+        if args.command == "view":
+            from services.viewer.cli import run_view
+
+            return run_view(args, stop)
         if args.command == "up":
             from services.cli.up import run_up
 

@@ -665,9 +665,9 @@ def create_app(gateway: Gateway, token: str | None = None) -> FastAPI:
             )
         if ctrl is not None:
             out["controller_mode"] = ctrl.mode
-            tank = getattr(ctrl, "energy_tank_j", None)
-            if tank is not None:
-                out["energy_tank_j"] = float(tank)
+            if getattr(ctrl, "energy_tank_max_j", 0.0) > 0.0:  # the tank is on
+                out["energy_tank_j"] = float(ctrl.energy_tank_j)
+                out["energy_tank_max_j"] = float(ctrl.energy_tank_max_j)
         active = gateway.tasks.get(link.active) if link.active else None
         out["active_task"] = active.task_id if active is not None else None
         return out
