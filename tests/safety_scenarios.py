@@ -14,7 +14,7 @@ import numpy as np
 
 from services.controller.backends import SimInprocBackend
 from services.controller.core import EdgeController
-from services.controller.gic import GICGains
+from services.controller.gic import GICGains, spring_potential
 from services.controller.loop import ControlLoop
 from services.controller.safety import SafetyLimits
 from services.sim.env import SimEnv
@@ -166,22 +166,26 @@ class PumpResult:
     tank_bound_j: float
 
 
-def pump_schedule(tank: bool, seconds: float = 6.0, limits_: SafetyLimits | None = None) -> PumpResult:
-    """An adversarial (k, d) schedule: the reference stays put in free space, and at every chunk
-    (10 Hz) d is thrown to the side the TCP is moving towards, at the clamp, with the stiffness
-    switched between soft and stiff in step with the swing (the arm's translational resonance with
-    500 N/m and 5-14 kg is 1-1.6 Hz): the spring pulls along the motion and is stiffened while
-    stretched. Without a tank this pumps energy into the arm chunk after chunk."""
-    L = limits_ or SafetyLimits()
-    L.energy_tank = tank
+def pump_schedule(tank: bool, seconds: float = 6.0, half_period_chunks: int = 5) -> PumpResult:
+    """An adversarial (k, d) schedule with the reference at rest in free space, switched at the
+    chunk rate in step with the arm's swing (soft: 500 N/m and 5-14 kg resonate near 1 Hz):
+    soft with d at its clamp along TCP x (the arm runs towards the virtual target), then stiff
+    with d = 0 while the arm is far out (the spring, stretched, is made 11x stiffer), and again.
+    Each stiffening multiplies the stretched spring's potential; without a tank that energy goes
+    into the arm chunk after chunk.
+
+    The drift allowance is lifted here (it would keep the arm near its reference and so hide the
+    pump): this measures the tank alone. The hard TCP speed limit stays."""
+    L = SafetyLimits(drift_speed_max=10.0, drift_rot_speed_max=10.0, energy_tank=tank)
     env, loop = make_rig("erase", 0, limits_=L)
     ctrl = loop.controller
     for _ in range(300):
         loop.tick()
     T0 = tcp(env)
     T0[2, 3] += 0.12  # away from the board: free space
+    start = tcp(env)
     lift = chunks.from_knots(
-        [tcp(env)] + [se3.interpolate_pose(tcp(env), T0, min(1.0, (i + 1) / 10)) for i in range(T_STEPS)],
+        [start] + [se3.interpolate_pose(start, T0, min(1.0, (i + 1) / 10)) for i in range(T_STEPS)],
         DT,
         seq=0,
         stamp_ns=env.stamp_ns,
@@ -194,46 +198,31 @@ def pump_schedule(tank: bool, seconds: float = 6.0, limits_: SafetyLimits | None
     for _ in range(2000):
         loop.tick()
     kin = ctrl.kinematics
-    M = kin.mass_matrix
-    # Reset the tank's books: only the schedule's energy counts.
-    ctrl.safety.energy_drawn_j = 0.0
+    ctrl.safety.energy_drawn_j = 0.0  # only the schedule's energy counts
     ctrl.safety.energy_j = min(L.tank_initial_j, L.tank_max_j)
 
     def mechanical() -> float:
         dq = kin.dq
-        kinetic = 0.5 * float(dq @ M() @ dq)
+        kinetic = 0.5 * float(dq @ kin.mass_matrix() @ dq)
         ref = ctrl.last_reference
-        spring = 0.0
-        if ref is not None:
-            from services.controller.gic import spring_potential
+        if ref is None:
+            return kinetic
+        k, d = ref.stiffness.tolist(), ref.displacement.tolist()
+        return kinetic + spring_potential(kin.T.tolist(), ref.pose.tolist(), k, d, ctrl.law.error_bound)
 
-            spring = spring_potential(
-                kin.T.tolist(),
-                ref.pose.tolist(),
-                ref.stiffness.tolist(),
-                ref.displacement.tolist(),
-                ctrl.law.error_bound,
-            )
-        return kinetic + spring
-
-    initial = mechanical()
-    peak = initial
+    initial = peak = mechanical()
+    soft_k = [30.0, 30.0, 30.0, L.force_max / limits.D_POS_MAX, 3000.0, 3000.0]
+    soft_d = [0.0, 0.0, 0.0, limits.D_POS_MAX, 0.0, 0.0]
+    stiff_k = [30.0, 30.0, 30.0, 3000.0, 3000.0, 3000.0]
     seq = 1
-    axis = np.array([1.0, 0.0, 0.0])  # TCP x
-    soft, stiff = 200.0, L.force_max / (0.5 * limits.D_POS_MAX)
     for i in range(int(seconds * 1000)):
         if i % 100 == 0:
-            v = float(kin.V[3:] @ axis)
-            s = 1.0 if v >= 0.0 else -1.0
-            e = float((kin.T[:3, :3].T @ (kin.T[:3, 3] - T0[:3, 3])) @ axis)  # stretch from the reference
-            stretched = abs(e) > 0.02
-            k_p = stiff if stretched else soft
-            d_p = s * min(limits.D_POS_MAX, L.force_max / k_p) * axis
-            k = [30.0, 30.0, 30.0, k_p, 3000.0, 3000.0]
-            loop.offer_chunk(still_chunk(seq, env.stamp_ns, T0, k, [0.0, 0.0, 0.0, *d_p]))
+            phase = (i // 100 // half_period_chunks) % 2
+            k, d = (soft_k, soft_d) if phase == 0 else (stiff_k, [0.0] * 6)
+            loop.offer_chunk(still_chunk(seq, env.stamp_ns, T0, k, d))
             seq += 1
         loop.tick()
-        if i % 10 == 0:
+        if i % 5 == 0:
             peak = max(peak, mechanical())
         if env.robot.reflex or ctrl.safety.faults:
             break

@@ -240,10 +240,12 @@ def test_directional_compliance_soft_axis_gives_k_ratio_more_displacement(rig_fa
         direction = T0[:3, axis]  # TCP x (soft) or y (stiff), in the base frame
         samples = []
         state["f"] = force * direction
-        rig.run(2000, policy, lambda i, out, s=samples, u=direction: i >= 1500 and s.append(tcp(env)[:3, 3] @ u))
+        # Beyond the reference's planned speed (zero here) the TCP moves at most at the drift
+        # allowance plus what the push overcomes of its damping: ~1-2 cm/s, so 4 cm take ~3 s.
+        rig.run(5000, policy, lambda i, out, s=samples, u=direction: i >= 4500 and s.append(tcp(env)[:3, 3] @ u))
         displacement[name] = float(np.mean(samples) - T0[:3, 3] @ direction)
         state["f"] = np.zeros(3)
-        rig.run(1500, policy)
+        rig.run(5000, policy)
     ratio = displacement["soft"] / displacement["stiff"]
     print(
         f"displacement soft {displacement['soft'] * 1e3:.2f} mm, stiff {displacement['stiff'] * 1e3:.2f} mm, "

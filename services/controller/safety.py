@@ -168,15 +168,6 @@ def check_motion(chunk: MotionChunk, limits: SafetyLimits) -> str | None:
     L, dt = limits, float(chunk.dt)
     knots = np.vstack([chunk.start_pose[None], chunk.poses])
     p = knots[:, :3]
-    lo, hi = L.workspace_min, L.workspace_max
-    outside = ((p < lo) | (p > hi)).any(axis=1)
-    if outside.any():
-        i = int(np.argmax(outside))
-        where = "start_pose" if i == 0 else f"poses[{i - 1}]"
-        return (
-            f"workspace: {where} at ({p[i, 0]:.3f}, {p[i, 1]:.3f}, {p[i, 2]:.3f}) m leaves the box "
-            f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
-        )
     v = np.diff(p, axis=0) / dt  # (T, 3) base-frame velocity over each step
     speed = np.sqrt((v * v).sum(axis=1))
     # Rotation between knots from the quaternions: angle = 2 acos |q_i . q_i+1|.
@@ -202,6 +193,15 @@ def check_motion(chunk: MotionChunk, limits: SafetyLimits) -> str | None:
         if over.any():
             i = int(np.argmax(over))
             return f"{what} {values[i]:.3g} {unit} at step {i} exceeds {bound:g} {unit}"
+    lo, hi = L.workspace_min, L.workspace_max
+    outside = ((p < lo) | (p > hi)).any(axis=1)
+    if outside.any():
+        i = int(np.argmax(outside))
+        where = "start_pose" if i == 0 else f"poses[{i - 1}]"
+        return (
+            f"workspace: {where} at ({p[i, 0]:.3f}, {p[i, 1]:.3f}, {p[i, 2]:.3f}) m leaves the box "
+            f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
+        )
     return None
 
 
@@ -452,36 +452,39 @@ class SafetyLayer:
             self.energy_j = min(self.energy_j + dissipation_w * self._dt, self.limits.tank_max_j)
 
     def speed_damping(
-        self, J: np.ndarray, V: np.ndarray, F: np.ndarray | None = None, planned: tuple[float, float] = (0.0, 0.0)
+        self, J: np.ndarray, V: np.ndarray, planned: tuple[float, float] = (0.0, 0.0)
     ) -> np.ndarray | None:
-        """Joint torque J^T F_inj of the damping injected beyond the TCP speed limits, or None.
+        """Joint torque J^T F_inj of the damping injected beyond the TCP speed limit, or None.
 
         F_inj = -c (|v| - v_lim) v / |v| (and the same for the rotation) opposes the TCP's own
-        motion, so it only ever removes energy, whatever the law and the reference do. Two limits:
-        - the hard one, soft * `tcp_speed_max`, always;
-        - the drift one, the planned speed (`planned` = (m/s, rad/s), the reference's own) plus
-          `drift_speed_max`, while the law's wrench F drives the motion (F . v > 0): the spring
-          may not carry the arm faster than its reference moves, but the arm may still yield to
-          a push at any speed up to the hard limit.
+        motion, so it only ever removes energy, whatever the law and the reference do. The limit
+        is the planned speed (`planned` = (m/s, rad/s), the reference's own) plus the drift
+        allowance, never above the soft share of the hard limit: the spring (d, a stretched or
+        jumped reference) may not carry the arm faster than its reference moves. The drift's
+        (stiff) gain acts up to the hard limit's soft share, the hard limit's gain beyond it.
         """
         L = self.limits
-        soft_v, soft_w = L.tcp_speed_soft * L.tcp_speed_max, L.tcp_speed_soft * L.tcp_rot_speed_max
         out = [0.0] * 6
         V6 = V.tolist()
-        F6 = F.tolist() if F is not None else None
         hit = False
-        for i, soft, drift, c_drift, c_max, kind in (
-            (0, soft_w, planned[1] + L.drift_rot_speed_max, L.drift_rot_damping, L.rot_speed_damping, "tcp_rot_speed"),
-            (3, soft_v, planned[0] + L.drift_speed_max, L.drift_damping, L.speed_damping, "tcp_speed"),
+        for i, v_max, drift, c_drift, c_max, kind in (
+            (
+                0,
+                L.tcp_rot_speed_max,
+                planned[1] + L.drift_rot_speed_max,
+                L.drift_rot_damping,
+                L.rot_speed_damping,
+                "tcp_rot_speed",
+            ),
+            (3, L.tcp_speed_max, planned[0] + L.drift_speed_max, L.drift_damping, L.speed_damping, "tcp_speed"),
         ):
             x, y, z = V6[i], V6[i + 1], V6[i + 2]
             n = math.sqrt(x * x + y * y + z * z)
-            driven = F6 is not None and F6[i] * x + F6[i + 1] * y + F6[i + 2] * z > 0.0
-            lim = min(soft, drift) if driven else soft
+            soft = L.tcp_speed_soft * v_max
+            lim = min(soft, drift)
             if n <= lim:
                 continue
-            # the drift's (stiff) gain up to the hard limit's soft share, the hard limit's beyond it
-            f = (c_drift * (min(n, soft) - lim) if lim < soft else 0.0) + (c_max * (n - soft) if n > soft else 0.0)
+            f = c_drift * (min(n, soft) - lim) + (c_max * (n - soft) if n > soft else 0.0)
             f = -f / n
             out[i], out[i + 1], out[i + 2] = f * x, f * y, f * z
             self.clamps[kind if n > soft else "drift_" + kind] += 1
