@@ -295,6 +295,8 @@ class PivotOperator:
     HEIGHT = 0.035  # m above the table: above the box's middle, for a lever about the bottom edge
     FINGER_OFFSET = 0.012  # m from the TCP to the closed fingers' pushing face
     FOLLOWER_K = 800.0  # N/m: what leading the follower by 1 mm is worth
+    ARRIVED_M = 0.004  # m: the follower is at the start of the push
+    WAIT_S = 3.0  # s: at most this long
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
         if scene is None or not {"pivot_box", "pivot_lip"} <= set(scene.names):
@@ -315,6 +317,7 @@ class PivotOperator:
         above = start.copy()
         above[2, 3] = self.T0[2, 3]
         self.approach = Waypoints(self.T0, 0.0).add(0.6, above).add(1.0, start)
+        self._t_push: float | None = None
 
     def _tcp_at(self, th: float, lead: float) -> np.ndarray:
         """The TCP for the face turned by th, `lead` m past the face along its inward normal."""
@@ -329,7 +332,14 @@ class PivotOperator:
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
         if t <= self.approach.duration:
             return self.approach.at(t)[0]
-        u = (t - self.approach.duration) / self.push_s
+        if self._t_push is None:
+            # Push only once the follower is down beside the face (a lagging arm would ride over the box).
+            start = self.approach.at(self.approach.duration)[0]
+            arrived = np.linalg.norm(np.asarray(state.tcp_pose[:3]) - start[:3, 3]) < self.ARRIVED_M
+            if not arrived and t < self.approach.duration + self.WAIT_S:
+                return start
+            self._t_push = t
+        u = (t - self._t_push) / self.push_s
         if u > 1.15:
             return None
         th = np.radians(95.0) * min(1.0, u * 1.1)
