@@ -63,7 +63,7 @@ from services.controller.loop import MISS_FACTOR, ControlLoop  # noqa: E402
 from shared import chunks, codec, se3  # noqa: E402
 from shared.fr3 import HOME_Q, TAU_MAX  # noqa: E402
 from shared.kinematics import TCP_FRAME, FR3Kinematics, build_arm_model  # noqa: E402
-from shared.messages import MotionChunk  # noqa: E402
+from shared.messages import MAX_HORIZON, MotionChunk  # noqa: E402
 
 MS = 1_000_000
 DT = 0.1  # s, chunk step
@@ -130,9 +130,11 @@ class TrackingPath:
         )
 
 
-def build_chunk(seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_obs: float) -> MotionChunk:
+def build_chunk(
+    seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_obs: float, horizon: int = T_STEPS
+) -> MotionChunk:
     """A chunk from `start` (the pose observed at obs_ns, path time t_obs) onto the path's next knots."""
-    times = [t_obs + (i + 1) * DT for i in range(T_STEPS)]
+    times = [t_obs + (i + 1) * DT for i in range(horizon)]
     knots = [start] + [path.pose(t) for t in times]
     return chunks.from_knots(
         knots,
@@ -140,7 +142,7 @@ def build_chunk(seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_
         seq=seq,
         stamp_ns=obs_ns + LATENCY_MS * MS,
         obs_stamp_ns=obs_ns,
-        gripper=np.full(T_STEPS, 0.04),
+        gripper=np.full(horizon, 0.04),
         stiffness=np.array([path.stiffness(t) for t in times]),
         displacement=np.array([path.displacement(t) for t in times]),
     )
@@ -429,7 +431,7 @@ class ChunkFeeder(threading.Thread):
             self.delivered += 1
 
 
-def plan_payloads(T0: np.ndarray, s0_ns: int, seconds: float) -> list[tuple[int, bytes]]:
+def plan_payloads(T0: np.ndarray, s0_ns: int, seconds: float, horizon: int = T_STEPS) -> list[tuple[int, bytes]]:
     """Chunks along a TrackingPath from T0, planned open loop (start = the path at the obs time)."""
     path = TrackingPath(T0)
     out = []
@@ -438,11 +440,11 @@ def plan_payloads(T0: np.ndarray, s0_ns: int, seconds: float) -> list[tuple[int,
         arrive = s0_ns + (j * CHUNK_EVERY_MS + 10) * MS
         obs = arrive - LATENCY_MS * MS
         t_obs = (obs - s0_ns) * 1e-9
-        out.append((arrive, codec.encode(build_chunk(j, obs, path.pose(t_obs), path, t_obs))))
+        out.append((arrive, codec.encode(build_chunk(j, obs, path.pose(t_obs), path, t_obs, horizon))))
     return out
 
 
-def run_realtime(backend, seconds: float, warmup_s: float = 1.0, T0_of=None) -> dict:
+def run_realtime(backend, seconds: float, warmup_s: float = 1.0, T0_of=None, horizon: int = T_STEPS) -> dict:
     """Warm up in hold, then run `seconds` of the realtime loop with chunks and return its statistics."""
     ctrl = EdgeController()
     ControlLoop(backend, ctrl, clock="realtime").run(max_ticks=int(warmup_s * 1000))
@@ -450,7 +452,7 @@ def run_realtime(backend, seconds: float, warmup_s: float = 1.0, T0_of=None) -> 
     loop = ControlLoop(backend, ctrl, clock="realtime", window=n + 1)
     T0 = T0_of() if T0_of is not None else ctrl.kinematics.forward(loop.backend.read().q)
     s0 = backend.now_ns()
-    feeder = ChunkFeeder(loop, plan_payloads(T0, s0, seconds))
+    feeder = ChunkFeeder(loop, plan_payloads(T0, s0, seconds, horizon))
     feeder.start()
     w0 = time.perf_counter()
     try:
@@ -484,14 +486,59 @@ def run_realtime(backend, seconds: float, warmup_s: float = 1.0, T0_of=None) -> 
     }
 
 
-def measure_inproc(seconds: float) -> dict:
+def measure_inproc(seconds: float, horizon: int = T_STEPS) -> dict:
     from services.controller.backends import SimInprocBackend
 
     backend = SimInprocBackend("erase", 0, cameras=())
     try:
-        return run_realtime(backend, seconds)
+        return run_realtime(backend, seconds, horizon=horizon)
     finally:
         backend.close()
+
+
+def measure_safety() -> dict:
+    """The safety scenarios of the tests (tests/safety_scenarios.py), their figures."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    import safety_scenarios as sc
+
+    out: dict = {}
+    stream = sc.clamp_stream()
+    walked = sc.clamp_stream(walk_m=0.05)
+    out.update(
+        {
+            "clamp_stream_peak_speed_mps": round(stream.peak_speed_mps, 4),
+            "clamp_stream_peak_force_n": round(stream.peak_force_n, 1),
+            "clamp_stream_safety_stop": stream.safety_stop or None,
+            "walked_stream_peak_speed_mps": round(walked.peak_speed_mps, 4),
+            "walked_stream_peak_force_n": round(walked.peak_force_n, 1),
+            "walked_stream_safety_stop": walked.safety_stop or None,
+        }
+    )
+    for tank in (True, False):
+        r = sc.pump_schedule(tank)
+        name = "tank" if tank else "notank"
+        out[f"energy_injected_{name}_j"] = round(r.peak_mechanical_j - r.initial_mechanical_j, 3)
+        out[f"energy_drawn_{name}_j"] = round(r.injected_j, 2)
+    out["energy_tank_bound_j"] = r.tank_bound_j
+    zetas: dict = {}
+    for form in ("critical", "unit-mass"):
+        for axis in range(6):
+            zetas[(form, axis)] = sc.step_response(axis, form)
+    crit = [zetas[("critical", a)] for a in range(6)]
+    unit = [zetas[("unit-mass", a)] for a in range(6)]
+    out.update(
+        {
+            "zeta_min": round(min(z["zeta"] for z in crit), 3),
+            "zeta_max": round(max(z["zeta"] for z in crit), 3),
+            "overshoot_max": round(max(z["overshoot"] for z in crit), 4),
+            "zeta_unit_mass_min": round(min(z["zeta"] for z in unit), 3),
+            "zeta_unit_mass_max": round(max(z["zeta"] for z in unit), 3),
+            "overshoot_unit_mass_max": round(max(z["overshoot"] for z in unit), 4),
+            "zeta_per_axis": [round(z["zeta"], 3) for z in crit],
+            "zeta_unit_mass_per_axis": [round(z["zeta"], 3) for z in unit],
+        }
+    )
+    return out
 
 
 def start_franky_sim(addr: str, timeout_s: float = 60.0) -> subprocess.Popen:
@@ -702,6 +749,30 @@ def main() -> int:
             "inproc_misses_near_chunk": r["misses_near_chunk"],
         }
     )
+
+    r = measure_inproc(rt_s, horizon=MAX_HORIZON)
+    print(
+        f"sim-inproc realtime with T = {MAX_HORIZON} chunks at 10 Hz: deadline misses {r['deadline_misses']} = "
+        f"{r['miss_rate'] * 100:.2f}%, period p99 {r['period_p99_us']} us, max {r['period_max_us']} us; chunks "
+        f"{r['chunks_accepted']} accepted, {r['chunks_rejected']} rejected",
+        flush=True,
+    )
+    result.update(
+        {"inproc_miss_rate_large_chunks": r["miss_rate"], "inproc_period_max_us_large_chunks": r["period_max_us"]}
+    )
+
+    t0 = time.perf_counter()
+    sf = measure_safety()
+    print(
+        f"safety: d-clamp stream peak speed {sf['clamp_stream_peak_speed_mps']} m/s, peak force "
+        f"{sf['clamp_stream_peak_force_n']} N (safety stop: {sf['clamp_stream_safety_stop']}); walked "
+        f"{sf['walked_stream_peak_speed_mps']} m/s, {sf['walked_stream_peak_force_n']} N; adversarial k/d: arm "
+        f"energy +{sf['energy_injected_tank_j']} J with the tank (bound {sf['energy_tank_bound_j']} J), "
+        f"+{sf['energy_injected_notank_j']} J without; damping ratios (critical) {sf['zeta_per_axis']}, "
+        f"(unit-mass) {sf['zeta_unit_mass_per_axis']} ({time.perf_counter() - t0:.0f} s)",
+        flush=True,
+    )
+    result.update(sf)
 
     f, why = measure_fr3(rt_s)
     if f is None:

@@ -125,6 +125,11 @@ class MotionChunk(Message):
     apply at that same time. k is diagonal in the compliance frames, d is in the TCP frame.
     """
 
+    # The largest a valid chunk can be on the wire: T = MAX_HORIZON (26 doubles a step, 208 KB)
+    # and its strings at their limits, with room for msgpack's framing. Receivers refuse larger
+    # payloads by length, before parsing them.
+    MAX_WIRE_BYTES: ClassVar[int] = 512 * 1024
+
     seq: int = Field(ge=0)
     stamp_ns: int = Field(ge=0)
     obs_stamp_ns: int = Field(ge=0)

@@ -21,7 +21,7 @@ from typing import Generic, TypeVar
 
 import zenoh
 
-from shared.codec import CodecError, decode, encode
+from shared.codec import DEFAULT_MAX_BYTES, CodecError, decode, encode
 from shared.messages import Message
 
 M = TypeVar("M", bound=Message)
@@ -102,12 +102,21 @@ def subscribe(
     *,
     on_error: Callable[[Exception], None] | None = None,
 ) -> zenoh.Subscriber:
-    """Decode in zenoh's callback and hand valid messages to `handler` (keep it short)."""
+    """Decode in zenoh's callback and hand valid messages to `handler` (keep it short).
+
+    A payload larger than the message type can be (`MAX_WIRE_BYTES`, e.g. a MotionChunk at its
+    horizon limit) is refused by its length, before it is copied out of zenoh or parsed: a flood
+    of oversized payloads costs the receiving thread, and the GIL it shares, next to nothing."""
     report = on_error or _ErrorReporter(key)
+    max_bytes = getattr(msg_type, "MAX_WIRE_BYTES", DEFAULT_MAX_BYTES)
 
     def callback(sample: zenoh.Sample) -> None:
+        size = len(sample.payload)
+        if size > max_bytes:
+            report(CodecError(f"{msg_type.__name__}: payload of {size} bytes exceeds the limit of {max_bytes}"))
+            return
         try:
-            msg = decode(sample.payload.to_bytes(), msg_type)
+            msg = decode(sample.payload.to_bytes(), msg_type, max_bytes)
         except CodecError as exc:
             report(exc)
             return

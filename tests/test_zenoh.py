@@ -221,3 +221,36 @@ def test_a_client_waiting_for_its_router_still_stops_on_sigterm(tmp_path):
         if p.poll() is None:
             p.kill()
     assert p.returncode == 2 and "stopped while waiting for the zenoh router" in err
+
+
+def test_oversized_chunk_payloads_are_refused_by_length_and_the_largest_valid_chunk_passes():
+    from shared import chunks
+    from shared.messages import MAX_HORIZON, MotionChunk
+
+    T = MAX_HORIZON
+    twists = np.zeros((T, 6))
+    twists[:, 3] = 0.01
+    largest = chunks.from_twists(
+        np.eye(4),
+        twists,
+        0.1,
+        seq=1,
+        stamp_ns=1,
+        obs_stamp_ns=1,
+        task_id="t" * 256,
+        policy="p" * 4096,
+        gripper=np.zeros(T),
+        stiffness=np.ones((T, 6)),
+        displacement=np.zeros((T, 6)),
+    )
+    assert len(encode(largest)) < MotionChunk.MAX_WIRE_BYTES
+    got, errors = [], []
+    with session_scope() as a, session_scope() as b:
+        sub = subscribe(b, "compvla/fr3/policy/chunk", MotionChunk, lambda m, _s: got.append(m), on_error=errors.append)
+        pub = a.declare_publisher("compvla/fr3/policy/chunk")
+        time.sleep(0.3)
+        pub.put(b"\x00" * (4 * 1024 * 1024))  # 4 MB: under the codec's general limit, not a chunk
+        pub.put(encode(largest))
+        assert wait_until(lambda: got and errors, 5)
+        sub.undeclare()
+    assert "exceeds the limit" in str(errors[0]) and got[0].T == T

@@ -110,7 +110,7 @@ class EdgeController:
             if diag.bounded:
                 safety.clamps["target_distance"] += 1
             safety.refill(diag.dissipation)
-            extra = safety.speed_damping(kin.J, kin.V, ref.speed)
+            extra = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda)
             if extra is not None:
                 tau = tau + extra
         self.last_reference = ref

@@ -229,9 +229,34 @@ class GICGains:
 class GICDiagnostics:
     """What the law computed on one tick, as arrays built on first access (the tick never reads them)."""
 
-    __slots__ = ("_X_e", "_V_e", "_T_d", "_d", "tau_task", "tau_null", "tau_dyn", "damping", "dissipation", "bounded")
+    __slots__ = (
+        "_X_e",
+        "_V_e",
+        "_T_d",
+        "_d",
+        "tau_task",
+        "tau_null",
+        "tau_dyn",
+        "damping",
+        "dissipation",
+        "bounded",
+        "Lambda",
+    )
 
-    def __init__(self, X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn=None, damping=(), dissipation=0.0, bounded=False):
+    def __init__(
+        self,
+        X_e,
+        V_e,
+        T_d,
+        d,
+        tau_task,
+        tau_null,
+        tau_dyn=None,
+        damping=(),
+        dissipation=0.0,
+        bounded=False,
+        Lambda=None,
+    ):
         self._X_e, self._V_e, self._T_d, self._d = X_e, V_e, T_d, d
         self.tau_task = tau_task  # J^T F (7,)
         self.tau_null = tau_null  # nullspace posture torque (7,)
@@ -239,6 +264,7 @@ class GICDiagnostics:
         self.damping = damping  # c, 6 floats in the compliance frames
         self.dissipation = dissipation  # W: V_e^T C V_e, the power the damper takes out (tank refill)
         self.bounded = bounded  # True when the spring's stretch hit the error bound
+        self.Lambda = Lambda  # (6, 6) operational-space inertia at the TCP this tick
 
     @property
     def pose_error(self) -> np.ndarray:
@@ -318,4 +344,4 @@ class GICController:
         tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
         tau_null = nullspace_torque(state.J, state.Minv, tau0, inertia=inertia)
         tau = tau_task + tau_null if tau_dyn is None else tau_task + tau_null + tau_dyn
-        return tau, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded)
+        return tau, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded, Lambda)

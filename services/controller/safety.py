@@ -111,6 +111,7 @@ class SafetyLimits:
     drift_rot_speed_max: float = 0.1  # rad/s
     drift_damping: float = 3000.0  # N s/m
     drift_rot_damping: float = 30.0  # Nm s/rad
+    inject_tau_s: float = 0.0025  # s: injected damping capped at inertia / this (c dt / m <= 0.4)
     # Energy tank (J).
     energy_tank: bool = True
     tank_max_j: float = 2.0
@@ -203,6 +204,9 @@ def check_motion(chunk: MotionChunk, limits: SafetyLimits) -> str | None:
             f"{np.round(lo, 3).tolist()} .. {np.round(hi, 3).tolist()} m"
         )
     return None
+
+
+_BLOCK = {0: np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]), 3: np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])}
 
 
 def _norm3(v: np.ndarray) -> float:
@@ -452,7 +456,7 @@ class SafetyLayer:
             self.energy_j = min(self.energy_j + dissipation_w * self._dt, self.limits.tank_max_j)
 
     def speed_damping(
-        self, J: np.ndarray, V: np.ndarray, planned: tuple[float, float] = (0.0, 0.0)
+        self, J: np.ndarray, V: np.ndarray, planned: tuple[float, float] = (0.0, 0.0), Lambda=None
     ) -> np.ndarray | None:
         """Joint torque J^T F_inj of the damping injected beyond the TCP speed limit, or None.
 
@@ -462,6 +466,11 @@ class SafetyLayer:
         allowance, never above the soft share of the hard limit: the spring (d, a stretched or
         jumped reference) may not carry the arm faster than its reference moves. The drift's
         (stiff) gain acts up to the hard limit's soft share, the hard limit's gain beyond it.
+
+        A damper c on an inertia m, applied once per tick dt, is stable only for c dt / m well
+        below 1: with `Lambda` (the operational-space inertia), c is capped at m / `inject_tau_s`
+        for the inertia m = 1 / (u^T Lambda^-1 u) the arm shows along the motion u (the wrist's
+        is 0.02-0.1 kg m^2, posture-dependent).
         """
         L = self.limits
         out = [0.0] * 6
@@ -484,6 +493,13 @@ class SafetyLayer:
             lim = min(soft, drift)
             if n <= lim:
                 continue
+            if Lambda is not None:
+                u = np.array([x, y, z]) / n
+                # the inertia along u with the other directions free: 1 / (u^T Lambda^-1 u), from
+                # Lambda's block through a 3x3 solve of u (Lambda^-1 = Lambda's inverse)
+                m_u = 1.0 / float(u @ np.linalg.solve(Lambda, np.concatenate([u, u]) * _BLOCK[i])[i : i + 3])
+                cap = max(m_u, 0.0) / L.inject_tau_s
+                c_drift, c_max = min(c_drift, cap), min(c_max, cap)
             f = c_drift * (min(n, soft) - lim) + (c_max * (n - soft) if n > soft else 0.0)
             f = -f / n
             out[i], out[i + 1], out[i + 2] = f * x, f * y, f * z

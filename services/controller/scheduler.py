@@ -54,7 +54,8 @@ class ChunkPlan:
         self.T = chunk.T
         self.dt_ns = chunk.dt * 1e9
         self.end_ns = self.obs_ns + chunk.T * self.dt_ns
-        self.knots = list(se3.poses_to_matrices(np.vstack([chunk.start_pose, chunk.poses])))
+        # One (T + 1, 4, 4) array: a knot is a view into it (no per-knot objects for T = 1000).
+        self.knots = se3.poses_to_matrices(np.vstack([chunk.start_pose, chunk.poses]))
         self.twists = np.array(chunk.twists, dtype=float)
         # Planned speed per step, the larger of the step's and the next one's (entering a faster
         # step is planned motion too): what the safety layer lets the TCP move at.
@@ -66,7 +67,7 @@ class ChunkPlan:
         values = np.hstack([chunk.stiffness, chunk.displacement, chunk.gripper[:, None]]).astype(float)
         self.values = np.vstack([values[:1], values])
         self.slopes = np.diff(self.values, axis=0)
-        for arr in (self.twists, self.values, self.slopes, *self.knots):
+        for arr in (self.twists, self.values, self.slopes, self.knots):
             arr.flags.writeable = False  # references hand out views of these
         self._segment = -1
         self._xi = [0.0] * 6  # Log(K_i^-1 K_i+1) of the current segment, as floats
