@@ -243,6 +243,7 @@ class PickPlaceOperator:
     operator sees (…/scene/objects)."""
 
     task = "pick_place"
+    PEAK_SPEED = 0.2  # m/s
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
         if scene is None or not {"cube", "target"} <= set(scene.names):
@@ -263,14 +264,20 @@ class PickPlaceOperator:
         c, g = cube[:2, 3], target[:2, 3] + rng.uniform(-0.015, 0.015, 2)
         table = float(cube[2, 3]) - half
         speed = float(rng.uniform(0.8, 1.2))  # operators differ in pace
+
+        def travel(a, b, seconds: float) -> float:
+            # A smoothstep move peaks at 1.5x its mean speed: at most PEAK_SPEED (the follower
+            # refuses targets that run away from its reference, which moves at most 0.25 m/s).
+            return max(seconds, 1.5 * float(np.linalg.norm(np.asarray(b) - np.asarray(a))) / self.PEAK_SPEED)
+
         self.plan = (
             Waypoints(self.T0, 0.08)
-            .add(1.0 * speed, pose(c, table + hover))
+            .add(travel(self.T0[:2, 3], c, 1.0 * speed), pose(c, table + hover))
             .add(0.8 * speed, pose(c, table + half + 0.03))
             .add(1.0, pose(c, table + half))  # the last 3 cm slowly, as a hand does near the table
             .add(0.8, gripper=0.0)
             .add(1.0 * speed, pose(c, table + hover))
-            .add(1.5 * speed, pose(g, table + hover))
+            .add(travel(c, g, 1.5 * speed), pose(g, table + hover))
             .add(0.6 * speed, pose(g, table + half + 0.03))
             .add(0.8, pose(g, table + half + 0.005))
             .add(0.6, gripper=0.08)
