@@ -58,7 +58,7 @@ def test_rest_episode_through_the_whole_stack(procs):
     done = wait_until(lambda: http("GET", url)[1]["state"] not in ("pending", "running"), 90, step=0.5)
     assert done, json.dumps([http("GET", url)[1], http("GET", f"{base}/v1/health")[1]])
     final = http("GET", url)[1]
-    assert final["state"] == "succeeded" and final["success"] is True and final["metric"] == 1.0, final
+    assert final["state"] == "succeeded" and final["success"] is True and final["metric"] == 1.0, json.dumps(final)
     assert 2.0 < final["peak_force_n"] < 60.0  # it pressed, and below the safety stop
     # The same through `compvla run`: a second task on the now idle robot, followed to its end.
     run = subprocess.run(

@@ -32,7 +32,9 @@ def plan(task: str, policy: str, http_port: int, cameras: str, record: str | Non
         "controller": _command(
             "controller", "--backend", "sim-inproc", "--task", task, "--clock", "realtime", "--cameras", cameras
         ),
-        "policy": _command("policy", "serve", "--policy", policy),
+        # The in-process sim stamps sim time (it lags the wall clock when the host is loaded):
+        # the policy measures observation age on that clock, as for any simulator.
+        "policy": _command("policy", "serve", "--policy", policy, "--clock", "robot"),
         "gateway": _command("gateway", "--http-port", str(http_port)),
     }
     if record:
