@@ -34,15 +34,8 @@ async function login() {
     showConsole(info);
   } catch (e) {
     $("login-box").hidden = false;
-    say(e.status === 401 ? "wrong token" : String(e.message));
-    alert_login(e.status === 401 ? "wrong token" : e.message);
+    $("login-message").textContent = e.status === 401 ? "wrong token" : e.message;
   }
-}
-
-function alert_login(text) {
-  let el = $("login-message");
-  if (!el) { el = document.createElement("div"); el.id = "login-message"; el.style.color = "#c0392b"; $("login-box").appendChild(el); }
-  el.textContent = text;
 }
 
 function fillTasks(info) {
