@@ -8,9 +8,10 @@ estimate, `base.PERCEPTION_POS_M`) and the felt contact tells where the surface 
 tilt are `uncertain`: `--perturb` re-draws them, so a replayed trajectory meets the board
 where its demonstration did not.
 
-A cell is wiped only while the eraser covers its centre (in the board's plane) and presses on
-the board with a normal force inside the band [`force_min`, `force_max`]: hovering erases
-nothing, and pressing much harder trips the robot's safety stop. A letter counts as erased
+A cell is wiped once the eraser has covered its centre (in the board's plane) while pressing on
+the board with a normal force inside the band [`force_min`, `force_max`] for `wipe_s` in all:
+hovering erases nothing, a bump in passing (an edge knocking the board) neither, and
+pressing much harder trips the robot's safety stop. A letter counts as erased
 when `letter_done` of its cells are wiped; the metric is the fraction of letters erased.
 
 The eraser is mounted rigidly below the fingertips (a firm grasp; slip in the hand is not
@@ -67,6 +68,7 @@ class EraseTask(Task):
     force_min = 4.0  # N: an eraser needs some pressure...
     force_max = 30.0  # N: ...and smears, chatters and wears above this
     letter_done = 0.9
+    wipe_s = 0.15  # s of pressing in the band over a cell (the eraser passes a cell in about 1.5 s)
     randomisation = {
         "center_x": (0.52, 0.58),  # m, base frame
         "center_y": (-0.03, 0.03),
@@ -90,6 +92,7 @@ class EraseTask(Task):
         self.cells_local = np.array(local)  # (n, 2) on the board's top face, from its centre
         self.owner = np.array(owner)
         self.wiped = np.zeros(len(local), dtype=bool)
+        self.pressed_s = np.zeros(len(local))  # time each cell was pressed on in the band
         self.contact_force = 0.0
         # The start is fixed by the seen facts only (board centre, nominal height), never by the
         # uncertain ones: a perturbed scene starts the arm exactly where its seed does.
@@ -203,7 +206,8 @@ class EraseTask(Task):
             # projected onto the board (its x, y axes are in that plane up to the tilt).
             local = (self.cells_world - p) @ R[:, :2]
             under = (np.abs(local[:, 0]) <= ERASER_HALF[0]) & (np.abs(local[:, 1]) <= ERASER_HALF[1])
-            fresh = under & ~self.wiped
+            self.pressed_s[under] += model.opt.timestep
+            fresh = under & ~self.wiped & (self.pressed_s >= self.wipe_s)
             if fresh.any():
                 self.wiped |= fresh
                 model.geom_rgba[self.ink_geoms[fresh]] = [0.97, 0.97, 0.97, 1]

@@ -41,8 +41,10 @@ class PivotTask(Task):
     slip_limit = 0.02  # m
 
     randomisation = {
-        "lip_x": (NOMINAL_LIP_X - 0.03, NOMINAL_LIP_X + 0.03),  # m: the fixture's +x face
-        "plate": (0.0, 0.02),  # m: base plate thickness (box and fixture stand on it)
+        # A replayed approach lands on the box's top when the fixture stands more than ~1 cm nearer
+        # than in its demonstration: the uncertainty is what the push must absorb, not the approach.
+        "lip_x": (NOMINAL_LIP_X - 0.005, NOMINAL_LIP_X + 0.005),  # m: the fixture's +x face
+        "plate": (0.0, 0.012),  # m: base plate thickness (box and fixture stand on it)
         "box_y": (-0.04, 0.04),  # m
         "box_mass": (0.15, 0.35),  # kg
     }
