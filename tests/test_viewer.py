@@ -223,3 +223,42 @@ def test_view_unknown_episode_and_garbage_mcap(erase_demos, tmp_path):
     junk.write_bytes(b"not an mcap at all" * 10)
     code, text = view("--mcap", junk, "--save", tmp_path / "y.rrd")
     assert code == 2 and "not a readable MCAP" in text and "Traceback" not in text, text
+
+
+def test_eval_writes_an_rrd_per_episode(tmp_path):
+    """`compvla eval --rrd DIR`: one .rrd per episode from the evaluation's own loop."""
+    import json
+
+    run = subprocess.run(
+        [
+            script("compvla"),
+            "eval",
+            "--task",
+            "erase",
+            "--policy",
+            "scripted",
+            "--episodes",
+            "2",
+            "--max-seconds",
+            "2",
+            "--rrd",
+            str(tmp_path / "rrd"),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    files = sorted((tmp_path / "rrd").glob("*.rrd"))
+    assert [f.name for f in files] == ["scripted_erase_none_ep000.rrd", "scripted_erase_none_ep001.rrd"]
+    episodes = json.loads((tmp_path / "out" / "results.json").read_text())["runs"][0]["per_episode"]
+    for f, ep in zip(files, episodes, strict=True):
+        got = rows(f)
+        states = round(ep["sim_s"] * 100)
+        assert abs(got["/world/tcp"] - states) <= 1, (got["/world/tcp"], ep["sim_s"])
+        assert got["/world/chunk/reference"] == ep["chunks"] > 10
+        assert got["/world/tcp/stiffness"] == got["/world/tcp"]  # what the law tracked, every state
+        assert got["/world/virtual_target"] == got["/world/tcp"]
+        assert any(p.startswith("/world/scene/") for p in got)

@@ -240,8 +240,10 @@ class EpisodeRunner:
         *,
         episode: int = 0,
         on_tick=None,
+        on_chunk=None,
     ) -> EpisodeResult:
-        """One episode; `on_tick(env, loop, out)` is called after every tick (recording helpers)."""
+        """One episode; `on_tick(env, loop, out)` is called after every tick and `on_chunk(chunk)`
+        for every chunk offered (recording helpers: `--rrd`)."""
         from services.controller.backends import SimInprocBackend
         from services.controller.loop import ControlLoop
         from services.policy import ablations
@@ -308,6 +310,8 @@ class EpisodeRunner:
                         break
                     seq += 1
                     loop.offer_chunk(chunk)
+                    if on_chunk is not None:
+                        on_chunk(chunk)
                 out_tick = loop.tick()
                 step = float(np.abs(out_tick.tau - prev_tau).max())
                 if step > max_step:
@@ -374,8 +378,9 @@ def _profile_row(env, out, wrench: np.ndarray, f_norm: float) -> list[float]:
 
 
 def run_policy(
-    runner: EpisodeRunner, task: str, ablation: str, episodes: int, seed: int, *, progress=None
+    runner: EpisodeRunner, task: str, ablation: str, episodes: int, seed: int, *, progress=None, rrd=None
 ) -> RunResult:
+    """`rrd`: a directory to write an .rrd per episode into (services/viewer/episode.py)."""
     progress = progress or sys.stderr
     run = RunResult(task, runner.spec, ablation)
     reason = runner.backend.check_task(task)
@@ -384,7 +389,16 @@ def run_policy(
         print(f"[{runner.spec} {task} {ablation}] n/a: {reason}", file=progress, flush=True)
         return run
     for i in range(episodes):
-        ep = runner.run(task, seed + i, ablation, episode=i)
+        hooks, rec = {}, None
+        if rrd is not None:
+            from services.viewer.episode import EpisodeRrd
+
+            name = f"{_slug(runner.spec)}_{task}_{ablation}_ep{i:03d}"
+            rec = EpisodeRrd(Path(rrd) / f"{name}.rrd", name)
+            hooks = {"on_tick": rec.on_tick, "on_chunk": rec.on_chunk}
+        ep = runner.run(task, seed + i, ablation, episode=i, **hooks)
+        if rec is not None:
+            rec.close()
         run.episodes.append(ep)
         outcome = "succeeded" if ep.success else "failed"
         demo = f" demo {ep.demonstration}" if ep.demonstration is not None else ""
@@ -633,6 +647,13 @@ def add_arguments(ev) -> None:
     ev.add_argument("--out", metavar="DIR", default=None, help="write results.json, profiles/ and plots/ here")
     ev.add_argument("--json", action="store_true", help="print one JSON object of the figures as the last line")
     ev.add_argument(
+        "--rrd",
+        metavar="DIR",
+        default=None,
+        help="write an .rrd per episode here (what `compvla view` shows: TCP path, chunks, virtual target, "
+        "stiffness ellipsoid, wrench, k/d/force plots; open with `rerun FILE`; needs the viewer extra)",
+    )
+    ev.add_argument(
         "--max-seconds",
         type=float,
         default=None,
@@ -687,7 +708,7 @@ def run_eval(args, out=None, progress=None) -> int:
     for spec, runner in runners.items():
         for task, ablation in cells:
             runs[(spec, task, ablation)] = run_policy(
-                runner, task, ablation, args.episodes, args.seed, progress=progress
+                runner, task, ablation, args.episodes, args.seed, progress=progress, rrd=getattr(args, "rrd", None)
             )
     ordered = list(runs.values())
     if args.table:

@@ -130,7 +130,9 @@ class ComplianceLog:
         if handler is not None:
             handler(msg)
 
-    def state(self, st: RobotState) -> None:
+    def state(self, st: RobotState, from_chunk: bool = True) -> None:
+        """The state; with `from_chunk`, also k and d of the last chunk's step in force then (a source
+        that knows what the controller tracked logs that with `compliance` instead)."""
         with self._lock:
             self.at(st.stamp_ns)
             self._count("RobotState")
@@ -143,7 +145,7 @@ class ComplianceLog:
             if len(self._path) % 10 == 1:  # the path at 10 Hz of states is plenty to look at
                 rec.log("world/tcp_path", rr.LineStrips3D([np.asarray(self._path)]))
             chunk = self.chunk
-            if chunk is not None and chunk.obs_stamp_ns <= st.stamp_ns:
+            if from_chunk and chunk is not None and chunk.obs_stamp_ns <= st.stamp_ns:
                 i = chunk_step(chunk, st.stamp_ns)
                 self._compliance(chunk.stiffness[i], chunk.displacement[i], se3.pose_to_matrix(chunk.poses[i]))
 
