@@ -1,6 +1,6 @@
 """`compvla eval`: evaluate policies on the sim tasks, in-process and in lockstep (issue 7).
 
-    compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--out DIR] [--json]
+    compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--perturb] [--out DIR] [--json]
     compvla eval --table --policy scripted --policy compvla:CKPT --episodes 20 --out DIR
 
 One process, sim time only: the MuJoCo scene (services/sim/env.py `SimEnv`), the controller's
@@ -23,7 +23,14 @@ force, stiffness and displacement (the references the law tracked, after the saf
 as the diagonal in the compliance frames, first axis along d; d in the TCP frame).
 
 Replayed demonstrations: evaluation episode i of a task replays the dataset's demonstration
-i mod N of that task in its own scene seed (services/policy/replay.py).
+i mod N of that task in its own scene seed (services/policy/replay.py). `--perturb` displaces
+episode i's scene within its task's declared uncertainty (`SimEnv(perturb=i)`: the task's
+`uncertain` parameters re-drawn, the arm's start and the demonstration unchanged), what a
+learned policy's pose error does to a trajectory that is executed as it was demonstrated.
+
+Failure modes (`FAILURE_MODES`, counted per run): the robot's safety stop or the task's own
+"pressed too hard"; lost contact (the policy meant to press, by its own k and d before any
+ablation, and felt no contact most of that time); timeout; other.
 
 `--table` runs every task for every policy given (the paper's Table 1, success rate; erase
 reports the erased fraction) and its two ablations (Table 2: erase with the CompVLA outputs,
