@@ -1,6 +1,6 @@
 """`compvla eval`: evaluate policies on the sim tasks, in-process and in lockstep (issue 7).
 
-    compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--perturb] [--out DIR] [--json]
+    compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--perturb] [--json]
     compvla eval --table --policy scripted --policy compvla:CKPT --episodes 20 --out DIR
 
 One process, sim time only: the MuJoCo scene (services/sim/env.py `SimEnv`), the controller's
