@@ -518,3 +518,24 @@ def test_gateway_refuses_to_start_without_a_token(procs):
     p = procs.start(script("compvla-gateway"), "--http-port", str(free_port()))
     _, err = p.communicate(timeout=30)
     assert p.returncode == 2 and "no bearer token" in err
+
+
+def test_a_controller_without_a_scene_acknowledges_with_task_acknowledger(stack):
+    """The real FR3 has no scene to reset: `TaskAcknowledger` (the controller's) takes the start."""
+    from services.controller.service import TaskAcknowledger
+
+    client, robot, _, _ = stack
+    robot.ack = False
+    with session_scope() as controller_session:
+        ack = TaskAcknowledger(controller_session, KEYS)
+        time.sleep(0.5)
+        task = client.post("/v1/tasks", json={"task": "erase"}).json()
+        assert wait_until(lambda: robot.commands, 5)
+        robot.acknowledge(robot.commands[-1], sources=("policy",))
+        url = f"/v1/tasks/{task['task_id']}"
+        assert wait_until(lambda: client.get(url).json()["state"] == "running", 5)
+        assert "controller" in client.get(url).json()["acknowledged_by"]
+        time.sleep(1.5)  # past the acknowledgement timeout: still running
+        assert client.get(url).json()["state"] == "running"
+        assert client.post(f"{url}/stop").json()["state"] == "stopped"
+        ack.close()

@@ -243,3 +243,58 @@ class ControllerService:
             if pub is not None:
                 pub.close()
         self.backend.close()
+
+
+class TaskAcknowledger:
+    """Task starts and stops for a controller without a scene of its own (`--backend fr3`): a start
+    with a task id is acknowledged on `…/task/status` (state running, source "controller") so that
+    the gateway and the policy run it, and republished at 1 Hz; a stop naming it (or none) ends it
+    as stopped. The outcome of a real task is the operator's to judge (stop), not the controller's.
+    With a scene (sim-inproc, the sim service) the scene's own status is the acknowledgement."""
+
+    def __init__(self, session, keys, now_ns=time.time_ns) -> None:
+        import threading
+
+        self._now_ns = now_ns
+        self._pub = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
+        self._current: TaskStatus | None = None
+        self._started = 0.0
+        self._stop = threading.Event()
+        self._sub = subscribe(session, keys.task_command, TaskCommand, self._on_command)
+        self._thread = threading.Thread(target=self._republish, name="task-ack", daemon=True)
+        self._thread.start()
+
+    def _on_command(self, cmd: TaskCommand, _sample) -> None:
+        cur = self._current
+        if cmd.command == "start" and cmd.task_id:
+            self._started = time.monotonic()
+            self._current = TaskStatus(
+                stamp_ns=self._now_ns(),
+                task_id=cmd.task_id,
+                task=cmd.task,
+                instruction=cmd.instruction,
+                state="running",
+                source="controller",
+            )
+        elif cmd.command == "stop" and cur is not None and cur.state == "running" and cmd.task_id in ("", cur.task_id):
+            self._current = cur.model_copy(update={"state": "stopped", "reason": "stopped by command"})
+        else:
+            return
+        self._publish()
+
+    def _publish(self) -> None:
+        cur = self._current
+        if cur is not None:
+            elapsed = time.monotonic() - self._started if cur.state == "running" else cur.elapsed_s
+            self._current = cur = cur.model_copy(update={"stamp_ns": self._now_ns(), "elapsed_s": elapsed})
+            self._pub.put(cur)
+
+    def _republish(self) -> None:
+        while not self._stop.wait(1.0):
+            self._publish()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._sub.undeclare()
+        self._pub.close()
