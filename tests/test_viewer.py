@@ -262,3 +262,25 @@ def test_eval_writes_an_rrd_per_episode(tmp_path):
         assert got["/world/tcp/stiffness"] == got["/world/tcp"]  # what the law tracked, every state
         assert got["/world/virtual_target"] == got["/world/tcp"]
         assert any(p.startswith("/world/scene/") for p in got)
+
+
+def test_view_web_serves_rerun_web_viewer(procs):
+    import urllib.request
+
+    from compvla_test_support import free_port, wait_until
+
+    web, grpc = free_port(), free_port()
+    viewer = procs.start(
+        script("compvla"), "view", "--web", "--web-port", str(web), "--grpc-port", str(grpc), "--duration", "20"
+    )
+
+    def page():
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=2) as r:
+                return r.read().decode(errors="replace")
+        except OSError:
+            return ""
+
+    assert wait_until(lambda: "Rerun" in page(), 30, step=0.5), viewer.stderr.read() if viewer.poll() else ""
+    viewer.terminate()
+    viewer.communicate(timeout=20)

@@ -29,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     out.add_argument("--save", type=Path, metavar="FILE", help="write an .rrd file instead of spawning a viewer")
     out.add_argument("--web", action="store_true", help="serve rerun's web viewer instead of spawning the native one")
     p.add_argument("--web-port", type=int, default=9090, help="--web: the HTTP port of the web viewer")
+    p.add_argument("--grpc-port", type=int, default=9876, help="--web: the port the viewer reads the data from")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="live: stop after S seconds")
     add_zenoh_arguments(p)
 
@@ -50,7 +51,7 @@ def run_view(args: argparse.Namespace, stop: threading.Event) -> int:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         rec.save(args.save)
     elif args.web:
-        url = rec.serve_grpc()
+        url = rec.serve_grpc(grpc_port=args.grpc_port)
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
         print(f"compvla view: web viewer at http://127.0.0.1:{args.web_port} (data: {url}); Ctrl-C stops", flush=True)
     else:
