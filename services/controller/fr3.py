@@ -197,6 +197,8 @@ def _status(loop, backend, dropped: int, max_step: float) -> dict:
         "clamps": dict(ctrl.safety.clamps),
         "faults": list(ctrl.safety.faults),
         "reason": ctrl.last_rejection or ctrl.source.reason,
+        "energy_tank_j": ctrl.safety.energy_level_j,
+        "energy_tank_max_j": ctrl.safety.limits.tank_max_j if ctrl.safety.limits.energy_tank else 0.0,
         "late_reads": backend.late_reads,
         "telemetry_dropped": dropped,
         "max_tau_step": max_step,
@@ -244,6 +246,7 @@ def loop_process_main(cfg: Fr3LoopConfig, chunks, telemetry, stop) -> None:
                 "twist": kin.V.copy(),
                 "wrench": backend.wrench(),
                 "mode": "safety_stop" if backend.error() else out.mode,
+                "energy_tank_j": controller.safety.energy_level_j,
                 "ee_disagreement_m": float(np.linalg.norm(kin.T[:3, 3] - backend.ee_pose()[:3, 3])),
             }
             _put(telemetry, ("state", state), dropped)
@@ -378,6 +381,7 @@ def state_message(state: dict):
         wrench_tcp=wrench if wrench is not None and math.isfinite(float(np.sum(wrench))) else np.zeros(6),
         gripper_width=0.0,
         mode=state["mode"],
+        energy_tank_j=float(state.get("energy_tank_j", 0.0)),
     )
 
 
@@ -414,6 +418,8 @@ def status_message(status: dict, backend: str = "fr3", fault: str | None = None)
         },
         faults=faults,
         reason=str(status.get("reason", ""))[:1000],
+        energy_tank_j=float(status.get("energy_tank_j", 0.0)),
+        energy_tank_max_j=float(status.get("energy_tank_max_j", 0.0)),
     )
 
 
