@@ -30,6 +30,7 @@ from .operators import OPERATORS, make_operator
 
 log = logging.getLogger("compvla.recorder.demos")
 TARGET_HZ = 200.0
+AFTER_SUCCESS_S = 1.0  # s the operator goes on after the sim reports success (recorded too)
 
 
 @dataclass
@@ -133,11 +134,16 @@ class DemoRunner:
         # machine) gets the same demonstration, only slower.
         period = 1.0 / TARGET_HZ
         next_t = time.monotonic()
+        decided_at: float | None = None
         while not stop.is_set():
             t = (self.latest.state.stamp_ns - first.stamp_ns) * 1e-9
             st = self.latest.status
             if st is not None and st.task_id == task_id and st.state != "running":
-                break  # the sim decided the episode
+                # The sim decided the episode. After a success the operator goes on a moment, as a
+                # person does: a replay of the recording then has slack, not its last instant only.
+                decided_at = t if decided_at is None else decided_at
+                if st.state != "succeeded" or t - decided_at >= AFTER_SUCCESS_S:
+                    break
             state = self.latest.state
             T = operator.target(t, state, self.latest.scene)
             if T is None or t > max_s:
