@@ -53,6 +53,32 @@ def make_rig(
     return env, loop
 
 
+def settle_and_lift(env, loop, rise_m: float, seconds: float = 2.3) -> np.ndarray:
+    """Hold for 0.3 s, then move the TCP `rise_m` straight up over 1.5 s (a planned chunk) and let
+    it settle; returns the lifted pose (the reference the chunk ended on)."""
+    for _ in range(300):
+        loop.tick()
+    start = tcp(env)
+    lifted = start.copy()
+    lifted[2, 3] += rise_m
+    knots = [start] + [se3.interpolate_pose(start, lifted, min(1.0, (i + 1) / 15)) for i in range(T_STEPS)]
+    loop.offer_chunk(
+        chunks.from_knots(
+            knots,
+            DT,
+            seq=0,
+            stamp_ns=env.stamp_ns,
+            obs_stamp_ns=env.stamp_ns,
+            gripper=np.full(T_STEPS, 0.04),
+            stiffness=np.tile([30.0, 30.0, 30.0, 1000.0, 1000.0, 1000.0], (T_STEPS, 1)),
+            displacement=np.zeros((T_STEPS, 6)),
+        )
+    )
+    for _ in range(int(seconds * 1000)):
+        loop.tick()
+    return lifted
+
+
 def _unit(v) -> np.ndarray:
     v = np.asarray(v, dtype=float)
     return v / np.linalg.norm(v)
@@ -93,25 +119,7 @@ def clamp_stream(
     env, loop = make_rig(gains=gains, limits_=limits_)
     L = loop.controller.safety.limits
     seq = 0
-    for _ in range(300):  # settle in hold
-        loop.tick()
-    T0 = tcp(env)
-    lifted = T0.copy()
-    lifted[2, 3] += rise_m
-    knots = [T0] + [se3.interpolate_pose(T0, lifted, min(1.0, (i + 1) / 15)) for i in range(T_STEPS)]
-    lift = chunks.from_knots(
-        knots,
-        DT,
-        seq=seq,
-        stamp_ns=env.stamp_ns,
-        obs_stamp_ns=env.stamp_ns,
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile([30.0, 30.0, 30.0, 1000.0, 1000.0, 1000.0], (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
-    loop.offer_chunk(lift)
-    for _ in range(2300):
-        loop.tick()
+    settle_and_lift(env, loop, rise_m)
     # d in the TCP frame (z points down at the board): mostly down, obliquely; the rotation too.
     d_p = limits.D_POS_MAX * _unit([0.3, -0.3, 1.0])
     d_R = limits.D_ROT_MAX * _unit([1.0, -1.0, 1.0])
@@ -179,24 +187,7 @@ def pump_schedule(tank: bool, seconds: float = 6.0, half_period_chunks: int = 5)
     L = SafetyLimits(drift_speed_max=10.0, drift_rot_speed_max=10.0, energy_tank=tank)
     env, loop = make_rig("erase", 0, limits_=L)
     ctrl = loop.controller
-    for _ in range(300):
-        loop.tick()
-    T0 = tcp(env)
-    T0[2, 3] += 0.12  # away from the board: free space
-    start = tcp(env)
-    lift = chunks.from_knots(
-        [start] + [se3.interpolate_pose(start, T0, min(1.0, (i + 1) / 10)) for i in range(T_STEPS)],
-        DT,
-        seq=0,
-        stamp_ns=env.stamp_ns,
-        obs_stamp_ns=env.stamp_ns,
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile([30.0, 30.0, 30.0, 1000.0, 1000.0, 1000.0], (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
-    loop.offer_chunk(lift)
-    for _ in range(2000):
-        loop.tick()
+    T0 = settle_and_lift(env, loop, 0.12, 2.0)  # away from the board: free space
     kin = ctrl.kinematics
     ctrl.safety.energy_drawn_j = 0.0  # only the schedule's energy counts
     ctrl.safety.energy_j = min(L.tank_initial_j, L.tank_max_j)
@@ -240,23 +231,7 @@ def step_response(axis: int, damping: str = "critical", step: float | None = Non
     L = SafetyLimits(drift_speed_max=10.0, drift_rot_speed_max=10.0)
     # No blend: a true step of the reference, with no reference twist for the damper to follow.
     env, loop = make_rig("erase", 0, gains=gains, limits_=L, blend_s=0.0)
-    for _ in range(300):
-        loop.tick()
-    T0 = tcp(env)
-    T0[2, 3] += 0.12
-    lift = chunks.from_knots(
-        [tcp(env)] + [se3.interpolate_pose(tcp(env), T0, min(1.0, (i + 1) / 10)) for i in range(T_STEPS)],
-        DT,
-        seq=0,
-        stamp_ns=env.stamp_ns,
-        obs_stamp_ns=env.stamp_ns,
-        gripper=np.full(T_STEPS, 0.04),
-        stiffness=np.tile([30.0, 30.0, 30.0, 500.0, 500.0, 500.0], (T_STEPS, 1)),
-        displacement=np.zeros((T_STEPS, 6)),
-    )
-    loop.offer_chunk(lift)
-    for _ in range(2000):
-        loop.tick()
+    settle_and_lift(env, loop, 0.12, 2.0)
     start = tcp(env)
     twist = np.zeros(6)
     size = step if step is not None else (0.1 if axis < 3 else 0.02)

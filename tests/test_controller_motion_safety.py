@@ -24,7 +24,9 @@ def test_a_stream_at_the_d_clamps_moves_slowly_and_presses_within_the_force_boun
     assert r.contact and not r.safety_stop and not r.faults
     assert r.travel_m > 0.05  # it did move the arm: the bounds slow it, they do not freeze it
     assert r.peak_speed_mps < L.tcp_speed_max
-    assert r.peak_speed_mps < 4 * L.drift_speed_max  # the spring cannot transport the arm
+    # the spring cannot transport the arm: the drift allowance plus what 40 N overcomes of the
+    # injected damping (capped by the arm's inertia for stability), far below the speed limit
+    assert r.peak_speed_mps < 0.4 * L.tcp_speed_max
     # The board's contact force: the spring's 40 N along d, plus the stiff transverse axes'
     # pull while the tool slides between re-anchors and the 10 Nm moment's edge load: above the
     # force bound (52-55 N here, not within +10%), below the FR3's 60 N reflex.
