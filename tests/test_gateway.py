@@ -539,3 +539,39 @@ def test_a_controller_without_a_scene_acknowledges_with_task_acknowledger(stack)
         assert client.get(url).json()["state"] == "running"
         assert client.post(f"{url}/stop").json()["state"] == "stopped"
         ack.close()
+
+
+def test_no_body_or_path_makes_a_500(stack):
+    """Property: whatever JSON (or near-JSON) a client sends, and whatever ids and names it puts in
+    a path, the answer is never a 5xx (the robot here is alive: bodies that validate start tasks)."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    client, _, _, gateway = stack
+    gateway.post_burst = 10**9
+    gateway._buckets.clear()
+    scalars = st.one_of(
+        st.none(), st.booleans(), st.integers(), st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=80)
+    )
+    values = st.one_of(
+        scalars, st.lists(scalars, max_size=3), st.dictionaries(st.text(max_size=5), scalars, max_size=2)
+    )
+    bodies = st.dictionaries(
+        st.sampled_from(["task", "instruction", "robot", "max_duration_s", "seed", "other"]), values, max_size=5
+    )
+
+    @settings(max_examples=120, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(body=bodies, cut=st.integers(0, 200), name=st.text(max_size=40))
+    def check(body, cut, name):
+        raw = json.dumps(body)  # NaN and Infinity as Python's json writes them, which JSON parsers accept
+        for payload in (raw, raw[:cut]):
+            r = client.post("/v1/tasks", content=payload, headers={"content-type": "application/json"})
+            assert r.status_code < 500, (payload, r.status_code, r.text)
+            if r.status_code == 202:
+                client.post(f"/v1/tasks/{r.json()['task_id']}/stop")
+        quoted = urllib.request.quote(name, safe="")
+        for path in (f"/v1/tasks/{quoted}", f"/v1/robots/{quoted}/state", f"/v1/robots/fr3/cameras/{quoted}.png"):
+            r = client.get(path)
+            assert r.status_code < 500, (path, r.status_code, r.text)
+
+    check()
