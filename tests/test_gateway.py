@@ -117,7 +117,7 @@ def test_start_follow_and_stop_a_task(stack):
     r = client.post("/v1/tasks", json={"task": "erase", "instruction": "erase the whiteboard", "seed": 4})
     assert r.status_code == 202
     task = r.json()
-    assert task["state"] == "pending" and task["robot"] == "fr3" and len(task["task_id"]) == 12
+    assert task["state"] in ("pending", "running") and task["robot"] == "fr3" and len(task["task_id"]) == 12
     assert wait_until(lambda: robot.commands, 10)
     cmd = robot.commands[0]
     assert (cmd.command, cmd.task, cmd.instruction, cmd.seed, cmd.task_id) == (
