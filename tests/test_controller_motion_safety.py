@@ -27,10 +27,10 @@ def test_a_stream_at_the_d_clamps_moves_slowly_and_presses_within_the_force_boun
     # the spring cannot transport the arm: the drift allowance plus what 40 N overcomes of the
     # injected damping (capped by the arm's inertia for stability), far below the speed limit
     assert r.peak_speed_mps < 0.4 * L.tcp_speed_max
-    # The board's contact force: the spring's 40 N along d, plus the stiff transverse axes'
-    # pull while the tool slides between re-anchors and the 10 Nm moment's edge load: above the
-    # force bound (52-55 N here, not within +10%), below the FR3's 60 N reflex.
-    assert r.peak_force_n < 1.5 * L.force_max
+    # The board's contact force: the spring is held to the force bound while d presses (the
+    # stiff transverse axes lagging the sliding tool included); the damping of the sliding tool
+    # comes on top (47-50 N here: not within +10%), below the FR3's 60 N reflex.
+    assert r.peak_force_n < 1.3 * L.force_max
     assert r.clamps.get("drift_tcp_speed", 0) > 0 and r.clamps.get("force", 0) > 0
 
 
@@ -42,7 +42,7 @@ def test_a_walked_reference_cannot_pull_harder_than_the_largest_label():
     print(f"walked stream: peak speed {r.peak_speed_mps:.3f} m/s, peak force {r.peak_force_n:.1f} N, {r.clamps}")
     assert r.contact and not r.safety_stop and not r.faults
     assert r.peak_speed_mps < L.tcp_speed_max
-    assert r.peak_force_n < 1.5 * L.force_max
+    assert r.peak_force_n < 1.3 * L.force_max
     assert r.clamps.get("target_distance", 0) > 0
 
 

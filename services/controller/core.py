@@ -48,7 +48,9 @@ class EdgeController:
         """Forget chunks, faults and the posture: a new episode starts from a hold where the arm is."""
         self.safety = SafetyLayer(self._limits)
         L = self.safety.limits
-        self.law = GICController(self._gains, error_bound=(L.target_pos_max, L.target_rot_max))
+        self.law = GICController(
+            self._gains, error_bound=(L.target_pos_max, L.target_rot_max), force_bound=(L.moment_max, L.force_max)
+        )
         self.kinematics.with_coriolis = self.law.gains.coriolis
         self._have_state = False
         self.scheduler = ChunkScheduler(self._blend_s)

@@ -101,6 +101,10 @@ _NO_DISPLACEMENT = [0.0] * 6
 _NO_TWIST = [0.0] * 6
 
 
+def _norm3(v, i: int = 0) -> float:
+    return math.sqrt(v[i] * v[i] + v[i + 1] * v[i + 1] + v[i + 2] * v[i + 2])
+
+
 def pose_error(T: np.ndarray, T_v: np.ndarray) -> np.ndarray:
     """Decoupled TCP-frame pose error X_e = [Log(R_v^T R); R^T (p - p_v)].
 
@@ -290,15 +294,60 @@ class GICController:
     Gravity is left to the robot (FR3) or the sim, as in the paper; the Coriolis term and the
     damping's inertia come from the arm state (`ArmState.coriolis`, `J`, `Minv`).
     `error_bound` (m, rad): the largest spring stretch |X_e| (None: unbounded).
+    `force_bound` (Nm, N): what the spring may exert while d presses, see `_press_within_bound`.
     """
 
-    def __init__(self, gains: GICGains | None = None, error_bound: tuple[float, float] | None = None):
+    def __init__(
+        self,
+        gains: GICGains | None = None,
+        error_bound: tuple[float, float] | None = None,
+        force_bound: tuple[float, float] | None = None,
+    ):
         self.gains = gains or GICGains()
         self.error_bound = error_bound
+        self.force_bound = force_bound
         self.posture = None if self.gains.posture is None else np.array(self.gains.posture, dtype=float)
         self._V_d_prev: np.ndarray | None = None
         self._A_d = np.zeros(6)  # low-passed dV_d/dt (feed-forward)
         self._V_f: list[float] | None = None  # low-passed V_d (the damper's reference twist)
+
+    def _press_within_bound(self, T, T_d, k, d, X_e) -> tuple[list[float], bool]:
+        """X_e with d shortened (per space, along its own direction) so that the spring's moment and
+        force |K X_e| stay within `force_bound`, or within what the reference alone already asks
+        (d = 0) where that is more; (X_e, whether it shortened d).
+
+        The safety layer bounds |k_1 d| (the spring along d at the reference); at the arm the
+        spring also carries the reference's own error, e.g. a stiff transverse axis lagging a
+        sliding tool. d exists to press: it adds force only up to the bound. Position control
+        (d = 0) is untouched. The compliance frames stay those of the predicted d."""
+        Kx = stiffness_damping_apply(k, d, X_e, _NO_TWIST, _NO_TWIST)
+        out, hit = X_e, False
+        for i, bound in ((0, self.force_bound[0]), (3, self.force_bound[1])):
+            if _norm3(Kx, i) <= bound or (d[i] == 0.0 and d[i + 1] == 0.0 and d[i + 2] == 0.0):
+                continue
+
+            def spring(s: float, i=i) -> tuple[list[float], float]:
+                ds = list(d)
+                ds[i], ds[i + 1], ds[i + 2] = s * d[i], s * d[i + 1], s * d[i + 2]
+                X, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, ds)
+                if self.error_bound is not None:
+                    bound_error(X, *self.error_bound)
+                return X, _norm3(stiffness_damping_apply(k, d, X, _NO_TWIST, _NO_TWIST), i)
+
+            X0, f0 = spring(0.0)
+            limit = max(bound, f0)
+            lo, X_lo = 0.0, X0
+            hi = 1.0
+            for _ in range(8):  # |K X_e(s)| grows with s from f0: bisect for the largest s within limit
+                mid = 0.5 * (lo + hi)
+                X_mid, f_mid = spring(mid)
+                if f_mid <= limit:
+                    lo, X_lo = mid, X_mid
+                else:
+                    hi = mid
+            out = [*X_lo[:3], *out[3:]] if i == 0 else [*out[:3], *X_lo[3:]]
+            hit = True
+        return out, hit
 
     def compute_torque(
         self, state: ArmState, reference: ReferenceLike, dt: float = 1e-3
@@ -319,8 +368,12 @@ class GICController:
             else:
                 a = dt / (g.twist_filter_s + dt)
                 self._V_f = V_d = [x + a * (v - x) for x, v in zip(self._V_f, V_d, strict=True)]
-        X_e, V_e = law_errors(state.T.tolist(), state.V.tolist(), T_d.tolist(), V_d, d)
+        T_rows, T_d_rows = state.T.tolist(), T_d.tolist()
+        X_e, V_e = law_errors(T_rows, state.V.tolist(), T_d_rows, V_d, d)
         bounded = self.error_bound is not None and bound_error(X_e, *self.error_bound)
+        if self.force_bound is not None:
+            X_e, scaled = self._press_within_bound(T_rows, T_d_rows, k, d, X_e)
+            bounded = bounded or scaled
         inertia = operational_inertia(state.J, state.Minv, g.singular_damping)
         Lambda = inertia[1]
         c = damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi)
