@@ -284,3 +284,13 @@ def test_view_web_serves_rerun_web_viewer(procs):
     assert wait_until(lambda: "Rerun" in page(), 30, step=0.5), viewer.stderr.read() if viewer.poll() else ""
     viewer.terminate()
     viewer.communicate(timeout=20)
+
+
+def test_view_without_a_display_says_what_to_do(tmp_path):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    run = subprocess.run(
+        [script("compvla"), "view", "--duration", "1"], capture_output=True, text=True, env=env, timeout=60
+    )
+    assert run.returncode == 2 and "use --save FILE.rrd or --web" in run.stderr and "Traceback" not in run.stderr

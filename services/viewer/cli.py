@@ -11,6 +11,7 @@ the virtual target, the stiffness ellipsoid, the wrench, and k, d, force (and th
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 from pathlib import Path
@@ -54,8 +55,22 @@ def run_view(args: argparse.Namespace, stop: threading.Event) -> int:
         url = rec.serve_grpc(grpc_port=args.grpc_port)
         rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=url)
         print(f"compvla view: web viewer at http://127.0.0.1:{args.web_port} (data: {url}); Ctrl-C stops", flush=True)
+    elif sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print("compvla view: no display for rerun's native viewer: use --save FILE.rrd or --web", file=sys.stderr)
+        return 2
     else:
-        rec.spawn()
+        # The native viewer is the `rerun` executable of the rerun-sdk wheel, beside this Python
+        # (found even when the virtual environment is not activated).
+        os.environ["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+        try:
+            rec.spawn()
+        except Exception as exc:  # no viewer executable, or it cannot start (no display)
+            print(
+                f"compvla view: cannot start rerun's viewer ({type(exc).__name__}: {str(exc).splitlines()[0]}); "
+                "use --save FILE.rrd or --web on a machine without a display",
+                file=sys.stderr,
+            )
+            return 2
     log = ComplianceLog(rec)
     try:
         if args.mcap is not None:
@@ -76,7 +91,11 @@ def run_view(args: argparse.Namespace, stop: threading.Event) -> int:
     except ViewError as exc:
         print(f"compvla view: {exc}", file=sys.stderr)
         return 2
-    rec.flush()
+    try:
+        rec.flush()
+    except RuntimeError as exc:  # the viewer went away (closed, or never came up)
+        print(f"compvla view: the viewer did not take the recording: {exc}", file=sys.stderr)
+        return 1
     if args.web and (args.mcap is not None or args.dataset is not None):
         print("compvla view: serving the recording; Ctrl-C stops", flush=True)
         stop.wait()
