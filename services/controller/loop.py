@@ -79,6 +79,7 @@ class ControlLoop:
         miss_factor: float = MISS_FACTOR,
         window: int = 1000,
         on_tick: Callable[[ControlLoop, JointReading, TickOutput], None] | None = None,
+        switch_interval_s: float = SWITCH_INTERVAL_S,
     ):
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
@@ -92,6 +93,7 @@ class ControlLoop:
         self.period_ns = int(round(period_s * 1e9))
         self.miss_ns = miss_factor * self.period_ns
         self.on_tick = on_tick
+        self.switch_interval_s = switch_interval_s
         self.ticks = 0
         self.deadline_misses = 0
         self.chunks_accepted = 0
@@ -165,7 +167,7 @@ class ControlLoop:
         gc.collect()
         gc.freeze()
         switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
+        sys.setswitchinterval(min(switch, self.switch_interval_s))
         try:
             return self._run(max_ticks, stop or self.stop_event)
         finally:
