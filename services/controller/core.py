@@ -111,6 +111,8 @@ class EdgeController:
             tau, wrench, diag = self.law.compute_torque(kin, ref, safety.dt)
             if diag.bounded:
                 safety.clamps["target_distance"] += 1
+            if diag.pressed:
+                safety.clamps["press_force"] += 1
             safety.refill(diag.dissipation)
             extra = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda)
             if extra is not None:

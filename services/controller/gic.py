@@ -244,6 +244,7 @@ class GICDiagnostics:
         "damping",
         "dissipation",
         "bounded",
+        "pressed",
         "Lambda",
     )
 
@@ -259,6 +260,7 @@ class GICDiagnostics:
         damping=(),
         dissipation=0.0,
         bounded=False,
+        pressed=False,
         Lambda=None,
     ):
         self._X_e, self._V_e, self._T_d, self._d = X_e, V_e, T_d, d
@@ -268,6 +270,7 @@ class GICDiagnostics:
         self.damping = damping  # c, 6 floats in the compliance frames
         self.dissipation = dissipation  # W: V_e^T C V_e, the power the damper takes out (tank refill)
         self.bounded = bounded  # True when the spring's stretch hit the error bound
+        self.pressed = pressed  # True when d was shortened to keep the spring within the force bound
         self.Lambda = Lambda  # (6, 6) operational-space inertia at the TCP this tick
 
     @property
@@ -371,9 +374,9 @@ class GICController:
         T_rows, T_d_rows = state.T.tolist(), T_d.tolist()
         X_e, V_e = law_errors(T_rows, state.V.tolist(), T_d_rows, V_d, d)
         bounded = self.error_bound is not None and bound_error(X_e, *self.error_bound)
+        pressed = False
         if self.force_bound is not None:
-            X_e, scaled = self._press_within_bound(T_rows, T_d_rows, k, d, X_e)
-            bounded = bounded or scaled
+            X_e, pressed = self._press_within_bound(T_rows, T_d_rows, k, d, X_e)
         inertia = operational_inertia(state.J, state.Minv, g.singular_damping)
         Lambda = inertia[1]
         c = damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi)
@@ -397,4 +400,8 @@ class GICController:
         tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
         tau_null = nullspace_torque(state.J, state.Minv, tau0, inertia=inertia)
         tau = tau_task + tau_null if tau_dyn is None else tau_task + tau_null + tau_dyn
-        return tau, F, GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded, Lambda)
+        return (
+            tau,
+            F,
+            GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded, pressed, Lambda),
+        )
