@@ -98,7 +98,9 @@ def test_virtual_displacement_moves_the_free_arm_onto_the_virtual_target(setup):
     d = (0, 0, 0, 0, 0, 0.02)  # 2 cm along TCP z; nothing to push against
     chunk = make_chunk(0, 100 * MS, T_start, np.zeros(6), d=d, moving=0)
     assert ctrl.offer_chunk(chunk, 100 * MS) is None
-    run(ctrl, plant, 100 * MS, 1500)
+    # d moves the arm at no more than the drift allowance (1 cm/s and what the spring overcomes of
+    # the injected damping): 2 cm take about 1.7 s.
+    run(ctrl, plant, 100 * MS, 2400)
     T_end = ctrl.kinematics.forward(plant.q)
     target = T_start[:3, 3] + T_start[:3, :3] @ np.array(d[3:])
     assert np.linalg.norm(T_end[:3, 3] - target) < 2e-3
