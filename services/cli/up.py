@@ -75,6 +75,7 @@ def run_up(
                 alive = live_services(session, settings.keys, timeout_s=0.5)
             print(f"compvla up: {', '.join(sorted(children))} are up under {settings.keys.prefix}")
             print(f"  gateway: http://127.0.0.1:{http_port} (docs: /docs), bearer token: {token}")
+            print(f"  console: http://127.0.0.1:{http_port}/ (log in with the token)")
             print(
                 f"  start a task: curl -X POST localhost:{http_port}/v1/tasks -H 'Authorization: Bearer {token}'"
                 f" -H 'content-type: application/json' -d '{{\"task\": \"{task}\"}}'"
