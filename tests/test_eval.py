@@ -228,3 +228,66 @@ def test_served_replay_publishes_the_demonstration(procs, demos):
     assert c.policy == f"replay:{demos.name}/0" and c.T == 25
     np.testing.assert_allclose(c.start_pose[:3], first.poses[0][:3, 3], atol=1e-3)  # the demonstration's, not ours
     assert service.poll() is None, service.stderr.read()
+
+
+def test_perturb_displaces_the_scene_and_replays_the_same_demonstration(demos):
+    """`--perturb`: the demonstration's scene with its uncertain parameters re-drawn (board height
+    and tilt), the arm's start and the replayed chunks unchanged; failure modes counted."""
+    from services.cli.eval import FAILURE_MODES, EpisodeRunner, RunResult
+    from services.policy.replay import ReplayBackend
+
+    class Recording(ReplayBackend):
+        def start_episode(self, task, instruction):
+            super().start_episode(task, instruction)
+            self.made, self.first_ns = [], None
+
+        def infer(self, obs):
+            if self.first_ns is None:
+                self.first_ns = obs.state.stamp_ns
+            out = super().infer(obs)
+            self.made.append((obs.state.stamp_ns - self.first_ns, out))
+            return out
+
+    results, made, starts = {}, {}, {}
+    for perturb in (False, True):
+        backend = Recording(demos)
+        runner = EpisodeRunner(backend, f"replay:{demos}", max_seconds=3.0, perturb=perturb)
+
+        def first_state(env, loop, out, key=perturb):
+            starts.setdefault(key, (env.robot.tcp_pose().copy(), dict(env.task.params)))
+
+        results[perturb] = runner.run("erase", 0, "position", episode=0, on_tick=first_state)
+        made[perturb] = backend.made
+    plain, moved = results[False], results[True]
+    assert plain.perturbation == {} and set(moved.perturbation) == {"height", "pitch", "roll"}
+    for name, (was, now) in moved.perturbation.items():
+        assert starts[False][1][name] == pytest.approx(was, abs=1e-6) and was != now
+        assert starts[True][1][name] == pytest.approx(now, abs=1e-6)
+    np.testing.assert_allclose(starts[True][0], starts[False][0], atol=1e-3)  # the arm starts alike
+    # The demonstration is unchanged: the same chunks at the same times since the start.
+    assert len(made[True]) == len(made[False]) >= 20
+    for (t_a, a), (t_b, b) in zip(made[False], made[True], strict=True):
+        assert t_a == t_b
+        for key in ("start", "twists", "stiffness", "displacement", "gripper"):
+            np.testing.assert_allclose(a[key], b[key], atol=1e-9)
+    run = RunResult("erase", "replay", "position", [plain, moved])
+    modes = run.failure_modes
+    assert list(modes) == list(FAILURE_MODES) and sum(modes.values()) == sum(not e.success for e in run.episodes)
+
+
+@pytest.mark.parametrize(
+    "reason, stop, kept, mode",
+    [
+        ("safety_stop: tcp force 61.0 N > 60 N", True, 1.0, "safety_stop"),
+        ("pressed too hard", False, None, "safety_stop"),  # the task's own limit (cup dispense)
+        ("replay ended: the demonstration is over", False, 0.1, "lost_contact"),
+        ("timeout", False, 0.2, "lost_contact"),
+        ("timeout", False, 0.9, "timeout"),
+        ("replay ended: the demonstration is over", False, None, "timeout"),
+        ("box slipped off the fixture", False, 0.8, "other"),
+    ],
+)
+def test_failure_modes_are_told_apart(reason, stop, kept, mode):
+    from services.cli.eval import failure_mode
+
+    assert failure_mode(reason, stop, kept) == mode
