@@ -107,3 +107,33 @@ def test_fr3_backend_tracks_a_move_on_franky_sim(procs):
     assert np.linalg.norm(pos[-1] - P0[:3, 3]) > 0.02  # it moved
     assert err[moving].max() < 0.010
     assert err[final].max() < 0.005
+
+
+def test_fr3_service_acknowledges_task_starts_itself():
+    """The FR3 has no scene: its service acknowledges a start on …/task/status (the gateway and the
+    policy wait for that), before and without any connection to the robot."""
+    from types import SimpleNamespace
+
+    from compvla_test_support import wait_until
+
+    from shared.keys import Keys
+    from shared.messages import TaskCommand, TaskStatus
+    from shared.pubsub import MessagePublisher, subscribe
+    from shared.session import session_scope
+
+    keys = Keys.for_robot()
+    seen: list[TaskStatus] = []
+    with session_scope() as a, session_scope() as b:
+        service = fr3.Fr3Service(Fr3LoopConfig("127.0.0.1"), SimpleNamespace(session=a, keys=keys))
+        sub = subscribe(b, keys.task_status, TaskStatus, lambda m, _s: seen.append(m))
+        pub = MessagePublisher(b, keys.task_command, first_put_wait_s=5)
+        pub.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="t1", task="erase", instruction="x"))
+        try:
+            assert wait_until(lambda: any(m.task_id == "t1" and m.state == "running" for m in seen), 5)
+            pub.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id="t1"))
+            assert wait_until(lambda: any(m.task_id == "t1" and m.state == "stopped" for m in seen), 5)
+        finally:
+            service.close()
+            sub.undeclare()
+            pub.close()
+    assert seen[0].source == "controller"

@@ -449,6 +449,11 @@ class Fr3Service:
             if cfg.teleop is not None
             else None
         )
+        # No scene of its own: the FR3 controller acknowledges task starts itself, so the gateway
+        # and the policy run them (the operator judges the outcome and stops the task).
+        from .service import TaskAcknowledger
+
+        self._acknowledger = TaskAcknowledger(s, rt.keys)
 
     def _bad(self, exc: Exception) -> None:
         self.dropped += 1
@@ -477,6 +482,7 @@ class Fr3Service:
                     self.rt.set_health("error", backend="fr3", fault=str(ended.get("fault"))[:200])
 
     def close(self) -> None:
+        self._acknowledger.close()
         self._sub.undeclare()
         if self._teleop_sub is not None:
             self._teleop_sub.undeclare()
