@@ -446,15 +446,12 @@ def plan_payloads(T0: np.ndarray, s0_ns: int, seconds: float, horizon: int = T_S
     return out
 
 
-def run_realtime(
-    backend, seconds: float, warmup_s: float = 1.0, T0_of=None, horizon: int = T_STEPS, switch_s: float | None = None
-) -> dict:
+def run_realtime(backend, seconds: float, warmup_s: float = 1.0, T0_of=None, horizon: int = T_STEPS) -> dict:
     """Warm up in hold, then run `seconds` of the realtime loop with chunks and return its statistics."""
     ctrl = EdgeController()
     ControlLoop(backend, ctrl, clock="realtime").run(max_ticks=int(warmup_s * 1000))
     n = int(seconds * 1000)
-    kw = {} if switch_s is None else {"switch_interval_s": switch_s}
-    loop = ControlLoop(backend, ctrl, clock="realtime", window=n + 1, **kw)
+    loop = ControlLoop(backend, ctrl, clock="realtime", window=n + 1)
     T0 = T0_of() if T0_of is not None else ctrl.kinematics.forward(loop.backend.read().q)
     s0 = backend.now_ns()
     feeder = ChunkFeeder(loop, plan_payloads(T0, s0, seconds, horizon))
@@ -491,12 +488,12 @@ def run_realtime(
     }
 
 
-def measure_inproc(seconds: float, horizon: int = T_STEPS, switch_s: float | None = None) -> dict:
+def measure_inproc(seconds: float, horizon: int = T_STEPS) -> dict:
     from services.controller.backends import SimInprocBackend
 
     backend = SimInprocBackend("erase", 0, cameras=())
     try:
-        return run_realtime(backend, seconds, horizon=horizon, switch_s=switch_s)
+        return run_realtime(backend, seconds, horizon=horizon)
     finally:
         backend.close()
 

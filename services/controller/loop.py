@@ -27,7 +27,6 @@ from __future__ import annotations
 import collections
 import gc
 import math
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -45,11 +44,6 @@ PERIOD_S = 1e-3
 MISS_FACTOR = 1.5
 SPIN_S = 300e-6  # realtime: sleep until this long before a deadline, then spin
 MAX_LAG_TICKS = 20  # realtime: further behind than this, skip ahead instead of catching up
-# The interpreter's GIL switch interval while the loop runs (default 5 ms). A chunk's decode,
-# validation and unpacking run on the receiving thread (~1.4 ms of Python for T = 1000): with
-# the default interval the loop's thread may wait that long for the GIL and miss ticks; at
-# 100 us the receiving thread is made to yield between bytecodes within a tenth of a tick.
-SWITCH_INTERVAL_S = 1e-4
 
 
 @dataclass(slots=True)
@@ -79,7 +73,6 @@ class ControlLoop:
         miss_factor: float = MISS_FACTOR,
         window: int = 1000,
         on_tick: Callable[[ControlLoop, JointReading, TickOutput], None] | None = None,
-        switch_interval_s: float = SWITCH_INTERVAL_S,
     ):
         if clock not in CLOCKS:
             raise ValueError(f"clock must be one of {', '.join(CLOCKS)}, got {clock!r}")
@@ -93,7 +86,6 @@ class ControlLoop:
         self.period_ns = int(round(period_s * 1e9))
         self.miss_ns = miss_factor * self.period_ns
         self.on_tick = on_tick
-        self.switch_interval_s = switch_interval_s
         self.ticks = 0
         self.deadline_misses = 0
         self.chunks_accepted = 0
@@ -166,12 +158,9 @@ class ControlLoop:
         frozen_by_others = gc.get_freeze_count() > 0
         gc.collect()
         gc.freeze()
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch, self.switch_interval_s))
         try:
             return self._run(max_ticks, stop or self.stop_event)
         finally:
-            sys.setswitchinterval(switch)
             if not frozen_by_others:  # unfreeze thaws everything: leave others' freeze standing
                 gc.unfreeze()
 
