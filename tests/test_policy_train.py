@@ -95,6 +95,7 @@ def chunk_errors(checkpoint, dataset, n_samples=20):
     return out
 
 
+@pytest.mark.timeout(900)  # ~150 s on a quiet 2-core host with the shared recording; several times that under load
 def test_tiny_model_overfits_recorded_demonstrations_through_lerobot_train(erase_demos, tmp_path):
     _, dataset = erase_demos  # two erase demonstrations from compvla-recorder demos + convert
     out = tmp_path / "run"
