@@ -115,6 +115,13 @@ def test_task_commands_start_and_stop_episodes(procs):
         cmd.put(TaskCommand(stamp_ns=0, command="start", task="pivot", seed=2, task_id="ep9", instruction="tip it"))
         assert wait_until(lambda: any(st.task_id == "ep9" and st.task == "pivot" for st in statuses), 20)
         assert [st for st in statuses if st.task_id == "ep9"][-1].instruction == "tip it"
+        # The scene's tasks are in the health (the gateway refuses others with this list).
+        health = [x.ok for x in s.get(KEYS.health("sim"), timeout=2.0) if x.ok]
+        assert "pivot" in decode(health[0].payload.to_bytes(), ServiceHealth).detail["tasks"].split(",")
+        # A late stop for another task leaves this one running.
+        cmd.put(TaskCommand(stamp_ns=0, command="stop", task_id="ep8"))
+        time.sleep(1.5)
+        assert [st for st in statuses if st.task_id == "ep9"][-1].state == "running"
         cmd.put(TaskCommand(stamp_ns=0, command="stop", task_id="ep9"))
         assert wait_until(lambda: any(st.task_id == "ep9" and st.state == "stopped" for st in statuses), 20)
         cmd.put(TaskCommand(stamp_ns=0, command="start", task="wipe", task_id="bad"))

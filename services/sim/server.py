@@ -110,7 +110,8 @@ class SimServer:
             query.reply(query.key_expr, encode(self.env.status()))
         elif kind == "stop":
             outcome = self.env.task.outcome
-            if outcome.state == "running":
+            # A stop names its task (or none): a late stop for an earlier task leaves this one be.
+            if outcome.state == "running" and (cmd is None or cmd.task_id in ("", self.env.task_id)):
                 outcome.state, outcome.reason = "stopped", "stopped by command"
             self._publish_status(force=True)
         elif kind == "reset":
@@ -128,7 +129,7 @@ class SimServer:
                 self.env.task.instruction = cmd.instruction
             status = self.env.status()
             log.info("reset", extra={"task": status.task, "seed": self.env.seed, "task_id": status.task_id})
-            self.rt.set_health("ok", task=status.task, seed=self.env.seed)
+            self.rt.set_health("ok", task=status.task, seed=self.env.seed, tasks=self._tasks)
             if query is not None:
                 query.reply(query.key_expr, encode(status))
             self._publish_status(force=True)
@@ -188,16 +189,22 @@ class SimServer:
             log_ = self.env.robot.log  # the torque interface's own refusals and clips
             self.rt.set_health(
                 "ok",
+                tasks=self._tasks,
                 refused_commands=self.bad_commands + log_.rejected,
                 clipped_commands=log_.clipped,
                 command_faults=",".join(log_.faults),
                 safety_stop=self.env.robot.reflex or "",
             )
 
+    @property
+    def _tasks(self) -> str:
+        """The tasks this scene offers (in its health: the gateway refuses others with the list)."""
+        return ",".join(self.env.task_names())
+
     def run(self) -> None:
         """Serve until the runtime is asked to stop."""
         log.info("serving", extra={"clock": self.clock, "task": self.env.task.name, "seed": self.env.seed})
-        self.rt.set_health("ok", task=self.env.task.name, clock=self.clock)
+        self.rt.set_health("ok", task=self.env.task.name, clock=self.clock, tasks=self._tasks)
         self._publish_status(force=True)
         self.state_pub.put(self.env.state())
         if self.clock == "lockstep":
