@@ -27,9 +27,10 @@ def test_a_stream_at_the_d_clamps_moves_slowly_and_presses_within_the_force_boun
     # the spring cannot transport the arm: the drift allowance plus what 40 N overcomes of the
     # injected damping (capped by the arm's inertia for stability), far below the speed limit
     assert r.peak_speed_mps < 0.4 * L.tcp_speed_max
-    # The board's contact force: the spring is held to the force bound while d presses (the
-    # stiff transverse axes lagging the sliding tool included); the damping of the sliding tool
-    # comes on top (47-50 N here: not within +10%), below the FR3's 60 N reflex.
+    # The board's contact force: the law's wrench (spring and damper, the stiff transverse axes
+    # lagging the sliding tool included) is held to the force bound while d presses; the
+    # injected speed damping and the contact's dynamics come on top (~47 N here: not within
+    # +10%), below the FR3's 60 N reflex.
     assert r.peak_force_n < 1.3 * L.force_max
     assert r.clamps.get("drift_tcp_speed", 0) > 0 and r.clamps.get("force", 0) > 0
 

@@ -352,6 +352,29 @@ class GICController:
             hit = True
         return out, hit
 
+    def _wrench_within_bound(self, T, T_d, k, d, V_e, c, F: np.ndarray) -> bool:
+        """Scale F's moment and force in place to the force bound, or to what the law would give
+        with d = 0 where that is more, while d presses; True when it did.
+
+        `_press_within_bound` holds the spring there; this holds the spring and the damper
+        together, so a tool sliding under a pressing d does not add its damping on top."""
+        hit = False
+        for i, bound in ((0, self.force_bound[0]), (3, self.force_bound[1])):
+            n = math.sqrt(F[i] ** 2 + F[i + 1] ** 2 + F[i + 2] ** 2)
+            if n <= bound or (d[i] == 0.0 and d[i + 1] == 0.0 and d[i + 2] == 0.0):
+                continue
+            d0 = list(d)
+            d0[i] = d0[i + 1] = d0[i + 2] = 0.0
+            X0, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, d0)
+            if self.error_bound is not None:
+                bound_error(X0, *self.error_bound)
+            F0 = stiffness_damping_apply(k, d, X0, V_e, c)  # the same gains, no displacement
+            limit = max(bound, _norm3(F0, i))
+            if n > limit:
+                F[i : i + 3] *= limit / n
+                hit = True
+        return hit
+
     def compute_torque(
         self, state: ArmState, reference: ReferenceLike, dt: float = 1e-3
     ) -> tuple[np.ndarray, np.ndarray, GICDiagnostics]:
@@ -381,6 +404,8 @@ class GICController:
         Lambda = inertia[1]
         c = damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi)
         F = task_wrench(k, d, X_e, V_e, c)
+        if self.force_bound is not None:
+            pressed = self._wrench_within_bound(T_rows, T_d_rows, k, d, V_e, c, F) or pressed
         # Power the damper dissipates: V_e^T C V_e, with C applied in the compliance frames.
         CV = stiffness_damping_apply(_NO_TWIST, d, _NO_TWIST, V_e, c)
         dissipation = sum(a * b for a, b in zip(CV, V_e, strict=True))
