@@ -247,10 +247,12 @@ def test_oversized_chunk_payloads_are_refused_by_length_and_the_largest_valid_ch
     got, errors = [], []
     with session_scope() as a, session_scope() as b:
         sub = subscribe(b, "compvla/fr3/policy/chunk", MotionChunk, lambda m, _s: got.append(m), on_error=errors.append)
-        pub = a.declare_publisher("compvla/fr3/policy/chunk")
-        time.sleep(0.3)
-        pub.put(b"\x00" * (4 * 1024 * 1024))  # 4 MB: under the codec's general limit, not a chunk
-        pub.put(encode(largest))
-        assert wait_until(lambda: got and errors, 5)
+        pub = MessagePublisher(
+            a, "compvla/fr3/policy/chunk", first_put_wait_s=10, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        pub.put_bytes(b"\x00" * (4 * 1024 * 1024))  # 4 MB: under the codec's general limit, not a chunk
+        pub.put(largest)
+        assert wait_until(lambda: got and errors, 20)
         sub.undeclare()
+        pub.close()
     assert "exceeds the limit" in str(errors[0]) and got[0].T == T

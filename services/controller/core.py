@@ -114,7 +114,7 @@ class EdgeController:
             if diag.pressed:
                 safety.clamps["press_force"] += 1
             safety.refill(diag.dissipation)
-            extra = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda)
+            extra = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda, ref.displacement)
             if extra is not None:
                 tau = tau + extra
         self.last_reference = ref

@@ -112,6 +112,7 @@ class SafetyLimits:
     drift_damping: float = 3000.0  # N s/m
     drift_rot_damping: float = 30.0  # Nm s/rad
     inject_tau_s: float = 0.0025  # s: injected damping capped at inertia / this (c dt / m <= 0.4)
+    drift_d_full: tuple[float, float] = (0.05, 0.005)  # |d_R| rad, |d_p| m from which the drift limit holds fully
     # Energy tank (J).
     energy_tank: bool = True
     tank_max_j: float = 2.0
@@ -456,16 +457,23 @@ class SafetyLayer:
             self.energy_j = min(self.energy_j + dissipation_w * self._dt, self.limits.tank_max_j)
 
     def speed_damping(
-        self, J: np.ndarray, V: np.ndarray, planned: tuple[float, float] = (0.0, 0.0), Lambda=None
+        self,
+        J: np.ndarray,
+        V: np.ndarray,
+        planned: tuple[float, float] = (0.0, 0.0),
+        Lambda=None,
+        d: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """Joint torque J^T F_inj of the damping injected beyond the TCP speed limit, or None.
 
         F_inj = -c (|v| - v_lim) v / |v| (and the same for the rotation) opposes the TCP's own
         motion, so it only ever removes energy, whatever the law and the reference do. The limit
         is the planned speed (`planned` = (m/s, rad/s), the reference's own) plus the drift
-        allowance, never above the soft share of the hard limit: the spring (d, a stretched or
-        jumped reference) may not carry the arm faster than its reference moves. The drift's
-        (stiff) gain acts up to the hard limit's soft share, the hard limit's gain beyond it.
+        allowance, never above the soft share of the hard limit: a virtual displacement d may
+        not carry the arm faster than its reference moves. The drift limit comes in with |d|
+        (fully from `drift_d_full`, per space): without d, as in position control or teleop, the
+        arm tracks and yields up to the hard limit. The drift's (stiff) gain acts up to the hard
+        limit's soft share, the hard limit's gain beyond it.
 
         A damper c on an inertia m, applied once per tick dt, is stable only for c dt / m well
         below 1: with `Lambda` (the operational-space inertia), c is capped at m / `inject_tau_s`
@@ -475,6 +483,7 @@ class SafetyLayer:
         L = self.limits
         out = [0.0] * 6
         V6 = V.tolist()
+        d6 = d.tolist() if d is not None else [1.0] * 6
         hit = False
         for i, v_max, drift, c_drift, c_max, kind in (
             (
@@ -490,7 +499,8 @@ class SafetyLayer:
             x, y, z = V6[i], V6[i + 1], V6[i + 2]
             n = math.sqrt(x * x + y * y + z * z)
             soft = L.tcp_speed_soft * v_max
-            lim = min(soft, drift)
+            pressing = min(_norm3(d6[i : i + 3]) / L.drift_d_full[0 if i == 0 else 1], 1.0)
+            lim = soft - pressing * (soft - min(soft, drift))
             if n <= lim:
                 continue
             if Lambda is not None:
@@ -500,7 +510,7 @@ class SafetyLayer:
                 m_u = 1.0 / float(u @ np.linalg.solve(Lambda, np.concatenate([u, u]) * _BLOCK[i])[i : i + 3])
                 cap = max(m_u, 0.0) / L.inject_tau_s
                 c_drift, c_max = min(c_drift, cap), min(c_max, cap)
-            f = c_drift * (min(n, soft) - lim) + (c_max * (n - soft) if n > soft else 0.0)
+            f = (c_drift * (min(n, soft) - lim) if lim < soft else 0.0) + (c_max * (n - soft) if n > soft else 0.0)
             f = -f / n
             out[i], out[i + 1], out[i + 2] = f * x, f * y, f * z
             self.clamps[kind if n > soft else "drift_" + kind] += 1
