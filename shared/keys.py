@@ -1,4 +1,4 @@
-"""Zenoh key expressions of the topics in ../ARCHITECTURE.md, all under `compvla/<robot>`."""
+"""Zenoh key expressions of the topics in docs/architecture.md, all under `compvla/<robot>`."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 TCP that the controller (control law) and the recorder (TCP poses of a demonstration) share.
 Needs pinocchio and franky-sim (the `edge` or `recorder` extra), so `shared` does not import it.
 
-TCP frame (../ARCHITECTURE.md "Conventions"): the Franka hand frame, i.e. the flange (link8,
+TCP frame (docs/architecture.md "Conventions"): the Franka hand frame, i.e. the flange (link8,
 0.107 m along link7 z) turned by -pi/4 about its z axis, shifted 0.1034 m along that z. This is
 `fr3_hand_tcp` of franky-sim's `fr3.urdf` and agrees with its MuJoCo model (body "hand" at
 pos 0 0 0.107, quat (0.9238795, 0, 0, -0.3826834) = Rz(-pi/4) in link7). The hand's rotation

@@ -1,4 +1,4 @@
-"""The messages services exchange (../ARCHITECTURE.md, "Messages").
+"""The messages services exchange (docs/architecture.md, "Messages").
 
 Each message is a pydantic model with a schema version. Arrays are numpy arrays with a
 declared dtype and shape; a shape may name a field (``"T"``) whose value fixes that

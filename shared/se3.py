@@ -1,6 +1,6 @@
 """Lie-group toolkit for SO(3) and SE(3), named as in the paper and in Lynch & Park.
 
-Conventions (../ARCHITECTURE.md): 6-vectors are rotation first, twist = (omega, v),
+Conventions (docs/architecture.md): 6-vectors are rotation first, twist = (omega, v),
 wrench = (torque, force). Poses are 4x4 homogeneous matrices here and position (3) +
 unit quaternion (w, x, y, z) (4) on the wire (`pose_to_matrix`, `matrix_to_pose`).
 

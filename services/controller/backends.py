@@ -6,7 +6,7 @@ Torques are without gravity: the FR3 (and the sim, as the FR3 does) compensates 
 
 - `SimInprocBackend` (`--backend sim-inproc`): the MuJoCo sim's Python API in this process, for
   fast and deterministic evaluation. It is the one place a service imports another service's
-  code (../ARCHITECTURE.md "Dependency rules"), and it imports it lazily, so the controller
+  code (docs/architecture.md "Dependency rules"), and it imports it lazily, so the controller
   package imports without mujoco.
 - `SimZenohBackend` (`--backend sim`, simzenoh.py): the sim service over zenoh, lockstep through
   the `…/sim/step` query or realtime on `…/sim/command` + `…/sim/state`.
