@@ -16,7 +16,8 @@ The last line printed is a JSON object. Its parts (issue 4, "Benchmark"):
 2. `osc_*`: a port of robosuite 1.5's OSC_POSE step (`RobosuiteOSCPort` below: update +
    `run_controller`, numpy only; robosuite's numba is not used, i.e. this is its
    `MUJOCO_NUMBA=0`-like path; with numba on, robosuite 1.5.2's own OSC_POSE step measured
-   p50 93 us / p99 226-250 us on this project's 2-core VM for its Panda env) on the SAME FR3 states in the same ticks, tracking the same reference pose. Both sides
+   p50 93 us / p99 226-250 us on this project's 2-core VM for its Panda env) on the SAME FR3
+   states in the same ticks, tracking the same reference pose. Both sides
    COUNT their kinematics/dynamics update: EdgeController.step runs FR3Kinematics.update (FK,
    Jacobian, M^-1 by pinocchio), the OSC port runs its own pinocchio update (FK, world-aligned
    Jacobian, M by CRBA, bias torque by RNEA) in place of robosuite's mj_forward reads. Per tick the
