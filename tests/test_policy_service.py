@@ -377,6 +377,17 @@ def test_policy_runs_only_episodes_the_controller_acknowledged(procs):
             n = len(chunks)
             time.sleep(0.5)
             assert len(chunks) == n
+
+            # The sim's acknowledgement overtakes the start, stamped at its reset (here 0.6 s
+            # ahead of the states in flight): the episode plans only from states and scene
+            # objects stamped after it, never from the last ones before the reset.
+            reset_ns = time.time_ns() + 600_000_000
+            scene.put(TaskStatus(stamp_ns=reset_ns, task_id="b1", task="erase", state="running", source="sim"))
+            time.sleep(0.2)
+            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="b1", task="erase"))
+            assert wait_until(lambda: sum(c.task_id == "b1" for c in chunks) >= 2, timeout=10), statuses[-1]
+            first = min(c.obs_stamp_ns for c in chunks if c.task_id == "b1")
+            assert first >= reset_ns, f"planned from a state {(reset_ns - first) / 1e6:.0f} ms before the reset"
         finally:
             obs.close()
             scene.close()

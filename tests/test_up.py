@@ -151,7 +151,7 @@ def test_rest_episode_through_the_whole_stack(procs):
         text=True,
         timeout=120,
     )
-    assert run.returncode == 0, run.stdout + run.stderr
+    assert run.returncode == 0, run.stdout + run.stderr + json.dumps(http("GET", f"{base}/v1/health")[1], indent=1)
     up.send_signal(signal.SIGINT)
     t0 = time.monotonic()
     up.communicate(timeout=40)

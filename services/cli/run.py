@@ -75,7 +75,7 @@ def run_task(
             return 2
     task_id = started["task_id"]
     print(f"task {task_id}: {task} - {instruction or '(the task default instruction)'}", file=out, flush=True)
-    last_line, info = "", started
+    last_shown, info = None, started
     t0 = time.monotonic()
     while not stop.wait(0.5):
         try:
@@ -83,13 +83,10 @@ def run_task(
         except GatewayError as exc:
             print(f"compvla run: {exc}", file=sys.stderr)
             return 2
-        line = (
-            f"  {time.monotonic() - t0:5.1f} s  {info['state']:<9} metric {info['metric']:.0%}  "
-            f"peak force {info['peak_force_n']:.1f} N"
-        )
-        if line.split("  ", 2)[-1] != last_line.split("  ", 2)[-1]:
-            print(line, file=out, flush=True)
-            last_line = line
+        shown = f"{info['state']:<9} metric {info['metric']:.0%}  peak force {info['peak_force_n']:.1f} N"
+        if shown != last_shown:  # a line when something changed, not every poll
+            print(f"  {time.monotonic() - t0:5.1f} s  {shown}", file=out, flush=True)
+            last_shown = shown
         if info["state"] in ("succeeded", "failed", "stopped"):
             break
     else:

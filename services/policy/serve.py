@@ -39,7 +39,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -156,6 +156,10 @@ class Episode:
     # last episode ended. Unacknowledged after TASK_ACK_TIMEOUT_S, the episode fails.
     ready: bool = True
     started: float = field(default_factory=time.monotonic)
+    # The stamp of the scene's acknowledgement (sim clock, the RobotState's): states and scene
+    # objects stamped before it come from before the reset, whatever order they arrive in (the
+    # acknowledgement can overtake the start, and the start the last pre-reset state). 0: any.
+    since_ns: int = 0
 
 
 @dataclass
@@ -202,7 +206,9 @@ class PolicyServer:
         self._scene: SceneObjects | None = None  # newest …/scene/objects (only when the backend needs it)
         self._task_instructions: dict[str, str] = {}  # task -> instruction seen in others' TaskStatus
         self._seq = 0
-        self._acked: deque[str] = deque(maxlen=16)  # task ids the scene reported running
+        # task id -> stamp of the first `running` the scene reported for it (the sim's own clock;
+        # 0 from an acknowledger without a scene to reset), newest 16
+        self._acked: OrderedDict[str, int] = OrderedDict()
         self._last_logged_reason = None
         s = rt.session
         self.chunk_pub = MessagePublisher(s, self.keys.policy_chunk, first_put_wait_s=1.0, stop_event=rt.stop_event)
@@ -236,7 +242,8 @@ class PolicyServer:
     def _on_command(self, cmd: TaskCommand, _sample) -> None:
         if cmd.command == "start":
             ready = not cmd.task_id or cmd.task_id in self._acked
-            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=ready))
+            since = self._acked.get(cmd.task_id, 0) if cmd.task_id else 0
+            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=ready, since_ns=since))
         elif cmd.command == "stop" and cmd.task_id and (ep := self.episode) is not None and ep.task_id != cmd.task_id:
             return  # a stop for another (an earlier, failed) task: the running episode goes on
         else:
@@ -249,8 +256,13 @@ class PolicyServer:
             self._task_instructions[st.task] = st.instruction
         ep = self.episode
         if st.task_id and st.state == "running" and st.task_id not in self._acked:
-            self._acked.append(st.task_id)  # an acknowledgement may overtake its start (another key)
+            # An acknowledgement may overtake its start (another key). Only a sim resets a scene:
+            # its stamp is on the RobotState's clock (an FR3 acknowledger stamps the wall clock).
+            self._acked[st.task_id] = st.stamp_ns if st.source == "sim" else 0
+            while len(self._acked) > 16:
+                self._acked.popitem(last=False)
         if ep is not None and not ep.ready and st.task_id == ep.task_id and st.state == "running":
+            ep.since_ns = self._acked.get(st.task_id, 0)
             self._state = self._scene = None  # only states (and scenes) from after the reset from now on
             ep.ready = True
         if ep is not None and st.state in ("succeeded", "failed", "stopped") and st.task in ("", ep.task):
@@ -324,6 +336,8 @@ class PolicyServer:
         if state is None:
             return None, f"incomplete observation: no RobotState received on {self.keys.robot_state}"
         msg, arrival = state
+        if msg.stamp_ns < ep.since_ns:
+            return None, f"incomplete observation: no RobotState yet from after the scene's reset for task {ep.task_id}"
         now_ns = self._now_ns(state)
         since_arrival = time.monotonic() - arrival
         age = max((now_ns - msg.stamp_ns) / 1e9, since_arrival if self.clock == "robot" else 0.0)
@@ -355,6 +369,8 @@ class PolicyServer:
         if self._needs_scene(ep.task):
             if scene is None:
                 return None, f"incomplete observation: no scene objects yet on {self.keys.scene_objects}"
+            if scene.stamp_ns < ep.since_ns:
+                return None, f"incomplete observation: no scene objects yet from after the reset for task {ep.task_id}"
             scene_age = (now_ns - scene.stamp_ns) / 1e9
             if scene_age > self.max_age_s:
                 return None, f"stale observation: scene objects are {scene_age:.2f} s old ({limit})"
