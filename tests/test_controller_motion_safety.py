@@ -27,12 +27,12 @@ def test_a_stream_at_the_d_clamps_moves_slowly_and_presses_within_the_force_boun
     # the spring cannot transport the arm: the drift allowance plus what 40 N overcomes of the
     # injected damping (capped by the arm's inertia for stability), far below the speed limit
     assert r.peak_speed_mps < 0.4 * L.tcp_speed_max
-    # The board's contact force: the law's wrench (spring and damper, the stiff transverse axes
-    # lagging the sliding tool included) is held to the force bound while d presses; the
-    # injected speed damping and the contact's dynamics come on top (~47 N here: not within
-    # +10%), below the FR3's 60 N reflex.
-    assert r.peak_force_n < 1.3 * L.force_max
+    # The board's contact force: the commanded wrench (spring, damper and the damping injected
+    # against the sliding, turning tool) is held to the force bound while d presses; only the
+    # contact's dynamics come on top, within +10%.
+    assert r.peak_force_n <= 1.1 * L.force_max
     assert r.clamps.get("drift_tcp_speed", 0) > 0 and r.clamps.get("force", 0) > 0
+    assert r.clamps.get("press_damping", 0) > 0  # the injected damping met the bound, and was held to it
 
 
 def test_a_walked_reference_cannot_pull_harder_than_the_largest_label():
@@ -43,7 +43,7 @@ def test_a_walked_reference_cannot_pull_harder_than_the_largest_label():
     print(f"walked stream: peak speed {r.peak_speed_mps:.3f} m/s, peak force {r.peak_force_n:.1f} N, {r.clamps}")
     assert r.contact and not r.safety_stop and not r.faults
     assert r.peak_speed_mps < L.tcp_speed_max
-    assert r.peak_force_n < 1.3 * L.force_max
+    assert r.peak_force_n <= 1.1 * L.force_max
     assert r.clamps.get("target_distance", 0) > 0
 
 

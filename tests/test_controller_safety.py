@@ -251,3 +251,26 @@ def test_gripper_is_clamped():
     layer = SafetyLayer()
     assert first_reference(layer, ref(gripper=0.5)).gripper == pytest.approx(0.08)
     assert layer.clamps["gripper"] == 1
+
+
+def test_injected_damping_adds_no_force_beyond_the_bound_while_d_presses():
+    """The damping injected against a sliding tool may not push the press past the force bound
+    (nor the moment past its bound); it is never scaled without d, nor where it only opposes."""
+    layer = SafetyLayer(SafetyLimits())
+    L = layer.limits
+    law = np.array([0.0, 0.0, 9.0, 0.0, 0.0, 38.0])  # pressing along z, close to both bounds
+    across = np.array([0.0, 6.0, 0.0, 25.0, 0.0, 0.0])  # damping against a slide along x, a turn about y
+    d = np.array([0.1, 0.0, 0.3, 0.0, 0.0, 0.1])
+    total = layer.press_bounded(law, across, d)
+    assert np.linalg.norm(total[3:]) == pytest.approx(L.force_max)
+    assert np.linalg.norm(total[:3]) == pytest.approx(L.moment_max)
+    assert np.linalg.norm(law[3:] + across[3:]) > 1.1 * L.force_max  # what the sum alone would press
+    assert layer.clamps["press_damping"] == 1 and layer.clamps["press_damping_moment"] == 1
+    # no d: position control and teleop keep the whole damping
+    np.testing.assert_array_equal(layer.press_bounded(law, across, np.zeros(6)), law + across)
+    # damping that takes force away from the press is kept whole
+    against = np.array([0.0, 0.0, -2.0, 0.0, 0.0, -10.0])
+    np.testing.assert_array_equal(layer.press_bounded(law, against, d), law + against)
+    # a law above the bound (the reference's own error, d = 0 would give as much) is not cut
+    strong = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 55.0])
+    assert np.linalg.norm(layer.press_bounded(strong, across, d)[3:]) == pytest.approx(55.0)

@@ -25,7 +25,7 @@ class TickOutput:
     gripper: float  # commanded gripper width, m
     mode: str  # "hold" | "tracking" | "fault"
     reference: Reference | None  # what the law tracked (None when faulted)
-    wrench: np.ndarray  # (6,) law's TCP-frame wrench (torque, force) before the torque limits
+    wrench: np.ndarray  # (6,) commanded TCP wrench (torque, force): law plus injected damping, before torque limits
 
 
 class EdgeController:
@@ -58,13 +58,18 @@ class EdgeController:
         self.last_reference: Reference | None = None
         self.last_rejection = ""
 
-    def prepare_chunk(self, chunk: MotionChunk, now_ns: int) -> ChunkPlan | str:
+    def prepare_chunk(self, chunk: MotionChunk, now_ns: int, between=None) -> ChunkPlan | str:
         """Validate a chunk and unpack it for sampling, or say why not. Touches no state of the
-        controller: the loop calls it on the thread that received the chunk, not its own."""
+        controller: the loop calls it on the thread that received the chunk, not its own, with
+        `between` (called after the validation) handing the GIL to the loop's thread."""
         if self.teleop is not None:
             return "teleop mode: the controller follows the teleop source, not policy chunks"
         reason = validate_chunk(chunk, now_ns, self.safety.limits)
-        return reason if reason is not None else ChunkPlan(chunk)
+        if reason is not None:
+            return reason
+        if between is not None:
+            between()
+        return ChunkPlan(chunk)
 
     def offer_chunk(self, chunk: MotionChunk | ChunkPlan | str, now_ns: int) -> str | None:
         """Schedule a chunk (or a prepared one); None when accepted, else the reason (also in last_rejection)."""
@@ -114,9 +119,11 @@ class EdgeController:
             if diag.pressed:
                 safety.clamps["press_force"] += 1
             safety.refill(diag.dissipation)
-            extra = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda, ref.displacement)
-            if extra is not None:
-                tau = tau + extra
+            injected = safety.speed_damping(kin.J, kin.V, ref.speed, diag.Lambda, ref.displacement)
+            if injected is not None:
+                total = safety.press_bounded(wrench, injected, ref.displacement)
+                tau = tau + kin.J.T @ (total - wrench)
+                wrench = total
         self.last_reference = ref
         tau = self.safety.command(tau, kin.dq, t_ns)
         gripper = ref.gripper if ref is not None else self.safety.hold_gripper

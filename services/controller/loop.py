@@ -59,6 +59,10 @@ class LoopStats:
     chunks_rejected: int
 
 
+def _yield_gil() -> None:
+    time.sleep(0)
+
+
 def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if len(a) else 0.0
 
@@ -104,10 +108,14 @@ class ControlLoop:
     def offer_chunk(self, chunk) -> None:
         """Queue a chunk (or a TeleopTarget) for the next tick (thread-safe, never blocks).
 
-        A chunk is validated and unpacked here, on the caller's thread (~0.1 ms), so that the
-        tick only switches to it."""
+        A chunk is validated and unpacked here, on the caller's thread, so that the tick only
+        switches to it. That thread shares the GIL with the loop's: decoding, validating and
+        unpacking a chunk each hold it for 0.1-0.3 ms, together long enough to delay a tick past
+        its deadline, so the GIL is handed over between them (`time.sleep(0)` releases it, and a
+        loop thread waiting for it takes it then)."""
         if not isinstance(chunk, TeleopTarget):
-            chunk = self.controller.prepare_chunk(chunk, self.backend.now_ns())
+            time.sleep(0)  # after the decode
+            chunk = self.controller.prepare_chunk(chunk, self.backend.now_ns(), between=_yield_gil)
         self._inbox.append(chunk)
 
     def stop(self) -> None:

@@ -464,7 +464,8 @@ class SafetyLayer:
         Lambda=None,
         d: np.ndarray | None = None,
     ) -> np.ndarray | None:
-        """Joint torque J^T F_inj of the damping injected beyond the TCP speed limit, or None.
+        """The TCP wrench F_inj (moment, force; TCP frame) of the damping injected beyond the TCP
+        speed limit, or None (applied as J^T F_inj; see `press_bounded` while d presses).
 
         F_inj = -c (|v| - v_lim) v / |v| (and the same for the rotation) opposes the TCP's own
         motion, so it only ever removes energy, whatever the law and the reference do. The limit
@@ -515,7 +516,27 @@ class SafetyLayer:
             out[i], out[i + 1], out[i + 2] = f * x, f * y, f * z
             self.clamps[kind if n > soft else "drift_" + kind] += 1
             hit = True
-        return J.T @ np.array(out) if hit else None
+        return np.array(out) if hit else None
+
+    def press_bounded(self, F_law: np.ndarray, F_inj: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """F_law + F_inj with its moment and force each scaled to the force bound, or to the law's
+        own where that is more, in a space where d presses; elsewhere the plain sum.
+
+        The injected damping opposes the TCP's motion, not the law's wrench: a tool sliding or
+        turning under a pressing d (the wrist spun by a re-anchored d_R) meets it across the
+        press, and the board would take the sum. d exists to press up to the bound, whatever
+        the damping adds; without d (position control, teleop) the damping is never scaled."""
+        L = self.limits
+        F = F_law + F_inj
+        for i, bound in ((0, L.moment_max), (3, L.force_max)):
+            if not d[i : i + 3].any():
+                continue
+            n = _norm3(F[i : i + 3])
+            limit = max(bound, _norm3(F_law[i : i + 3]))
+            if n > limit:
+                F[i : i + 3] *= limit / n
+                self.clamps["press_damping" if i == 3 else "press_damping_moment"] += 1
+        return F
 
     def _scale(self, d: list[float], i: int, bound: float, gain: float, kind: str) -> None:
         """Shrink d[i:i+3] in place so that gain |d[i:i+3]| <= bound."""
