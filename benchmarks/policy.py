@@ -42,6 +42,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from shared.dataset import STATE_KEY, camera_of  # noqa: E402
+
 
 def percentile_ms(samples: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(samples) * 1e3, q))
@@ -78,10 +80,10 @@ def make_batch(cfg, device: str) -> dict:
     batch = {
         key: torch.rand(1, 3, h, w, generator=g).to(device)
         for key, feat in cfg.input_features.items()
-        if key.startswith("observation.images.")
+        if camera_of(key) is not None
     }
     state = np.concatenate([np.diag([1.0, -1.0, -1.0]).reshape(9), [0.4, 0.0, 0.3], [0.04]])
-    batch["observation.state"] = torch.tensor(state, dtype=torch.float32)[None].to(device)
+    batch[STATE_KEY] = torch.tensor(state, dtype=torch.float32)[None].to(device)
     n = cfg.tokenizer_max_length
     valid = min(n, 10)  # an instruction of ~10 tokens, right-padded like the tokenizer step
     tokens = torch.zeros(1, n, dtype=torch.long)
@@ -208,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset,
         "device": device_name,
         "dtype": cfg.dtype,
-        "cameras": len([k for k in batch if k.startswith("observation.images.")]),
+        "cameras": len([k for k in batch if camera_of(k) is not None]),
         "iters": iters,
         "compvla_p50_ms": round(c50, 3),
         "compvla_p99_ms": round(percentile_ms(times["compvla"], 99), 3),

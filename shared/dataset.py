@@ -35,6 +35,7 @@ from shared import se3
 FPS = 10
 DT = 1.0 / FPS
 CAMERAS = ("front", "side", "wrist")
+IMAGE_PREFIX = "observation.images."  # lerobot's camera features: IMAGE_PREFIX + camera name
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 EPISODES_META = "meta/compvla_episodes.jsonl"
@@ -65,7 +66,12 @@ assert len(STATE_NAMES) == STATE_DIM and len(ACTION_NAMES) == ACTION_DIM
 
 
 def image_key(camera: str) -> str:
-    return f"observation.images.{camera}"
+    return IMAGE_PREFIX + camera
+
+
+def camera_of(key: str) -> str | None:
+    """The camera of an image feature's key (`image_key`'s inverse); None for any other key."""
+    return key[len(IMAGE_PREFIX) :] if key.startswith(IMAGE_PREFIX) else None
 
 
 def state_vector(T: np.ndarray, gripper: float | np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors 
 
 from services.policy.compvla import CompVLAConfig, CompVLAPolicy, build_tiny_tokenizer  # noqa: E402
 from services.policy.compvla.modeling_compvla import CompVLAFlowMatching  # noqa: E402
+from shared import dataset as ds  # noqa: E402
 from shared import se3  # noqa: E402
 
 B = 2
@@ -40,7 +41,7 @@ def tiny_batch(cfg: CompVLAConfig, seed=0, pad_last_tokens=2) -> dict:
     g = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     h, w = cfg.image_resolution
-    batch = {f"observation.images.{n}": torch.rand(B, 3, h, w, generator=g) for n in CAMERAS}
+    batch = {ds.image_key(n): torch.rand(B, 3, h, w, generator=g) for n in CAMERAS}
     states = []
     for _ in range(B):
         states.append(np.concatenate([random_rotation(rng).reshape(9), rng.normal(size=3) * 0.3, [0.04]]))
@@ -112,6 +113,14 @@ def test_registered_as_lerobot_policy():
     assert get_policy_class("compvla") is CompVLAPolicy
     pre, post = make_pre_post_processors(CompVLAConfig.tiny(device="cpu").default_features(CAMERAS))
     assert any(type(s).__name__ == "CompVLATokenizerProcessorStep" for s in pre.steps)
+
+
+def test_dataset_keys_are_lerobots():
+    # The converter writes and the policy reads these keys; lerobot's processors look them up by its own names.
+    from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+    assert (ds.STATE_KEY, ds.ACTION_KEY) == (OBS_STATE, ACTION)
+    assert ds.image_key("front") == f"{OBS_IMAGES}.front" and ds.camera_of(f"{OBS_IMAGES}.front") == "front"
 
 
 def test_presets_every_size_configurable():
@@ -322,7 +331,7 @@ def test_processor_normalisation_round_trip(mode):
     assert out["observation.language.tokens"].shape == (B, cfg.tokenizer_max_length)
     assert not torch.allclose(out["action"], raw["action"])
     torch.testing.assert_close(post(out["action"]), raw["action"], atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(out["observation.images.front"], raw["observation.images.front"])
+    torch.testing.assert_close(out[ds.image_key("front")], raw[ds.image_key("front")])
 
     # The policy's own statistics (used to integrate twists between the experts) agree.
     policy = CompVLAPolicy(cfg, dataset_stats=dataset_stats)

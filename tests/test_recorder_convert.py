@@ -158,3 +158,9 @@ def test_demos_refuse_a_task_without_an_operator():
         timeout=60,
     )
     assert run.returncode == 2 and "no scripted operator for task 'juggle'" in run.stderr
+
+
+def test_image_keys_round_trip_and_other_keys_name_no_camera():
+    assert ds.image_key("wrist") == "observation.images.wrist"  # lerobot's layout, pinned
+    assert all(ds.camera_of(ds.image_key(c)) == c for c in ds.CAMERAS)
+    assert ds.camera_of(ds.STATE_KEY) is None and ds.camera_of("observation.image") is None

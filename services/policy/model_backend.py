@@ -14,7 +14,7 @@ spec refuses the other's checkpoints with the spec to use.
 
 Observation -> batch: the cameras the policy was trained with (`observation.images.<name>`)
 as [0, 1] floats, `observation.state` = TCP rotation row-major (9) + position (3) + gripper
-width (1) of the RobotState (the dataset layout of `configuration_compvla`), `task` = the
+width (1) of the RobotState (the dataset layout, `shared.dataset.state_vector`), `task` = the
 instruction. The start pose of the chunk is the RobotState's TCP pose itself.
 """
 
@@ -26,16 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from shared import dataset as ds
 from shared import se3
 
 log = logging.getLogger("compvla.policy")
-IMAGE_PREFIX = "observation.images."
 
 
-def state_vector(tcp_pose: np.ndarray, gripper_width: float) -> np.ndarray:
-    """RobotState -> observation.state (13): R row-major (9), p (3), gripper (1)."""
-    T = se3.pose_to_matrix(np.asarray(tcp_pose, dtype=float))
-    return np.concatenate([T[:3, :3].reshape(9), T[:3, 3], [gripper_width]]).astype(np.float32)
+def _state(tcp_pose: np.ndarray, gripper_width: float) -> np.ndarray:
+    """A RobotState's observation.state, float32 as the dataset stores it."""
+    return ds.state_vector(se3.pose_to_matrix(np.asarray(tcp_pose, dtype=float)), gripper_width).astype(np.float32)
 
 
 def checkpoint_label(root: Path) -> str:
@@ -93,9 +92,9 @@ class CompVLABackend:
             preprocessor_overrides={"device_processor": {"device": self.device}},
         )
         self.cameras = tuple(
-            key.removeprefix(IMAGE_PREFIX)
+            key.removeprefix(ds.IMAGE_PREFIX)
             for key, feat in config.input_features.items()
-            if feat.type is FeatureType.VISUAL and not key.removeprefix(IMAGE_PREFIX).startswith("empty_camera_")
+            if feat.type is FeatureType.VISUAL and not key.removeprefix(ds.IMAGE_PREFIX).startswith("empty_camera_")
         )
         self.name = self.kind
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
@@ -111,10 +110,10 @@ class CompVLABackend:
 
     def batch(self, images: dict[str, np.ndarray], state: np.ndarray, instruction: str) -> dict:
         batch = {
-            IMAGE_PREFIX + name: torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
+            ds.image_key(name): torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].float() / 255.0
             for name, img in images.items()
         }
-        batch["observation.state"] = torch.from_numpy(state)[None]
+        batch[ds.STATE_KEY] = torch.from_numpy(state)[None]
         batch["task"] = [instruction]
         return self.pre(batch)
 
@@ -127,13 +126,13 @@ class CompVLABackend:
     def warmup(self, iterations: int = 2) -> None:
         h, w = self.config.image_resolution
         images = {cam: np.zeros((h, w, 3), dtype=np.uint8) for cam in self.cameras}
-        state = state_vector(np.array([0.4, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0]), 0.04)
+        state = _state(np.array([0.4, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0]), 0.04)
         for _ in range(iterations):
             self._run(images, state, "warm up")
 
     @torch.inference_mode()
     def infer(self, obs) -> dict:
-        out = self._run(obs.images, state_vector(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
+        out = self._run(obs.images, _state(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
         return {
             "start": se3.pose_to_matrix(obs.state.tcp_pose),
             "twists": out["twists"][0],

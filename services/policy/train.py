@@ -34,10 +34,19 @@ import shlex
 import sys
 from pathlib import Path
 
-from shared.dataset import ACTION_DIM, ACTION_KEY, ACTION_NAMES, FPS, STATE_DIM, STATE_KEY, STATE_NAMES
+from shared.dataset import (
+    ACTION_DIM,
+    ACTION_KEY,
+    ACTION_NAMES,
+    FPS,
+    STATE_DIM,
+    STATE_KEY,
+    STATE_NAMES,
+    camera_of,
+    image_key,
+)
 
 PLUGIN_MODULE = "services.policy.compvla"
-IMAGE_PREFIX = "observation.images."
 CHECKPOINT = Path("checkpoints") / "last" / "pretrained_model"
 
 
@@ -101,9 +110,9 @@ def check_dataset(root: str | Path) -> dict:
             problems.append(f"{key!r} has shape {feat.get('shape')}, the layout needs [{dim}]")
         elif feat.get("names") and list(feat["names"]) != list(names):
             problems.append(f"{key!r} channels are {feat['names']}, the layout's are {list(names)}")
-    cameras = [k.removeprefix(IMAGE_PREFIX) for k, f in features.items() if k.startswith(IMAGE_PREFIX)]
+    cameras = [c for c in map(camera_of, features) if c is not None]
     if not cameras:
-        problems.append("no camera feature (observation.images.<camera>)")
+        problems.append(f"no camera feature ({image_key('<camera>')})")
     if info.get("fps") != FPS:
         problems.append(f"fps is {info.get('fps')}, the layout's is {FPS} (one chunk step per frame)")
     if not info.get("total_episodes"):

@@ -117,11 +117,7 @@ def _videos(root: Path, episode: int) -> dict[str, tuple[Path, float]]:
         info = json.loads(info_path.read_text())
     except (OSError, ValueError) as exc:
         raise ViewError(f"{root}: cannot read meta/info.json: {exc}") from None
-    cams = [
-        k
-        for k, f in info.get("features", {}).items()
-        if k.startswith("observation.images.") and f.get("dtype") == "video"
-    ]
+    cams = [k for k, f in info.get("features", {}).items() if ds.camera_of(k) is not None and f.get("dtype") == "video"]
     if not cams:
         return {}
     rows = []
@@ -137,7 +133,7 @@ def _videos(root: Path, episode: int) -> dict[str, tuple[Path, float]]:
             continue
         video = root / template.format(video_key=key, chunk_index=chunk, file_index=file)
         if video.is_file():
-            out[key.removeprefix("observation.images.")] = (video, float(row.get(f"videos/{key}/from_timestamp", 0.0)))
+            out[ds.camera_of(key)] = (video, float(row.get(f"videos/{key}/from_timestamp", 0.0)))
     return out
 
 

@@ -45,10 +45,10 @@ from typing import Any
 
 from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_STATE
 
 # Wire layout of state and action (see the module docstring): the dataset contract.
-from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM, STATE_DIM  # noqa: E402
+from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM, STATE_DIM, image_key  # noqa: E402
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
@@ -319,8 +319,7 @@ class CompVLAConfig(PreTrainedConfig):
         names = list(camera_names) if camera_names else ["front", "side", "wrist"][: self.num_cameras]
         names += [f"cam{i}" for i in range(len(names), self.num_cameras)]
         self.input_features = {
-            f"{OBS_IMAGES}.{name}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, *self.image_resolution))
-            for name in names
+            image_key(name): PolicyFeature(type=FeatureType.VISUAL, shape=(3, *self.image_resolution)) for name in names
         }
         self.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
         self.output_features = {ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(self.action_dim,))}
@@ -328,7 +327,7 @@ class CompVLAConfig(PreTrainedConfig):
 
     def validate_features(self) -> None:
         for i in range(self.empty_cameras):
-            key = f"{OBS_IMAGES}.empty_camera_{i}"
+            key = image_key(f"empty_camera_{i}")
             self.input_features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, *self.image_resolution))
         if OBS_STATE not in self.input_features:
             self.input_features[OBS_STATE] = PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,))
