@@ -52,6 +52,8 @@ GRIPPER = 6
 STIFFNESS = slice(7, 13)
 DISPLACEMENT = slice(13, 19)
 JOINTS = slice(19, 26)
+MOTION = slice(TWIST.start, GRIPPER + 1)  # twist + gripper: what the action expert predicts
+COMPLIANCE = slice(STIFFNESS.start, DISPLACEMENT.stop)  # k + d: what the compliance expert predicts
 
 _AXES6 = ("rx", "ry", "rz", "x", "y", "z")
 STATE_NAMES = [f"R{i}{j}" for i in range(3) for j in range(3)] + ["x", "y", "z", "gripper"]
@@ -63,6 +65,7 @@ ACTION_NAMES = (
     + [f"q{i}" for i in range(1, 8)]
 )
 assert len(STATE_NAMES) == STATE_DIM and len(ACTION_NAMES) == ACTION_DIM
+assert (MOTION.stop, COMPLIANCE.stop, JOINTS.stop) == (MOTION_DIM, MOTION_DIM + COMPLIANCE_DIM, ACTION_DIM)
 
 
 def image_key(camera: str) -> str:
@@ -82,10 +85,16 @@ def state_vector(T: np.ndarray, gripper: float | np.ndarray) -> np.ndarray:
 
 
 def pose_from_state(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(..., 4, 4) poses (rotations re-orthonormalised) and (...) gripper widths from states."""
+    """(..., 4, 4) poses and (...) gripper widths from states.
+
+    The 9 rotation entries become the nearest rotation (Frobenius norm): a float32, de-normalised
+    or learned state is not exactly one. For M = U S V^T that is U V^T when det(U V^T) = +1, else
+    U diag(1, 1, -1) V^T: flipping the axis of the smallest singular value costs least, and a
+    reflection (det -1) would not be a pose at all."""
     state = np.asarray(state, dtype=float)
     R = state[..., :9].reshape(*state.shape[:-1], 3, 3)
-    u, _, vt = np.linalg.svd(R)  # nearest rotation: a learned or float32 state is not exactly one
+    u, _, vt = np.linalg.svd(R)
+    u[..., :, -1] *= np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)[..., None]
     R = u @ vt
     T = np.zeros((*state.shape[:-1], 4, 4))
     T[..., :3, :3], T[..., :3, 3], T[..., 3, 3] = R, state[..., 9:12], 1.0

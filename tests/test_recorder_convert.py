@@ -164,3 +164,40 @@ def test_image_keys_round_trip_and_other_keys_name_no_camera():
     assert ds.image_key("wrist") == "observation.images.wrist"  # lerobot's layout, pinned
     assert all(ds.camera_of(ds.image_key(c)) == c for c in ds.CAMERAS)
     assert ds.camera_of(ds.STATE_KEY) is None and ds.camera_of("observation.image") is None
+
+
+def test_pose_from_state_gives_the_nearest_rotation_even_for_a_reflection():
+    from shared import se3
+
+    rng = np.random.default_rng(0)
+    n = 200
+    M = np.stack([se3.exp_so3(rng.normal(size=3)) for _ in range(n)]) + rng.normal(scale=0.05, size=(n, 3, 3))
+    M[::2] = M[::2] @ np.diag([1.0, 1.0, -1.0])  # det < 0: what a learned or de-normalised state can be
+    assert (np.linalg.det(M[::2]) < 0).all()
+    state = np.concatenate([M.reshape(n, 9), rng.normal(size=(n, 3)), rng.uniform(0.0, 0.08, (n, 1))], axis=1)
+    T, gripper = ds.pose_from_state(state)
+    R = T[:, :3, :3]
+    np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(T[:, :3, 3], state[:, 9:12])
+    np.testing.assert_array_equal(T[:, 3], np.broadcast_to([0.0, 0.0, 0.0, 1.0], (n, 4)))
+    np.testing.assert_array_equal(gripper, state[:, 12])
+    # Nearest: no rotation close to the result is closer to the matrix it came from.
+    dist = np.linalg.norm(R - M, axis=(1, 2))
+    for _ in range(30):
+        nudged = R @ np.stack([se3.exp_so3(w) for w in rng.normal(scale=0.05, size=(n, 3))])
+        assert (np.linalg.norm(nudged - M, axis=(1, 2)) >= dist - 1e-12).all()
+    # One state alone gives what it gives in a batch; an exact rotation comes back as it was.
+    T0, _ = ds.pose_from_state(state[1])
+    np.testing.assert_allclose(T0, T[1], atol=1e-15)
+    exact = np.concatenate([R.reshape(n, 9), state[:, 9:]], axis=1)
+    np.testing.assert_allclose(ds.pose_from_state(exact)[0], T, atol=1e-12)
+
+
+def test_motion_and_compliance_slices_are_the_experts_channels_of_the_packed_action():
+    rng = np.random.default_rng(1)
+    tw, g, k, d, q = (rng.normal(size=s) for s in ((4, 6), (4,), (4, 6), (4, 6), (4, 7)))
+    a = ds.pack_action(tw, g, k, d, q)
+    np.testing.assert_array_equal(a[:, ds.MOTION], np.concatenate([tw, g[:, None]], axis=1).astype(np.float32))
+    np.testing.assert_array_equal(a[:, ds.COMPLIANCE], np.concatenate([k, d], axis=1).astype(np.float32))
+    np.testing.assert_array_equal(a[:, ds.JOINTS], q.astype(np.float32))

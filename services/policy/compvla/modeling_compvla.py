@@ -76,6 +76,7 @@ from transformers.models.auto import CONFIG_MAPPING
 from transformers.models.gemma import modeling_gemma
 
 from shared import se3
+from shared.dataset import COMPLIANCE, GRIPPER, JOINTS, MOTION, TWIST, pose_from_state, unpack_action
 
 from ..ablations import POSITION_K
 from .configuration_compvla import CONDITION_DIM, STATE_DIM, CompVLAConfig
@@ -621,24 +622,6 @@ class FeatureStats(nn.Module):
         return x
 
 
-def _nearest_rotation(m: np.ndarray) -> np.ndarray:
-    """Project a 3x3 matrix (a de-normalised rotation) onto SO(3)."""
-    u, _, vt = np.linalg.svd(m)
-    r = u @ vt
-    if np.linalg.det(r) < 0:
-        u[:, -1] *= -1
-        r = u @ vt
-    return r
-
-
-def state_to_pose_matrix(state: np.ndarray) -> np.ndarray:
-    """State (R row-major 9, p 3, gripper 1) -> 4x4 TCP pose."""
-    T = np.eye(4)
-    T[:3, :3] = _nearest_rotation(np.asarray(state[:9], dtype=float).reshape(3, 3))
-    T[:3, 3] = state[9:12]
-    return T
-
-
 # --- the policy ------------------------------------------------------------------------------
 
 # Set while `CompVLAPolicy.from_pretrained` builds the instance it loads weights into: the
@@ -699,34 +682,28 @@ class CompVLAPolicy(PreTrainedPolicy):
     # -- layout helpers
 
     def split_action(self, action: Tensor) -> dict[str, Tensor]:
-        """Packed action (..., 26) -> motion (7), compliance (12), joints (7)."""
-        c = self.config
-        m, k = c.motion_dim, c.motion_dim + c.compliance_dim
-        return {
-            "motion": action[..., :m],
-            "compliance": action[..., m:k],
-            "joints": action[..., k : k + c.aux_joint_dim],
-        }
+        """Packed action (..., 26) -> motion (7), compliance (12), joints (7; none without the
+        auxiliary target): the expert's views of the dataset layout (`shared.dataset`)."""
+        return {"motion": action[..., MOTION], "compliance": action[..., COMPLIANCE], "joints": action[..., JOINTS]}
 
     def reference_poses(self, state: Tensor, motion: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """Poses (B, T, 4, 4) of the (normalised) twists integrated from the (normalised) current
         TCP pose, and the start poses (B, 4, 4), in SI units."""
         c = self.config
         state_si = self.state_stats.unnormalize(state.float()).double().cpu().numpy()
-        motion_si = self.action_stats.unnormalize(motion.float(), slice(0, c.motion_dim)).double().cpu().numpy()
-        starts = np.stack([state_to_pose_matrix(s) for s in state_si])
+        motion_si = self.action_stats.unnormalize(motion.float(), MOTION).double().cpu().numpy()
+        starts, _ = pose_from_state(state_si)
         poses = np.stack(
-            [se3.integrate_body_twists(T0, tw[:, :6], c.chunk_dt) for T0, tw in zip(starts, motion_si, strict=True)]
+            [se3.integrate_body_twists(T0, tw[:, TWIST], c.chunk_dt) for T0, tw in zip(starts, motion_si, strict=True)]
         )
         return poses, starts
 
     def stiff_compliance(self, like: Tensor) -> Tensor:
         """The pi0 baseline's (k, d) = (`POSITION_K`, 0) for every step of `like` (B, T, ...),
         normalised with the action statistics (B, T, 12)."""
-        c = self.config
         si = torch.tensor([*POSITION_K, *([0.0] * 6)], dtype=torch.float32, device=like.device)
-        si = si.expand(*like.shape[:2], c.compliance_dim)
-        return self.action_stats.normalize(si, slice(c.motion_dim, c.motion_dim + c.compliance_dim))
+        si = si.expand(*like.shape[:2], self.config.compliance_dim)
+        return self.action_stats.normalize(si, COMPLIANCE)
 
     def reference_condition(self, state: Tensor, motion: Tensor) -> tuple[Tensor, np.ndarray, np.ndarray]:
         """Integrate (normalised) twists from the (normalised) current TCP pose.
@@ -741,7 +718,7 @@ class CompVLAPolicy(PreTrainedPolicy):
         bsize, horizon = poses.shape[:2]
         rp = np.concatenate([poses[:, :, :3, :3].reshape(bsize, horizon, 9), poses[:, :, :3, 3]], axis=-1)
         rp = torch.as_tensor(rp, dtype=torch.float32, device=state.device)
-        grip = motion[..., 6:7].float()  # already normalised with the action's gripper statistics
+        grip = motion[..., GRIPPER : GRIPPER + 1].float()  # already normalised with the action's gripper statistics
         rp = self.state_stats.normalize(rp, slice(0, 12), min_std=c.condition_min_std)
         condition = torch.cat([rp, grip], dim=-1)
         assert condition.shape[-1] == CONDITION_DIM
@@ -875,18 +852,18 @@ class CompVLAPolicy(PreTrainedPolicy):
         exactly `POSITION_K` and zero."""
         normalised = self.predict_action_chunk(batch, noise=noise)
         action = postprocessor(normalised) if postprocessor is not None else self.action_stats.unnormalize(normalised)
-        parts = self.split_action(action.float().cpu())
-        motion, comp = parts["motion"].double().numpy(), parts["compliance"].double().numpy()
+        parts = unpack_action(action.float().cpu().double().numpy())
+        k, d = parts["stiffness"], parts["displacement"]
         if self.model.has_compliance:
             poses, starts = self.last_reference["poses"], self.last_reference["start"]
         else:
-            poses, starts = self.reference_poses(batch[OBS_STATE], normalised[..., : self.config.motion_dim])
-            comp = np.broadcast_to(np.array([*POSITION_K, *([0.0] * 6)]), comp.shape).copy()
+            poses, starts = self.reference_poses(batch[OBS_STATE], normalised[..., MOTION])
+            k, d = np.broadcast_to(POSITION_K, k.shape), np.zeros_like(d)
         return {
-            "twists": motion[..., :6],
-            "gripper": motion[..., 6],
-            "stiffness": np.clip(comp[..., :6], 0.0, None),
-            "displacement": comp[..., 6:12],
+            "twists": parts["twist"],
+            "gripper": parts["gripper"],
+            "stiffness": np.clip(k, 0.0, None),
+            "displacement": d,
             "poses": np.stack([[se3.matrix_to_pose(p) for p in seq] for seq in poses]),
             "poses_matrix": poses,
             "start_pose": np.stack([se3.matrix_to_pose(s) for s in starts]),
