@@ -48,7 +48,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -544,43 +543,6 @@ def measure_safety() -> dict:
     return out
 
 
-def start_franky_sim(addr: str, timeout_s: float = 60.0) -> subprocess.Popen:
-    """`franky-sim --simulator mujoco` bound to addr, returned once it says it accepts connections."""
-    exe = Path(sys.executable).with_name("franky-sim")
-    proc = subprocess.Popen(
-        [str(exe), "--simulator", "mujoco", "--hostname", addr],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    ready = threading.Event()
-    lines: list[str] = []
-
-    def reader():
-        for line in proc.stdout:
-            lines.append(line)
-            if "Connect to the server" in line:
-                ready.set()
-
-    threading.Thread(target=reader, daemon=True).start()
-    deadline = time.monotonic() + timeout_s
-    while not ready.is_set() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    if not ready.is_set():
-        stop_process(proc)
-        raise RuntimeError(f"franky-sim did not start: {''.join(lines)[-500:]}")
-    return proc
-
-
-def stop_process(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(10.0)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(5.0)
-
-
 def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str]:
     """The `fr3` backend's loop process (fr3.Fr3LoopProcess) against franky-sim, or (None, why not).
 
@@ -592,23 +554,21 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
     The miss rate is exact (the loop's cumulative counter). A policy in this process sends a chunk
     every 100 ms (wall) planned from the latest telemetry, stamped with the robot clock.
     """
-    try:
-        from services.controller import fr3
-        from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess
-    except ImportError as exc:
-        return None, f"no fr3 loop process in services.controller.fr3: {exc}"
-    try:
-        import pylibfranka  # noqa: F401
-    except ImportError as exc:
-        return None, f"pylibfranka not importable: {exc}"
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from fixtures.franky import FrankySimUnavailable, franky_sim_missing, start_franky_sim
+
+    from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess
+
+    if (why := franky_sim_missing()) is not None:
+        return None, why
     warm, n = int(warmup_s * 1000), int(seconds * 1000)
     try:
-        server = start_franky_sim(fr3.free_loopback_address())
-    except RuntimeError as exc:
+        server = start_franky_sim()
+    except FrankySimUnavailable as exc:
         return None, str(exc)
     loop = None
     try:
-        addr = server.args[-1]
+        addr = server.addr
         loop = Fr3LoopProcess(Fr3LoopConfig(robot_ip=addr, max_ticks=warm + n))
         ready = loop.start()
         fk = FR3Kinematics()
@@ -657,7 +617,7 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
     finally:
         if loop is not None:
             loop.stop()
-        stop_process(server)
+        server.stop()
 
 
 # -- main ---------------------------------------------------------------------------------------------

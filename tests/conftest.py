@@ -63,6 +63,36 @@ def procs(zenoh_env):
     ps.stop_all()
 
 
+@pytest.fixture
+def franky_sims():
+    """`franky_sims()` starts franky-sim's libfranka server on a loopback address of its own
+    (tests/fixtures/franky.py), `franky_sims(n)` n of them at once (a list); the test is skipped,
+    with the server's output, where franky-sim cannot run. Every server is stopped at teardown."""
+    from fixtures.franky import FrankySim, FrankySimUnavailable, franky_sim_missing, free_loopback_address
+
+    started: list[FrankySim] = []
+
+    def start(count: int | None = None):
+        why = franky_sim_missing()
+        if why is not None:
+            pytest.skip(why)
+        addrs: set[str] = set()
+        while len(addrs) < (count or 1):
+            addrs.add(free_loopback_address())
+        sims = [FrankySim(a) for a in sorted(addrs)]
+        started.extend(sims)
+        try:
+            for sim in sims:
+                sim.wait_ready()
+        except FrankySimUnavailable as exc:
+            pytest.skip(str(exc))
+        return sims[0] if count is None else sims
+
+    yield start
+    for sim in started:
+        sim.stop()
+
+
 @pytest.fixture(scope="session")
 def erase_demos(tmp_path_factory):
     """Two recorded erase demonstrations (seeds 3 and 4; cameras front and wrist at 10 Hz): (mcap_dir, dataset_dir).

@@ -12,12 +12,11 @@ A scripted policy sends a chunk every 100 ms (wall) from the latest telemetry: h
 the loop reports, as a policy stamping from the published RobotState would.
 """
 
-import threading
 import time
 
 import numpy as np
 import pytest
-from compvla_test_support import chunk_towards, script
+from compvla_test_support import chunk_towards
 
 pytest.importorskip("pylibfranka")
 
@@ -29,37 +28,13 @@ DT = 0.1
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
 
 
-def start_franky_sim(procs, addr: str, timeout_s: float = 60.0):
-    """franky-sim's server on addr; skips (with its output) when it cannot start on this machine."""
-    p = procs.start(script("franky-sim"), "--simulator", "mujoco", "--hostname", addr)
-    lines: list[str] = []
-    ready = threading.Event()
-
-    def reader():
-        for line in p.stdout:
-            lines.append(line)
-            if "Connect to the server" in line:
-                ready.set()
-
-    threading.Thread(target=reader, daemon=True).start()
-    deadline = time.monotonic() + timeout_s
-    while not ready.is_set() and time.monotonic() < deadline and p.poll() is None:
-        time.sleep(0.05)
-    if not ready.is_set():
-        p.kill()
-        err = p.stderr.read()[-2000:] if p.poll() is not None else ""
-        pytest.skip(f"franky-sim --simulator mujoco could not start here: {''.join(lines)[-1000:]} {err}")
-    return p
-
-
 def test_column_major():
     T = np.arange(16.0).reshape(4, 4)
     assert np.array_equal(column_major(T.flatten(order="F"), 4, 4), T)
 
 
-def test_fr3_backend_tracks_a_move_on_franky_sim(procs):
-    addr = fr3.free_loopback_address()
-    start_franky_sim(procs, addr)
+def test_fr3_backend_tracks_a_move_on_franky_sim(franky_sims):
+    addr = franky_sims().addr
     loop = Fr3LoopProcess(Fr3LoopConfig(addr, record=True))
     ready = loop.start(timeout_s=30.0)
     try:

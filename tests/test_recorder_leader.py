@@ -13,7 +13,6 @@ import signal
 import subprocess
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -173,39 +172,14 @@ class Output:
         return "".join(self.lines)[-n:]
 
 
-def start_franky_sim(procs, addr: str) -> Output:
-    p = procs.start(script("franky-sim"), "--simulator", "mujoco", "--hostname", addr)
-    return Output(p, ready="Connect to the server")
-
-
-def _franky_sim_missing() -> str | None:
-    try:
-        import franky_sim  # noqa: F401
-        import pylibfranka  # noqa: F401
-    except ImportError as exc:
-        return f"needs franky-sim and pylibfranka: {exc}"
-    if not Path(script("franky-sim")).exists():
-        return "needs the franky-sim command"
-    return None
-
-
-@pytest.mark.skipif(_franky_sim_missing() is not None, reason=str(_franky_sim_missing()))
-def test_follower_follows_the_leader_on_two_franky_sims(procs):
-    from services.controller.fr3 import free_loopback_address
+def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
     from shared.keys import Keys
     from shared.messages import ControllerStatus, RobotState, TeleopTarget
     from shared.pubsub import subscribe
     from shared.session import session_scope
 
     keys = Keys.for_robot()
-    leader_ip = free_loopback_address()
-    follower_ip = free_loopback_address()
-    while follower_ip == leader_ip:
-        follower_ip = free_loopback_address()
-    sims = [start_franky_sim(procs, a) for a in (leader_ip, follower_ip)]
-    for out in sims:
-        if not out.ready.wait(60):
-            pytest.skip(f"franky-sim --simulator mujoco could not start here: {out.text(1000)}")
+    leader_ip, follower_ip = (sim.addr for sim in franky_sims(2))
 
     states: list[tuple[float, RobotState]] = []
     targets: list[tuple[float, TeleopTarget]] = []
@@ -300,22 +274,17 @@ def test_follower_follows_the_leader_on_two_franky_sims(procs):
     assert follower.poll() is None, follower_out.text()
 
 
-@pytest.mark.skipif(_franky_sim_missing() is not None, reason=str(_franky_sim_missing()))
-def test_leader_renders_the_followers_contact_wrench_on_franky_sim(procs):
+def test_leader_renders_the_followers_contact_wrench_on_franky_sim(procs, franky_sims):
     """franky-sim's follower reports no wrench, so the test stands in for the follower: it publishes
     RobotStates whose wrench_tcp says the follower pushes 10 N along base +x, in a follower TCP frame
     turned 90 deg about base z from the leader's (a frame mix-up would push the leader along y)."""
-    from services.controller.fr3 import free_loopback_address
     from shared.keys import Keys
     from shared.messages import RobotState, TeleopTarget
     from shared.pubsub import MessagePublisher, subscribe
     from shared.session import session_scope
 
     keys = Keys.for_robot()
-    addr = free_loopback_address()
-    sim = start_franky_sim(procs, addr)
-    if not sim.ready.wait(60):
-        pytest.skip(f"franky-sim --simulator mujoco could not start here: {sim.text(1000)}")
+    addr = franky_sims().addr
     targets: list[np.ndarray] = []
     with session_scope() as s:
         sub = subscribe(s, keys.teleop_target, TeleopTarget, lambda m, _: targets.append(m.pose.copy()))

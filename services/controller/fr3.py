@@ -44,9 +44,7 @@ import logging
 import math
 import multiprocessing as mp
 import os
-import random
 import signal
-import socket
 import time
 from dataclasses import dataclass, field
 
@@ -66,25 +64,6 @@ TELEMETRY_QUEUE = 256
 def column_major(values, rows: int, cols: int) -> np.ndarray:
     """A libfranka flat column-major array (O_T_EE, Model outputs) as a (rows, cols) matrix."""
     return np.asarray(values, dtype=float).reshape((rows, cols), order="F")
-
-
-def free_loopback_address() -> str:
-    """A 127.a.b.c address with libfranka's ports 1337 (robot) and 1338 (gripper) free.
-
-    libfranka always uses these ports, so a run takes its own loopback address instead (tests and
-    benchmarks may run a franky-sim at the same time).
-    """
-    rng = random.Random()
-    for _ in range(100):
-        addr = f"127.{rng.randrange(1, 255)}.{rng.randrange(0, 256)}.{rng.randrange(1, 255)}"
-        try:
-            for port in (1337, 1338):
-                with socket.socket() as sock:
-                    sock.bind((addr, port))
-            return addr
-        except OSError:
-            continue
-    raise RuntimeError("no free loopback address")
 
 
 class Fr3Backend:
