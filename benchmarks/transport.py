@@ -48,9 +48,9 @@ sys.path.insert(0, str(ROOT))
 
 from shared import se3  # noqa: E402
 from shared.codec import encode  # noqa: E402
-from shared.messages import MotionChunk  # noqa: E402
+from shared.messages import CHUNK_DT_S, CHUNK_HORIZON, MotionChunk  # noqa: E402
 
-T = 25
+T = CHUNK_HORIZON
 PHASES = ("warmup", "idle", "floor-idle", "loaded-warmup", "loaded", "floor-loaded", "burst", "flood")
 FLOOR_KEY = "bench/floor"
 
@@ -59,7 +59,9 @@ def make_chunk() -> MotionChunk:
     rng = np.random.default_rng(1)
     twists = rng.normal(scale=0.05, size=(T, 6))
     start = np.array([0.45, 0.0, 0.35, 0.0, 1.0, 0.0, 0.0])
-    poses = np.stack([se3.matrix_to_pose(P) for P in se3.integrate_body_twists(se3.pose_to_matrix(start), twists, 0.1)])
+    poses = np.stack(
+        [se3.matrix_to_pose(P) for P in se3.integrate_body_twists(se3.pose_to_matrix(start), twists, CHUNK_DT_S)]
+    )
     return MotionChunk(
         seq=0,
         stamp_ns=0,
@@ -248,7 +250,7 @@ def bench_zenoh(paced_n: int, burst_n: int, warmup_n: int, flood_n: int) -> dict
             ("floor-loaded", paced_n),
         )
         for phase, n in phases:
-            for _ in pace(0.1, n):
+            for _ in pace(CHUNK_DT_S, n):
                 if phase.startswith("floor"):
                     floor_pub.put(f"{phase} {time.time_ns()}".encode())
                 else:
@@ -301,7 +303,7 @@ def grpc_server(port: int) -> None:
         def GetActions(self, request, context):  # noqa: N802 (gRPC method name)
             t0 = time.time()
             # As LeRobot's _time_action_chunk: one TimedAction per row view of the chunk tensor.
-            chunk = [TimedAction(timestamp=t0 + i * 0.1, timestep=i, action=matrix[i]) for i in range(T)]
+            chunk = [TimedAction(timestamp=t0 + i * CHUNK_DT_S, timestep=i, action=matrix[i]) for i in range(T)]
             return services_pb2.Actions(data=pickle.dumps(chunk))
 
     from lerobot.transport.utils import grpc_channel_options
@@ -358,7 +360,7 @@ def bench_grpc(paced_n: int, warmup_n: int) -> dict:
         for phase in ("idle", "loaded"):
             if phase == "loaded":
                 loaded.set()
-            for i in pace(0.1, warmup_n + paced_n):
+            for i in pace(CHUNK_DT_S, warmup_n + paced_n):
                 reply = stub.GetActions(services_pb2.Empty())
                 actions = pickle.loads(reply.data)  # noqa: S301
                 t = time.time()

@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 
 from shared import se3
+from shared.messages import CHUNK_DT_S
 
-FPS = 10
+FPS = round(1.0 / CHUNK_DT_S)  # one frame per chunk step: a window of actions is a chunk
 DT = 1.0 / FPS
 CAMERAS = ("front", "side", "wrist")
 IMAGE_PREFIX = "observation.images."  # lerobot's camera features: IMAGE_PREFIX + camera name

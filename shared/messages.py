@@ -18,6 +18,11 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+# The motion chunk of the paper: T = 25 steps of 0.1 s (2.5 s ahead), a new one every step. The
+# defaults of MotionChunk, the policies' horizon and the dataset's frame rate (one frame a step).
+CHUNK_HORIZON = 25
+CHUNK_DT_S = 0.1
+
 # Upper bounds that keep a malformed-but-parseable message from exhausting memory downstream.
 MAX_STR = 4096
 MAX_HORIZON = 1000
@@ -135,8 +140,8 @@ class MotionChunk(Message):
     obs_stamp_ns: int = Field(ge=0)
     task_id: str = Field(default="", max_length=MAX_STR)
     policy: str = Field(default="", max_length=MAX_STR)
-    dt: float = Field(default=0.1, gt=0.0, le=10.0)
-    T: int = Field(default=25, ge=1, le=MAX_HORIZON)
+    dt: float = Field(default=CHUNK_DT_S, gt=0.0, le=10.0)
+    T: int = Field(default=CHUNK_HORIZON, ge=1, le=MAX_HORIZON)
     start_pose: Array("<f8", 7)
     twists: Array("<f8", "T", 6)
     poses: Array("<f8", "T", 7)

@@ -18,7 +18,7 @@ from services.policy.ablations import POSITION_K
 from services.policy.replay import load_demonstrations
 from services.policy.scripted import SCRIPTS
 from shared.dataset import DT
-from shared.messages import MotionChunk, RobotState
+from shared.messages import CHUNK_HORIZON, MotionChunk, RobotState
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -111,7 +111,7 @@ def test_replay_reproduces_the_demonstrations_and_position_control_does_markedly
 
 
 def test_replay_backend_chunks_follow_the_demonstration(demos):
-    from services.policy.replay import HORIZON, ReplayBackend
+    from services.policy.replay import ReplayBackend
     from services.policy.serve import Observation
     from shared import se3
 
@@ -141,7 +141,7 @@ def test_replay_backend_chunks_follow_the_demonstration(demos):
     np.testing.assert_allclose(first["start"], demo.poses[0], atol=1e-9)
     later = backend.infer(obs(2.0))  # frame 20; step i of the chunk belongs to frame 21 + i
     np.testing.assert_allclose(later["start"], demo.poses[20], atol=1e-9)
-    assert later["twists"].shape == (HORIZON, 6) and later["stiffness"].shape == (HORIZON, 6)
+    assert later["twists"].shape == (CHUNK_HORIZON, 6) and later["stiffness"].shape == (CHUNK_HORIZON, 6)
     np.testing.assert_allclose(later["stiffness"][0], demo.stiffness[21], atol=1e-6)
     np.testing.assert_allclose(later["displacement"][4], demo.displacement[25], atol=1e-6)
     poses = se3.integrate_body_twists(later["start"], later["twists"], later["dt"])

@@ -201,3 +201,10 @@ def test_motion_and_compliance_slices_are_the_experts_channels_of_the_packed_act
     np.testing.assert_array_equal(a[:, ds.MOTION], np.concatenate([tw, g[:, None]], axis=1).astype(np.float32))
     np.testing.assert_array_equal(a[:, ds.COMPLIANCE], np.concatenate([k, d], axis=1).astype(np.float32))
     np.testing.assert_array_equal(a[:, ds.JOINTS], q.astype(np.float32))
+
+
+def test_one_dataset_frame_per_chunk_step():
+    from shared.messages import CHUNK_DT_S, MotionChunk
+
+    # A window of consecutive actions is a chunk only if a frame lasts exactly one chunk step.
+    assert isinstance(ds.FPS, int) and ds.DT == CHUNK_DT_S == MotionChunk.model_fields["dt"].default

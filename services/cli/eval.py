@@ -56,7 +56,10 @@ from typing import Any
 
 import numpy as np
 
-CHUNK_PERIOD_TICKS = 100  # 0.1 s at 1 kHz: a new chunk every chunk step, as `compvla-policy serve`
+from shared.messages import CHUNK_DT_S
+
+# A new chunk every chunk step, as `compvla-policy serve`, counted in the loop's 1 kHz ticks.
+CHUNK_PERIOD_TICKS = round(CHUNK_DT_S * 1000)
 PEAK_EVERY_TICKS = 10  # peak force at 100 Hz, the rate of RobotState (what the gateway's peak sees)
 # Failure modes, counted separately per run: the paper's two for position control (pressing into a
 # safety stop, losing contact), the time running out, anything else. "safety_stop" is the robot's

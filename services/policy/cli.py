@@ -17,6 +17,7 @@ import sys
 
 from services.policy.ablations import ABLATIONS
 from shared.logs import add_logging_arguments, setup_logging
+from shared.messages import CHUNK_DT_S
 from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
 
 
@@ -54,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--period",
         type=float,
-        default=0.1,
+        default=CHUNK_DT_S,  # a chunk every chunk step
         metavar="S",
         help="start an inference every S seconds (back to back when one takes longer; 0: always back to back)",
     )

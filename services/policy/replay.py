@@ -42,9 +42,9 @@ from shared.dataset import (
     pose_from_state,
     read_episodes_meta,
 )
+from shared.messages import CHUNK_HORIZON
 
 log = logging.getLogger("compvla.policy")
-HORIZON = 25
 SETTLE_S = 1.0  # after the last frame, `exhausted` waits this long (the last pose is held)
 
 
@@ -223,8 +223,8 @@ class ReplayBackend:
             self._t0_ns = obs.state.stamp_ns
         t = (obs.state.stamp_ns - self._t0_ns) / 1e9
         demo = self.demo
-        knots = [demo.pose(t + i * DT) for i in range(HORIZON + 1)]
-        values = [demo.values(t + i * DT) for i in range(1, HORIZON + 1)]
+        knots = [demo.pose(t + i * DT) for i in range(CHUNK_HORIZON + 1)]
+        values = [demo.values(t + i * DT) for i in range(1, CHUNK_HORIZON + 1)]
         return {
             "start": knots[0],
             "twists": chunks.twists_through(knots, DT),

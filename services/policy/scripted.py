@@ -43,9 +43,9 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from shared import chunks, limits, se3
+from shared.messages import CHUNK_DT_S, CHUNK_HORIZON
 
-HORIZON, DT = 25, 0.1
-DT_NS = int(DT * 1e9)
+DT_NS = int(CHUNK_DT_S * 1e9)
 
 
 def _pose(R: np.ndarray, p) -> np.ndarray:
@@ -102,15 +102,15 @@ class Plan(ABC):
         """The chunk at this observation (the server builds the MotionChunk)."""
         obs_ns = obs.state.stamp_ns
         self.observe(obs, (obs_ns - self.t0_ns) / 1e9)
-        samples = [self.sample((obs_ns + i * DT_NS - self.t0_ns) / 1e9) for i in range(HORIZON + 1)]
+        samples = [self.sample((obs_ns + i * DT_NS - self.t0_ns) / 1e9) for i in range(CHUNK_HORIZON + 1)]
         knots = [s[0] for s in samples]
         return {
             "start": knots[0],
-            "twists": chunks.twists_through(knots, DT),
+            "twists": chunks.twists_through(knots, CHUNK_DT_S),
             "gripper": np.array([s[1] for s in samples[1:]], dtype=float),
             "stiffness": np.array([s[2] for s in samples[1:]], dtype=float),
             "displacement": np.array([s[3] for s in samples[1:]], dtype=float),
-            "dt": DT,
+            "dt": CHUNK_DT_S,
         }
 
 

@@ -18,6 +18,7 @@ from shared import se3
 from shared.codec import CodecError, decode
 from shared.keys import Keys
 from shared.messages import (
+    CHUNK_HORIZON,
     CameraFrame,
     ControllerStatus,
     MotionChunk,
@@ -141,7 +142,7 @@ def from_dataset(root: str | Path, episode: int, log: ComplianceLog) -> dict[str
     """One episode of a converted dataset with its labels: the TCP path from the states, k and d
     of every frame (`shared.dataset.labels_per_frame`) as the ellipsoid, the plots and the virtual
     target X_t D(d_t), the label's force along the contact axis (k_p,0 |d_p|, the heuristic's
-    |f|), the next 25 frames' poses as the reference, and the cameras' videos frame by frame."""
+    |f|), the next `CHUNK_HORIZON` frames' poses as the reference, and the cameras' videos frame by frame."""
     root = Path(root)
     if not root.is_dir():
         raise ViewError(f"no dataset directory at {root}")
@@ -153,7 +154,6 @@ def from_dataset(root: str | Path, episode: int, log: ComplianceLog) -> dict[str
     rec = log.rec
     for cam, (video, _) in videos.items():
         rec.log(f"cameras/{cam}", rr.AssetVideo(path=video), static=True)
-    horizon = 25
     for i in range(len(t)):
         stamp = int(round(t[i] * 1e9))
         pose = np.concatenate([T[i][:3, 3], se3.rot_to_quat(T[i][:3, :3])])
@@ -172,7 +172,7 @@ def from_dataset(root: str | Path, episode: int, log: ComplianceLog) -> dict[str
         )
         log.state(state)
         log.compliance(stamp, k[i], d[i], T[i])
-        ahead = T[i : i + horizon + 1, :3, 3]
+        ahead = T[i : i + CHUNK_HORIZON + 1, :3, 3]
         rec.log("world/chunk/reference", rr.LineStrips3D([ahead], colors=[(40, 200, 120)]))
         for cam, (_video, t0) in videos.items():
             rec.log(f"cameras/{cam}", rr.VideoFrameReference(seconds=t0 + float(frames[i]) / ds.FPS))

@@ -49,6 +49,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 
 # Wire layout of state and action (see the module docstring): the dataset contract.
 from shared.dataset import COMPLIANCE_DIM, CONDITION_DIM, JOINT_DIM, MOTION_DIM, STATE_DIM, image_key  # noqa: E402
+from shared.messages import CHUNK_DT_S, CHUNK_HORIZON  # noqa: E402
 
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
@@ -155,9 +156,9 @@ class CompVLAConfig(PreTrainedConfig):
     tokenizer_max_length: int | None = None
 
     n_obs_steps: int = 1
-    chunk_size: int = 25  # T
-    n_action_steps: int = 25
-    chunk_dt: float = 0.1  # s per step of the chunk (the dataset's 10 Hz)
+    chunk_size: int = CHUNK_HORIZON  # T
+    n_action_steps: int = CHUNK_HORIZON
+    chunk_dt: float = CHUNK_DT_S  # s per step of the chunk (one frame of the dataset)
 
     # Layout (see the module docstring); padded to the max dims like pi0.
     motion_dim: int = MOTION_DIM
