@@ -63,12 +63,12 @@ from services.controller.loop import MISS_FACTOR, ControlLoop  # noqa: E402
 from shared import chunks, codec, se3  # noqa: E402
 from shared.fr3 import HOME_Q, TAU_MAX  # noqa: E402
 from shared.kinematics import TCP_FRAME, FR3Kinematics, build_arm_model  # noqa: E402
-from shared.messages import MAX_HORIZON, MotionChunk  # noqa: E402
+from shared.messages import CHUNK_DT_S, CHUNK_HORIZON, MAX_HORIZON, MotionChunk  # noqa: E402
 
 MS = 1_000_000
-DT = 0.1  # s, chunk step
-T_STEPS = 25
-CHUNK_EVERY_MS = 100
+DT = CHUNK_DT_S  # s, chunk step
+T_STEPS = CHUNK_HORIZON
+CHUNK_EVERY_MS = 100  # the policy's rate (10 Hz)
 LATENCY_MS = 40  # observation -> chunk arrival
 
 

@@ -19,10 +19,11 @@ from services.controller.loop import ControlLoop
 from services.controller.safety import SafetyLimits
 from services.sim.env import SimEnv
 from shared import chunks, limits, se3
+from shared.messages import CHUNK_DT_S, CHUNK_HORIZON
 
 MS = 1_000_000
-DT = 0.1
-T_STEPS = 25
+DT = CHUNK_DT_S
+T_STEPS = CHUNK_HORIZON
 
 
 def tcp(env) -> np.ndarray:

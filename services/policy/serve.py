@@ -47,6 +47,7 @@ import numpy as np
 
 from shared import chunks
 from shared.messages import (
+    CHUNK_DT_S,
     TASK_ACK_TIMEOUT_S,
     CameraFrame,
     MotionChunk,
@@ -182,7 +183,7 @@ class PolicyServer:
         rt: ServiceRuntime,
         *,
         max_age_s: float = 0.5,
-        period_s: float = 0.1,
+        period_s: float = CHUNK_DT_S,
         clock: str = "wall",
         task: str = "",
         instruction: str = "",
@@ -525,7 +526,7 @@ def serve(
     *,
     device: str | None = None,
     max_age_s: float = 0.5,
-    period_s: float = 0.1,
+    period_s: float = CHUNK_DT_S,
     clock: str = "wall",
     task: str = "",
     instruction: str = "",
