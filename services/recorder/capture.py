@@ -43,6 +43,30 @@ def episode_name(task_id: str = "", task: str = "") -> str:
     return _SAFE_NAME.sub("-", base)
 
 
+def episode_suffix(task_id: str, task: str) -> str:
+    """What every `episode_name(task_id, task)` ends with, whenever it was made."""
+    return _SAFE_NAME.sub("-", "_" + "_".join(p for p in (task, task_id) if p))
+
+
+def start_metadata(cmd: TaskCommand) -> dict[str, str]:
+    """The first metadata of the episode a TaskCommand 'start' opens."""
+    meta = {"task": cmd.task, "instruction": cmd.instruction, "task_id": cmd.task_id}
+    if cmd.seed is not None:
+        meta["seed"] = str(cmd.seed)
+    return meta
+
+
+def outcome_metadata(status: TaskStatus | None) -> dict[str, str]:
+    """An episode's outcome from the last TaskStatus recorded in it."""
+    st = status
+    return {
+        "outcome": st.state if st else "unknown",
+        "metric": f"{st.metric:.4f}" if st else "",
+        "reason": st.reason if st else "",
+        **({"task": st.task, "instruction": st.instruction} if st and st.task else {}),
+    }
+
+
 class EpisodeWriter:
     """One MCAP file being written; `finish` makes it final, atomically."""
 
@@ -105,6 +129,14 @@ class EpisodeWriter:
         os.replace(self.path, self.final_path)
         _fsync_dir(self.final_path.parent)
         return self.final_path
+
+    def abort(self) -> None:
+        """Close the file unfinished: it stays `.mcap.partial`, for `repair` or to be recorded again."""
+        try:
+            self.flush()
+        except (OSError, ValueError):
+            pass
+        self._file.close()
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -251,14 +283,7 @@ class Recorder:
                 self._finish(a)
 
     def _finish(self, outcome: dict[str, str]) -> None:
-        st = self._last_status
-        result = {
-            "outcome": st.state if st else "unknown",
-            "metric": f"{st.metric:.4f}" if st else "",
-            "reason": st.reason if st else "",
-            **({"task": st.task, "instruction": st.instruction} if st and st.task else {}),
-            **outcome,
-        }
+        result = {**outcome_metadata(self._last_status), **outcome}
         path = self._episode.finish(result)
         self.stats.episodes.append(str(path))
         log.info(
@@ -275,10 +300,7 @@ class Recorder:
             except CodecError:
                 return
             if cmd.command == "start":
-                meta = {"task": cmd.task, "instruction": cmd.instruction, "task_id": cmd.task_id}
-                if cmd.seed is not None:
-                    meta["seed"] = str(cmd.seed)
-                self.begin(episode_name(cmd.task_id, cmd.task), meta)
+                self.begin(episode_name(cmd.task_id, cmd.task), start_metadata(cmd))
             elif cmd.command == "stop":
                 self.end()
         elif key == self.keys.task_status and self._episode is not None:

@@ -35,10 +35,14 @@ def build_parser() -> argparse.ArgumentParser:
     dm = sub.add_parser(
         "demos",
         help="record scripted teleoperated demonstrations in the sim, unattended",
-        description="A scripted operator per task drives the follower (compvla-controller --backend sim-inproc "
-        "--teleop, started as a child process) through leader targets on …/teleop/target, feeling the contact "
-        "wrench on …/robot/state; every stream is recorded into one MCAP file per episode. Episode i uses scene "
-        "seed SEED + i. Then: compvla-recorder convert OUT DATASET.",
+        description="A scripted operator per task drives the teleop follower (the controller's EdgeController in "
+        "teleop mode over the in-process MuJoCo sim) through leader targets, feeling the contact wrench on its "
+        "robot state; every stream is recorded into one MCAP file per episode, as `compvla-recorder record` "
+        "records it. Default --lockstep: follower, sim, operator and recorder in this process on sim time, as "
+        "fast as the CPU allows. --realtime: the follower is `compvla-controller --backend sim-inproc --teleop` "
+        "(a child process, or one that runs already with --no-controller) and everything goes over zenoh in real "
+        "time. Episode i uses scene seed SEED + i; seeds recorded in OUT already are skipped, interrupted ones "
+        "recorded again. Then: compvla-recorder convert OUT DATASET.",
     )
     dm.add_argument("--task", required=True, help="sim task: erase, pivot, cup_dispense or pick_place")
     dm.add_argument("--episodes", type=int, default=10, help="number of demonstrations")
@@ -47,7 +51,30 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--cameras", default="front,side,wrist", help="cameras to render and record ('' for none)")
     dm.add_argument("--camera-hz", type=float, default=30.0, help="camera rate (the paper records 30 fps)")
     dm.add_argument(
-        "--no-controller", action="store_true", help="a follower (compvla-controller --teleop) runs already"
+        "--camera-size",
+        default="224x224",
+        metavar="WxH",
+        help="lockstep: rendered image size in pixels (default 224x224, the policy's; --realtime renders 224x224)",
+    )
+    clock = dm.add_mutually_exclusive_group()
+    clock.add_argument(
+        "--lockstep",
+        dest="realtime",
+        action="store_false",
+        default=None,
+        help="one process on sim time, faster than real time (the default)",
+    )
+    clock.add_argument(
+        "--realtime",
+        dest="realtime",
+        action="store_true",
+        default=None,
+        help="the follower as its own process (compvla-controller --teleop), everything over zenoh in real time",
+    )
+    dm.add_argument(
+        "--no-controller",
+        action="store_true",
+        help="--realtime: a follower (compvla-controller --teleop) runs already (implies --realtime)",
     )
     add_zenoh_arguments(dm)
     add_logging_arguments(dm)
@@ -127,43 +154,78 @@ def cmd_convert(args) -> int:
 def cmd_demos(args) -> int:
     import os
 
-    from services.recorder.demos import run_demos
+    from services.recorder.demos import parse_size, run_demos, run_lockstep_demos
     from services.recorder.operators import OPERATORS
-    from shared.service import ServiceRuntime
 
     setup_logging("recorder", args.log_level, args.log_format)
+
+    def fail(message: str) -> int:
+        print(f"compvla-recorder demos: {message}", file=sys.stderr)
+        return 2
+
     if args.task not in OPERATORS:
-        print(
-            f"compvla-recorder demos: no scripted operator for task {args.task!r} yet "
-            f"(scripted operators: {', '.join(sorted(OPERATORS))})",
-            file=sys.stderr,
-        )
-        return 2
+        return fail(f"no scripted operator for task {args.task!r} (scripted operators: {', '.join(sorted(OPERATORS))})")
     if args.episodes < 1:
-        print("compvla-recorder demos: --episodes must be at least 1", file=sys.stderr)
-        return 2
+        return fail("--episodes must be at least 1")
+    if args.no_controller and args.realtime is False:
+        return fail("--no-controller is for --realtime (a follower that runs on its own)")
+    realtime = bool(args.realtime or args.no_controller)
+    cameras = tuple(c.strip() for c in args.cameras.split(",") if c.strip())
+    from services.sim.model import CAMERAS
+
+    unknown = [c for c in cameras if c not in CAMERAS]
+    if unknown:
+        return fail(f"unknown camera(s) {', '.join(unknown)}; valid cameras: {', '.join(CAMERAS)}")
+    if not args.camera_hz > 0:
+        return fail(f"--camera-hz must be positive, got {args.camera_hz}")
     try:
-        settings = settings_from_args(args)
-        child_env = dict(os.environ, COMPVLA_ZENOH_PORT=str(settings.port), COMPVLA_ROBOT=settings.robot)
-        if settings.prefix:
-            child_env["COMPVLA_PREFIX"] = settings.prefix
-        with ServiceRuntime("recorder", settings) as rt:
-            results = run_demos(
-                rt,
+        size = parse_size(args.camera_size)
+    except ValueError as exc:
+        return fail(str(exc))
+    try:
+        if realtime:
+            if size != (224, 224):
+                return fail("--camera-size needs --lockstep (compvla-controller renders 224x224)")
+            from shared.service import ServiceRuntime
+
+            settings = settings_from_args(args)
+            child_env = dict(os.environ, COMPVLA_ZENOH_PORT=str(settings.port), COMPVLA_ROBOT=settings.robot)
+            if settings.prefix:
+                child_env["COMPVLA_PREFIX"] = settings.prefix
+            with ServiceRuntime("recorder", settings) as rt:
+                results = run_demos(
+                    rt,
+                    args.task,
+                    args.episodes,
+                    args.out,
+                    seed=args.seed,
+                    spawn_controller=not args.no_controller,
+                    cameras=",".join(cameras),
+                    camera_hz=args.camera_hz,
+                    child_env=child_env,
+                )
+        else:
+            keys = settings_from_args(args).keys  # the prefix the recording's keys live under
+            results = run_lockstep_demos(
                 args.task,
                 args.episodes,
                 args.out,
                 seed=args.seed,
-                spawn_controller=not args.no_controller,
-                cameras=args.cameras,
+                cameras=cameras,
                 camera_hz=args.camera_hz,
-                child_env=child_env,
+                camera_size=size,
+                keys=keys,
             )
-    except (ConfigError, OSError, TimeoutError, RuntimeError) as exc:
-        print(f"compvla-recorder demos: {exc}", file=sys.stderr)
-        return 2
-    ok = sum(r.state == "succeeded" for r in results)
-    print(f"{ok}/{len(results)} demonstrations succeeded; episodes in {args.out}")
+    except KeyboardInterrupt:
+        print("compvla-recorder demos: interrupted; run it again to record the rest", file=sys.stderr)
+        return 130
+    except (ConfigError, OSError, TimeoutError, RuntimeError, ValueError) as exc:
+        return fail(str(exc))
+    recorded = [r for r in results if not r.skipped]
+    ok = sum(r.state == "succeeded" for r in recorded)
+    skipped = len(results) - len(recorded)
+    note = f", {skipped} recorded already" if skipped else ""
+    print(f"{ok}/{len(recorded)} demonstrations succeeded{note}; episodes in {args.out}")
     return 0 if results else 1
 
 

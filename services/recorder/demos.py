@@ -6,11 +6,19 @@ process unless `--no-controller` says one runs already), the operator (services.
 publishes leader targets on `…/teleop/target` and feels the contact wrench on `…/robot/state`,
 and the recorder captures every stream over zenoh into one MCAP file per episode. Episode i
 uses scene seed `seed + i`; the outcome the sim reports becomes the episode's metadata.
+
+That is the realtime path (`--realtime`), for a follower that runs on its own. The default,
+`run_lockstep_demos` (lockstep.py), runs the same follower, operator and recording in this
+process on the sim's clock, several times faster than real time, into the same MCAP files.
+
+Both resume: a seed with a finished episode in OUT is skipped; one left partial (a killed run),
+or repaired as interrupted, is recorded again.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import subprocess
 import sys
 import threading
@@ -25,7 +33,7 @@ from shared.keys import Keys
 from shared.messages import RobotState, SceneObjects, TaskCommand, TaskStatus, TeleopTarget
 from shared.pubsub import MessagePublisher, subscribe
 
-from .capture import Recorder
+from .capture import PARTIAL, Recorder, episode_suffix
 from .operators import OPERATORS, make_operator
 
 log = logging.getLogger("compvla.recorder.demos")
@@ -39,7 +47,75 @@ class DemoResult:
     state: str
     metric: float
     reason: str
-    duration_s: float
+    duration_s: float  # wall time of the episode
+    sim_s: float = 0.0  # lockstep: sim time of the episode, from its reset
+    wall_s: float = 0.0
+    skipped: str = ""  # the finished episode that made recording this seed unnecessary
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def task_id_of(task: str, seed: int) -> str:
+    return f"demo-{task}-{seed}"
+
+
+def _outcome_of(path: Path) -> str:
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    except Exception:  # unreadable: not a finished episode
+        return "interrupted"
+    return meta.get("episode", {}).get("outcome", "interrupted")
+
+
+def finished_episode(out: Path, task: str, seed: int) -> Path | None:
+    """The finished recording of this task and seed in `out`, if there is one (not a repaired
+    interrupted one: that is recorded again)."""
+    suffix = episode_suffix(task_id_of(task, seed), task)
+    for path in sorted(out.glob(f"*{suffix}.mcap")):
+        if _outcome_of(path) != "interrupted":
+            return path
+    return None
+
+
+def clear_interrupted(out: Path, task: str, seed: int) -> list[Path]:
+    """Remove what a killed run left of this seed (partial files, interrupted repairs)."""
+    suffix = episode_suffix(task_id_of(task, seed), task)
+    gone = sorted(out.glob(f"*{suffix}{PARTIAL}"))
+    gone += [p for p in sorted(out.glob(f"*{suffix}.mcap")) if _outcome_of(p) == "interrupted"]
+    for path in gone:
+        path.unlink()
+    return gone
+
+
+def check_out_dir(out: Path) -> None:
+    """OUT exists as a writable directory afterwards, or OSError says why not."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OSError(f"cannot create the output directory {out}: {exc.strerror or exc}") from exc
+    probe = out / f".write-test-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OSError(f"cannot write to the output directory {out}: {exc.strerror or exc}") from exc
+
+
+def progress_line(i: int, n: int, r: DemoResult, results: list[DemoResult]) -> str:
+    done = [x for x in results if not x.skipped]
+    ok = sum(x.state == "succeeded" for x in done)
+    if r.skipped:
+        return f"[{i}/{n}] seed {r.seed}: recorded already ({Path(r.skipped).name}), skipped"
+    timing = f"{r.duration_s:.1f} s"
+    if r.sim_s > 0:
+        timing = f"{r.sim_s:.1f} s sim in {r.wall_s:.1f} s wall, {r.realtime_factor:.1f}x real time"
+    reason = f" {r.reason}" if r.reason else ""
+    return f"[{i}/{n}] seed {r.seed}: {r.state} metric {r.metric:.2f}{reason} ({timing}) - {ok}/{len(done)} succeeded"
 
 
 @dataclass
@@ -104,7 +180,7 @@ class DemoRunner:
             time.sleep(0.05)
 
     def run_episode(self, seed: int, stop: threading.Event, max_s: float = 90.0) -> DemoResult:
-        task_id = f"demo-{self.task}-{seed}"
+        task_id = task_id_of(self.task, seed)
         self.commands.put(
             TaskCommand(stamp_ns=time.time_ns(), command="start", task=self.task, task_id=task_id, seed=seed)
         )
@@ -201,7 +277,7 @@ def run_demos(
     child_env: dict | None = None,
 ) -> list[DemoResult]:
     """Record `episodes` demonstrations; progress on stderr. Returns one result per episode."""
-    out.mkdir(parents=True, exist_ok=True)
+    check_out_dir(out)
     child = None
     if spawn_controller:
         child = subprocess.Popen(controller_command(task, cameras, camera_hz), env=child_env)
@@ -216,15 +292,16 @@ def run_demos(
                 break
             if child is not None and child.poll() is not None:
                 raise RuntimeError(f"the follower (compvla-controller) exited with code {child.returncode}")
+            done = finished_episode(out, task, seed + i)
+            if done is not None:
+                results.append(DemoResult(seed + i, "skipped", 0.0, "", 0.0, skipped=str(done)))
+                print(progress_line(i + 1, episodes, results[-1], results), file=sys.stderr, flush=True)
+                continue
+            clear_interrupted(out, task, seed + i)
             r = runner.run_episode(seed + i, rt.stop_event)
             results.append(r)
             ok = sum(x.state == "succeeded" for x in results)
-            print(
-                f"[{i + 1}/{episodes}] seed {r.seed}: {r.state} metric {r.metric:.2f} {r.reason} "
-                f"({r.duration_s:.1f} s) - {ok}/{len(results)} succeeded",
-                file=sys.stderr,
-                flush=True,
-            )
+            print(progress_line(i + 1, episodes, r, results), file=sys.stderr, flush=True)
             rt.set_health("ok", task=task, episodes=episodes, done=len(results), succeeded=ok)
             time.sleep(0.5)  # the recorder finishes the episode file before the next reset
     finally:
@@ -235,4 +312,49 @@ def run_demos(
                 child.wait(15)
             except subprocess.TimeoutExpired:
                 child.kill()
+    return results
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' -> (width, height); ValueError with the expected form otherwise."""
+    w, sep, h = text.lower().partition("x")
+    try:
+        if not sep:
+            raise ValueError
+        size = int(w), int(h)
+    except ValueError:
+        raise ValueError(f"camera size {text!r}: give WIDTHxHEIGHT in pixels, e.g. 224x224") from None
+    return size
+
+
+def run_lockstep_demos(
+    task: str,
+    episodes: int,
+    out: Path,
+    seed: int = 0,
+    cameras: tuple[str, ...] = (),
+    camera_hz: float = 30.0,
+    camera_size: tuple[int, int] = (224, 224),
+    keys: Keys | None = None,
+    progress=None,
+) -> list[DemoResult]:
+    """Record `episodes` demonstrations in lockstep (lockstep.py); one line per episode on
+    `progress` (stderr). ValueError for bad input, OSError for an unusable OUT, before any episode."""
+    from .lockstep import LockstepDemos
+
+    progress = progress or sys.stderr
+    check_out_dir(out)
+    runner = LockstepDemos(task, out, keys=keys, cameras=cameras, camera_hz=camera_hz, camera_size=camera_size)
+    results: list[DemoResult] = []
+    try:
+        for i in range(episodes):
+            done = finished_episode(out, task, seed + i)
+            if done is not None:
+                results.append(DemoResult(seed + i, "skipped", 0.0, "", 0.0, skipped=str(done)))
+            else:
+                clear_interrupted(out, task, seed + i)
+                results.append(runner.run_episode(seed + i))
+            print(progress_line(i + 1, episodes, results[-1], results), file=progress, flush=True)
+    finally:
+        runner.close()
     return results
