@@ -1,6 +1,7 @@
 """Inference latency of CompVLA against pi0 of the same sizes, and pi0's prefix alone (issue 6).
 
-    python benchmarks/policy.py [--quick] [--preset tiny|paper] [--iters N] [--device cuda|cpu]
+    python benchmarks/policy.py [--quick] [--preset tiny|small|paper] [--iters N] [--device cuda|cpu]
+    python benchmarks/policy.py --train-step [--preset small] [--batch-size 16]
 
 Per iteration, interleaved (batch size 1, random weights, a normalised batch: images of the
 preset's resolution and cameras, a 13-value state, language tokens of the preset's length):
@@ -72,27 +73,76 @@ def pi0_baseline_of(policy, preset: str, device: str):
     return pi0.eval()
 
 
-def make_batch(cfg, device: str) -> dict:
+def make_batch(cfg, device: str, size: int = 1) -> dict:
     import torch
 
     g = torch.Generator().manual_seed(0)
     h, w = cfg.image_resolution
     batch = {
-        key: torch.rand(1, 3, h, w, generator=g).to(device)
+        key: torch.rand(size, 3, h, w, generator=g).to(device)
         for key, feat in cfg.input_features.items()
         if camera_of(key) is not None
     }
     state = np.concatenate([np.diag([1.0, -1.0, -1.0]).reshape(9), [0.4, 0.0, 0.3], [0.04]])
-    batch[STATE_KEY] = torch.tensor(state, dtype=torch.float32)[None].to(device)
+    batch[STATE_KEY] = torch.tensor(state, dtype=torch.float32)[None].repeat(size, 1).to(device)
     n = cfg.tokenizer_max_length
     valid = min(n, 10)  # an instruction of ~10 tokens, right-padded like the tokenizer step
-    tokens = torch.zeros(1, n, dtype=torch.long)
-    tokens[0, :valid] = torch.randint(4, cfg.vocab_size, (valid,), generator=g)
-    mask = torch.zeros(1, n, dtype=torch.bool)
-    mask[0, :valid] = True
+    tokens = torch.zeros(size, n, dtype=torch.long)
+    tokens[:, :valid] = torch.randint(4, cfg.vocab_size, (valid,), generator=g)
+    mask = torch.zeros(size, n, dtype=torch.bool)
+    mask[:, :valid] = True
     batch["observation.language.tokens"] = tokens.to(device)
     batch["observation.language.attention_mask"] = mask.to(device)
     return batch
+
+
+def measure_train_step(preset: str, device: str, batch_size: int, iters: int) -> int:
+    """One training step (forward, both losses, backward, AdamW) of `preset` at `batch_size`, timed
+    interleaved with its peers in the same run: the tiny preset, and `preset` with three cameras
+    at 96x96 in 12x12 patches (the same 64 tokens a camera: what a third camera and larger images
+    cost). Random weights and data: the model's cost, not lerobot's data loading (video decoding
+    comes on top in lerobot-train)."""
+    import torch
+
+    from services.policy.compvla import CompVLAConfig, CompVLAPolicy
+
+    variants = [(preset, preset, {}), (f"{preset}@96x96x3", preset, {"image_resolution": (96, 96), "num_cameras": 3, "vision_patch_size": 12})]
+    if preset != "tiny":
+        variants.insert(1, ("tiny", "tiny", {}))
+    runs = {}
+    for name, base, overrides in variants:
+        cfg = CompVLAConfig(preset=base, device=device, **overrides).default_features()
+        torch.manual_seed(0)
+        policy = CompVLAPolicy(cfg).to(device).train()
+        batch = make_batch(cfg, device, batch_size)
+        g = torch.Generator().manual_seed(1)
+        batch["action"] = 0.3 * torch.randn(batch_size, cfg.chunk_size, cfg.action_dim, generator=g).to(device)
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+        runs[name] = (policy, batch, opt, sum(p.numel() for p in policy.parameters()))
+    times: dict[str, list[float]] = {k: [] for k in runs}
+    for i in range(2 + iters):
+        for name, (policy, batch, opt, _) in runs.items():
+            start = time.perf_counter()
+            loss, _ = policy.forward(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if device.startswith("cuda"):
+                torch.cuda.synchronize()
+            if i >= 2:
+                times[name].append(time.perf_counter() - start)
+    result = {"preset": preset, "device": device, "batch_size": batch_size, "iters": iters}
+    for name, (_, _, _, n) in runs.items():
+        p50 = percentile_ms(times[name], 50)
+        print(f"train step {name:16s} {n / 1e6:6.2f}M parameters ({4 * n / 1e6:.1f} MB float32): p50 {p50:8.1f} ms")
+        result[f"{name}_params_m"] = round(n / 1e6, 3)
+        result[f"{name}_step_p50_ms"] = round(p50, 1)
+    base = result[f"{preset}_step_p50_ms"]
+    for name in runs:
+        if name != preset:
+            result[f"{name}_step_vs_{preset}"] = round(result[f"{name}_step_p50_ms"] / base, 3)
+    print(json.dumps(result))
+    return 0
 
 
 def check_paper_on_cpu(device: str) -> int:
@@ -132,7 +182,9 @@ def check_paper_on_cpu(device: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="few iterations (a smoke run)")
-    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    p.add_argument("--preset", choices=("tiny", "small", "paper"), default="tiny")
+    p.add_argument("--train-step", action="store_true", help="time a training step against its peers instead")
+    p.add_argument("--batch-size", type=int, default=16, help="--train-step: batch size (default 16)")
     p.add_argument("--iters", type=int, default=None, help="timed iterations (default 50, quick 10)")
     p.add_argument("--device", default=None, help="default: cuda when available, else cpu")
     args = p.parse_args(argv)
@@ -161,6 +213,11 @@ def main(argv: list[str] | None = None) -> int:
 
     iters = args.iters or (10 if args.quick else 50)
     warmup = 2 if args.quick else 5
+    if args.train_step:
+        if args.preset == "paper":
+            print("benchmarks/policy.py: --train-step times the CPU presets (tiny, small)", file=sys.stderr)
+            return 2
+        return measure_train_step(args.preset, device, args.batch_size, min(iters, 10))
     if args.preset == "paper" and not device.startswith("cuda"):
         return check_paper_on_cpu(device)
     t0 = time.perf_counter()

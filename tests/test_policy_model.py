@@ -132,6 +132,39 @@ def test_presets_every_size_configurable():
         CompVLAConfig.paper(num_layers=4)  # gemma variants fix the depth
 
 
+def test_small_preset_is_the_architecture_at_cpu_size():
+    """The small preset: the paper's parts (VLM prefix with a vision tower, action expert,
+    compliance expert) at a size that trains on a CPU and ships (float32 weights under 30 MB);
+    it runs a chunk whose output depends on the instruction."""
+    torch.manual_seed(0)
+    cfg = CompVLAConfig.small(device="cpu").default_features(["front", "wrist"])
+    assert cfg.image_resolution == (64, 64) and cfg.num_layers == 4 and cfg.dtype == "float32"
+    p = CompVLAPolicy(cfg).eval()
+    n = numel(p)
+    assert 0.5e6 < n and 4 * n < 30e6, n
+    for part in ("vision_tower", "gemma_expert", "compliance_expert"):
+        assert any(part in name for name, _ in p.named_parameters()), part
+    global CAMERAS
+    saved, CAMERAS = CAMERAS, ["front", "wrist"]
+    try:
+        batch = tiny_batch(cfg)
+    finally:
+        CAMERAS = saved
+    batch.pop("action")
+    noise = (
+        torch.randn(B, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(1)),
+        torch.randn(B, cfg.chunk_size, cfg.max_compliance_dim, generator=torch.Generator().manual_seed(2)),
+    )
+    with torch.no_grad():
+        out = p.predict_action_chunk(batch, noise=noise)
+        # the same observation and noise with the other sample's instruction
+        swapped = {**batch, "observation.language.tokens": batch["observation.language.tokens"].flip(0)}
+        swapped["observation.language.attention_mask"] = batch["observation.language.attention_mask"].flip(0)
+        other = p.predict_action_chunk(swapped, noise=noise)
+    assert out.shape == (B, cfg.chunk_size, cfg.action_dim) and torch.isfinite(out).all()
+    assert (out - other).abs().max() > 1e-4  # the instruction conditions the chunk
+
+
 # --- mask and shapes ---------------------------------------------------------------------------
 
 

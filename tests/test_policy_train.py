@@ -163,6 +163,24 @@ def test_paper_defaults_in_the_lerobot_command(dataset, tmp_path):
     assert not cfg.push_to_hub  # lerobot-train needs no hub repo id
 
 
+def test_small_preset_trains_with_its_cpu_recipe(dataset, tmp_path):
+    """--preset small fills the options left unset from its recipe (from scratch: a higher peak
+    rate, the cosine over the run's steps); an option given on the command line wins."""
+    r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
+             "--preset", "small", "--steps", "5000"])  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    cmd = r.stdout.split("lerobot-train ", 1)[1].split()
+    for opt in ("--policy.preset=small", "--batch_size=16", "--steps=5000", "--policy.optimizer_lr=0.0003",
+                "--policy.scheduler_warmup_steps=300", "--policy.scheduler_decay_steps=5000",
+                "--policy.scheduler_decay_lr=3e-05"):  # fmt: skip
+        assert opt in cmd, (opt, cmd)
+    assert "--policy.gradient_checkpointing=true" not in cmd
+    r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
+             "--preset", "small", "--lr", "1e-3", "--batch-size", "8"])  # fmt: skip
+    cmd = r.stdout.split("lerobot-train ", 1)[1].split()
+    assert "--policy.optimizer_lr=0.001" in cmd and "--batch_size=8" in cmd and "--steps=8000" in cmd
+
+
 def test_bad_dataset_and_output_dirs_are_clear_errors(dataset, tmp_path):
     def train_err(ds, out=None):
         r = run([script("compvla-policy"), "train", "--dataset", str(ds), "--out", str(out or tmp_path / "run"),

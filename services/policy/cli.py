@@ -4,7 +4,7 @@
     compvla-policy serve --policy compvla:CHECKPOINT_DIR [--device cuda] [--instruction "erase the whiteboard"]
     compvla-policy serve --policy pi0:CHECKPOINT_DIR  (the pi0 baseline, executed by stiff position control)
     compvla-policy serve --policy replay:DATASET_DIR [--ablation none|no_virtual|position|fixed_k]
-    compvla-policy train --dataset DATASET_DIR --out RUN_DIR [--preset paper|tiny] [--baseline pi0] ...
+    compvla-policy train --dataset DATASET_DIR --out RUN_DIR [--preset paper|small|tiny] [--baseline pi0] ...
 
 The server itself is `services/policy/serve.py`, training is lerobot-train (`services/policy/train.py`);
 torch is imported only for model specs and training.

@@ -59,19 +59,24 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         "--dataset", required=True, metavar="DIR", help="LeRobot dataset directory (from compvla-recorder convert)"
     )
     p.add_argument("--out", required=True, metavar="DIR", help="run directory (lerobot's output_dir; must not exist)")
-    p.add_argument("--preset", choices=("paper", "tiny"), default="paper", help="model sizes (default: paper)")
+    p.add_argument(
+        "--preset",
+        choices=("paper", "small", "tiny"),
+        default="paper",
+        help="model sizes (default: paper); small: the CPU recipe (RECIPES)",
+    )
     p.add_argument(
         "--baseline",
         choices=("pi0",),
         default=None,
         help="train the pi0 baseline of the same backbone instead (no compliance expert; served as pi0:DIR)",
     )
-    p.add_argument("--steps", type=int, default=100_000, help="optimiser steps (default: 100000, the paper's)")
-    p.add_argument("--batch-size", type=int, default=32, help="batch size (default: 32, the paper's)")
-    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: 2.5e-5)")
-    p.add_argument("--warmup-steps", type=int, default=None, help="linear warmup steps (default: 1000)")
-    p.add_argument("--decay-steps", type=int, default=None, help="cosine decay steps (default: 30000)")
-    p.add_argument("--decay-lr", type=float, default=None, help="learning rate after the decay (default: 2.5e-6)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (default: the preset's recipe)")
+    p.add_argument("--batch-size", type=int, default=None, help="batch size (default: the preset's recipe)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the preset's recipe)")
+    p.add_argument("--warmup-steps", type=int, default=None, help="linear warmup steps (default: the recipe's)")
+    p.add_argument("--decay-steps", type=int, default=None, help="cosine decay steps (default: the recipe's)")
+    p.add_argument("--decay-lr", type=float, default=None, help="learning rate after the decay (default: the recipe's)")
     p.add_argument("--init-from-pi0", metavar="DIR", default=None, help="initialise from a lerobot pi0 checkpoint")
     p.add_argument("--tokenizer", metavar="DIR_OR_ID", default=None, help="PaliGemma tokenizer (paper preset)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
@@ -138,8 +143,32 @@ def _repo_id(root: Path) -> str:
     return f"local/{name}"
 
 
+# Training recipes per preset; an option given on the command line wins. paper (and tiny, whose
+# runs are tests): the paper's App. A.1 (batch 32, 100000 steps; AdamW at 2.5e-5, 1000 warmup
+# steps, cosine decay to 2.5e-6 over 30000: CompVLAConfig's optimiser fields). small: trained from
+# scratch on a CPU within an hour, not fine-tuned from pi0, so a 10x higher peak rate, a short
+# warmup and the cosine over the whole run; batch 16 (a step ~225 ms: benchmarks/policy.py).
+RECIPES: dict[str, dict[str, float | int | None]] = {
+    "paper": {"steps": 100_000, "batch_size": 32},
+    "tiny": {"steps": 100_000, "batch_size": 32},
+    "small": {"steps": 8_000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 300, "decay_lr": 3e-5},
+}
+
+
+def apply_recipe(args: argparse.Namespace) -> argparse.Namespace:
+    """Fill the options left unset from the preset's recipe (in place); the small recipe decays
+    over the run's own steps."""
+    for key, value in RECIPES[args.preset].items():
+        if getattr(args, key, None) is None:
+            setattr(args, key, value)
+    if args.preset == "small" and args.decay_steps is None:
+        args.decay_steps = args.steps
+    return args
+
+
 def lerobot_args(args: argparse.Namespace, extra: list[str] = ()) -> list[str]:
     """The lerobot-train options of a `compvla-policy train` request (extra options last: they win)."""
+    apply_recipe(args)
     out = Path(args.out)
     log_freq = args.log_freq if args.log_freq is not None else min(200, max(1, args.steps // 20))
     if args.resume:
@@ -196,6 +225,7 @@ def check_extra(extra: list[str]) -> list[str]:
 def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
     """Check the request, print the lerobot-train command line, run it in this process."""
     extra = check_extra(list(extra))
+    apply_recipe(args)
     out = Path(args.out)
     if args.steps < 1 or args.batch_size < 1:
         raise TrainError("--steps and --batch-size must be >= 1")

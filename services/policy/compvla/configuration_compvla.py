@@ -75,6 +75,37 @@ PRESETS: dict[str, dict[str, Any]] = {
         "tokenizer_name": PALIGEMMA_TOKENIZER,
         "tokenizer_max_length": 48,
     },
+    # Sized to train on a 2-core CPU within an hour (`compvla-policy train --preset small`): the
+    # paper's architecture at 1.1M parameters (4.4 MB in float32), a training step of ~225 ms at
+    # batch 16 (`python benchmarks/policy.py --train-step --preset small`), ~10k steps an hour
+    # before data loading. 64x64 images in 8x8 patches, 64 tokens a camera, two cameras (front:
+    # the board and the objects; wrist: the contact): a third camera at 96x96 (12x12 patches)
+    # costs 1.56x the step in the same run. Four layers of width 128 (VLM) and 64 (experts); the
+    # tiny preset's two layers of 64/32 step 5x faster but are a smoke-test size. The vocabulary
+    # is the tiny tokenizer's (the four tasks' instruction words): one multi-task model.
+    "small": {
+        "paligemma_variant": "custom",
+        "action_expert_variant": "custom",
+        "vision_hidden_size": 64,
+        "vision_intermediate_size": 128,
+        "vision_num_layers": 2,
+        "vision_num_heads": 2,
+        "vision_patch_size": 8,
+        "vlm_width": 128,
+        "vlm_mlp_dim": 256,
+        "expert_width": 64,
+        "expert_mlp_dim": 128,
+        "num_layers": 4,
+        "num_heads": 4,
+        "num_kv_heads": 1,
+        "head_dim": 32,
+        "vocab_size": 128,
+        "image_resolution": (64, 64),
+        "num_cameras": 2,
+        "dtype": "float32",
+        "tokenizer_name": "compvla:tiny",
+        "tokenizer_max_length": 16,
+    },
     "tiny": {
         "paligemma_variant": "custom",
         "action_expert_variant": "custom",
@@ -296,6 +327,10 @@ class CompVLAConfig(PreTrainedConfig):
     @classmethod
     def paper(cls, **overrides) -> CompVLAConfig:
         return cls(preset="paper", **overrides)
+
+    @classmethod
+    def small(cls, **overrides) -> CompVLAConfig:
+        return cls(preset="small", **overrides)
 
     @classmethod
     def tiny(cls, **overrides) -> CompVLAConfig:
