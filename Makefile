@@ -1,7 +1,8 @@
 # make demo   set up .venv if needed, then run the end-to-end demo
 # make test   set up .venv if needed, then run the test suite
 # make bench  set up, then run every benchmark in quick mode
-.PHONY: setup demo test bench lint
+# make reproduce  set up, then demonstrations -> dataset -> training -> evaluation (scripts/reproduce.py; hours)
+.PHONY: setup demo test bench lint reproduce
 
 setup:
 	@bash scripts/setup.sh
@@ -17,3 +18,6 @@ bench: setup
 
 lint: setup
 	.venv/bin/ruff check shared services tests benchmarks
+
+reproduce: setup
+	.venv/bin/python scripts/reproduce.py

@@ -1,0 +1,247 @@
+"""Reproduce the learned-policy results from nothing: demonstrations, dataset, training, evaluation.
+
+    python scripts/reproduce.py [--work DIR] [--tasks erase,pivot,cup_dispense,pick_place]
+                                [--demos 100] [--steps N] [--episodes 20] [--stages S1,S2,...]
+                                [--redo STAGE] [--jobs 2] [--dry-run]
+
+(`make reproduce` runs it with the defaults into runs/reproduce.) Stages, in order:
+
+- `demos`: `compvla-recorder demos` in lockstep, `--demos` per task from scene seed 1000 (the
+  evaluation's seeds 0.. stay held out), the small preset's cameras (front and wrist, 64x64 at
+  the dataset's 10 Hz), every task into one MCAP directory; `--jobs` tasks at a time;
+- `convert`: `compvla-recorder convert` of that directory into one LeRobot dataset (every task,
+  each frame labelled with its episode's instruction: one multi-task dataset);
+- `train_compvla`, `train_pi0`: `compvla-policy train --preset small` (lerobot-train), CompVLA
+  and the pi0 baseline of the same backbone, on that dataset;
+- `eval`: `compvla eval --table` with both checkpoints on held-out seeds with `--perturb`:
+  Table 1 and its two ablations (Tables 2 and 3), results.json and plots.
+
+Every stage is resumable: a finished stage is skipped (`--redo STAGE` runs it again), the
+recorder skips the episodes it has, training resumes from its last checkpoint. The time and the
+output size of each stage go to WORK/stages.json and are printed as a table at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = ("erase", "pivot", "cup_dispense", "pick_place")
+STAGES = ("demos", "convert", "train_compvla", "train_pi0", "eval")
+DEMO_SEED = 1000  # demonstrations' first scene seed; the evaluation runs seeds 0.. (held out)
+CAMERAS, CAMERA_SIZE, CAMERA_HZ = "front,wrist", "64x64", 10  # the small preset's inputs
+
+
+class ReproduceError(Exception):
+    """Bad input, or a stage that failed: the message says which and why."""
+
+
+def _bin(name: str) -> str:
+    """The project's console script beside this interpreter (the venv's), else on PATH."""
+    exe = Path(sys.executable).with_name(name)
+    return str(exe) if exe.exists() else name
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--work", type=Path, default=ROOT / "runs" / "reproduce", help="work directory")
+    p.add_argument("--tasks", default=",".join(TASKS), help="comma list of sim tasks (default: all four)")
+    p.add_argument("--demos", type=int, default=100, help="demonstrations per task (default 100, the paper's)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the small recipe's)")
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell (default 20)")
+    p.add_argument("--stages", default=",".join(STAGES), help=f"comma list of stages to run ({', '.join(STAGES)})")
+    p.add_argument("--redo", action="append", default=[], metavar="STAGE", help="run STAGE even if it is done")
+    p.add_argument("--jobs", type=int, default=2, help="demonstration recordings at a time (default 2)")
+    p.add_argument("--device", default=None, help="torch device for training and evaluation (default: cuda if any)")
+    p.add_argument("--dry-run", action="store_true", help="print each stage's commands, run nothing")
+    args = p.parse_args(argv)
+    args.tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    args.stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    check_args(args)
+    return args
+
+
+def check_args(args: argparse.Namespace) -> None:
+    unknown = [t for t in args.tasks if t not in TASKS]
+    if unknown or not args.tasks:
+        raise ReproduceError(f"--tasks: unknown task(s) {unknown or '(none)'}; the tasks are {', '.join(TASKS)}")
+    for flag in ("stages", "redo"):
+        bad = [s for s in getattr(args, flag) if s not in STAGES]
+        if bad:
+            raise ReproduceError(f"--{flag}: unknown stage(s) {bad}; the stages are {', '.join(STAGES)}")
+    for flag in ("demos", "episodes", "jobs"):
+        if getattr(args, flag) < 1:
+            raise ReproduceError(f"--{flag} must be >= 1, got {getattr(args, flag)}")
+    if args.steps is not None and args.steps < 1:
+        raise ReproduceError(f"--steps must be >= 1, got {args.steps}")
+    work = args.work
+    if work.exists() and not work.is_dir():
+        raise ReproduceError(f"--work {work}: exists and is not a directory")
+    probe = work if work.exists() else next((p for p in work.parents if p.exists()), Path("/"))
+    if not os.access(probe, os.W_OK):
+        raise ReproduceError(f"--work {work}: {probe} is not writable")
+
+
+class Stages:
+    """WORK/stages.json: for each finished stage its wall time, output size and end time."""
+
+    def __init__(self, work: Path) -> None:
+        self.path = work / "stages.json"
+        self.done: dict[str, dict] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    def mark(self, stage: str, seconds: float, output: Path) -> None:
+        self.done[stage] = {"seconds": round(seconds, 1), "bytes": du(output), "output": str(output)}
+        self.done[stage]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.done, indent=1))
+        tmp.replace(self.path)  # never a half-written record
+
+
+def du(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
+
+
+def checkpoint(run: Path) -> Path:
+    return run / "checkpoints" / "last" / "pretrained_model"
+
+
+def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Path]:
+    """The commands of a stage (run in parallel for demos, one after the other otherwise) and its output."""
+    w = args.work
+    demos, dataset = w / "demos", w / "dataset"
+    device = ["--device", args.device] if args.device else []
+    if stage == "demos":
+        return [
+            [
+                _bin("compvla-recorder"),
+                "demos",
+                "--task",
+                task,
+                "--episodes",
+                str(args.demos),
+                "--seed",
+                str(DEMO_SEED),
+                "--out",
+                str(demos),
+                "--cameras",
+                CAMERAS,
+                "--camera-size",
+                CAMERA_SIZE,
+                "--camera-hz",
+                str(CAMERA_HZ),
+            ]  # fmt: skip
+            for task in args.tasks
+        ], demos
+    if stage == "convert":
+        return [[_bin("compvla-recorder"), "convert", str(demos), str(dataset), "--cameras", CAMERAS]], dataset
+    if stage in ("train_compvla", "train_pi0"):
+        run = w / "runs" / stage.removeprefix("train_")
+        cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
+        if stage == "train_pi0":
+            cmd += ["--baseline", "pi0"]
+        if args.steps is not None:
+            cmd += ["--steps", str(args.steps)]
+        if (run / "checkpoints" / "last" / "pretrained_model" / "train_config.json").is_file():
+            cmd.append("--resume")
+        return [cmd + device], run
+    if stage == "eval":
+        out = w / "eval"
+        runs = w / "runs"
+        base = [_bin("compvla"), "eval", "--table", "--policy", f"compvla:{checkpoint(runs / 'compvla')}",
+                "--policy", f"pi0:{checkpoint(runs / 'pi0')}", "--episodes", str(args.episodes), "--seed", "0",
+                "--perturb", *device]  # fmt: skip
+        if set(args.tasks) == set(TASKS):
+            return [[*base, "--out", str(out)]], out
+        # the table of a subset: its tasks' cells, each task's results in a folder of its own
+        return [[*base, "--task", task, "--out", str(out / task)] for task in args.tasks], out
+    raise ReproduceError(f"unknown stage {stage!r}")
+
+
+def check_inputs(stage: str, args: argparse.Namespace) -> None:
+    """What a stage needs from the stages before it, or a clear error naming the stage to run."""
+    w = args.work
+    if stage == "convert" and not any((w / "demos").glob("*.mcap")):
+        raise ReproduceError(f"convert: no demonstrations in {w / 'demos'}: run the demos stage first")
+    if stage.startswith("train_") and not (w / "dataset" / "meta" / "info.json").is_file():
+        raise ReproduceError(f"{stage}: no dataset in {w / 'dataset'}: run the convert stage first")
+    if stage == "eval":
+        for name in ("compvla", "pi0"):
+            if not (checkpoint(w / "runs" / name) / "config.json").is_file():
+                raise ReproduceError(f"eval: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
+
+
+def run_stage(stage: str, args: argparse.Namespace) -> Path:
+    cmds, output = commands(stage, args)
+    if stage == "convert" and output.exists():
+        shutil.rmtree(output)  # a converter interrupted half-way leaves a dataset it cannot append to
+    if stage.startswith("train_") and output.exists() and "--resume" not in cmds[0]:
+        shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
+    parallel = args.jobs if stage == "demos" else 1
+    pending = list(cmds)
+    running: list[tuple[subprocess.Popen, list[str]]] = []
+    while pending or running:
+        while pending and len(running) < parallel:
+            cmd = pending.pop(0)
+            print(f"[{stage}] $ {shlex.join(cmd)}", flush=True)
+            running.append((subprocess.Popen(cmd, cwd=ROOT), cmd))
+        for proc, cmd in list(running):
+            if proc.poll() is not None:
+                running.remove((proc, cmd))
+                if proc.returncode != 0:
+                    for other, _ in running:
+                        other.terminate()
+                    raise ReproduceError(f"{stage}: {shlex.join(cmd[:3])} ... exited with {proc.returncode}")
+        time.sleep(0.2)
+    return output
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = parse_args(argv)
+        stages = Stages(args.work)
+        t_all = time.monotonic()
+        for stage in [s for s in STAGES if s in args.stages]:
+            if stage in stages.done and stage not in args.redo:
+                rec = stages.done[stage]
+                print(f"[{stage}] done already ({rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB): skipped")
+                continue
+            if args.dry_run:
+                for cmd in commands(stage, args)[0]:
+                    print(f"[{stage}] would run: {shlex.join(cmd)}")
+                continue
+            check_inputs(stage, args)
+            t0 = time.monotonic()
+            print(f"[{stage}] starting", flush=True)
+            output = run_stage(stage, args)
+            stages.mark(stage, time.monotonic() - t0, output)
+            rec = stages.done[stage]
+            print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {output}", flush=True)
+        if not args.dry_run:
+            print(f"\n{'stage':14s} {'wall s':>8s} {'MB':>9s}  output")
+            for stage in STAGES:
+                if stage in stages.done:
+                    r = stages.done[stage]
+                    print(f"{stage:14s} {r['seconds']:8.0f} {r['bytes'] / 1e6:9.1f}  {r['output']}")
+            print(f"this run: {time.monotonic() - t_all:.0f} s; results: {args.work / 'eval'}")
+        return 0
+    except ReproduceError as exc:
+        print(f"reproduce: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("reproduce: interrupted; run it again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

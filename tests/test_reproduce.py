@@ -1,0 +1,72 @@
+"""`scripts/reproduce.py` (make reproduce): its stages refuse bad input with a clear message, say
+what they would run, skip what is done and run the real recorder and converter end to end."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from compvla_test_support import ROOT
+
+SCRIPT = str(ROOT / "scripts" / "reproduce.py")
+
+
+def reproduce(*args, timeout=600):
+    return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--tasks", "erase,sweep"], "--tasks: unknown task(s) ['sweep']"),
+        (["--stages", "demos,fly"], "--stages: unknown stage(s) ['fly']"),
+        (["--redo", "nope"], "--redo: unknown stage(s) ['nope']"),
+        (["--demos", "0"], "--demos must be >= 1"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--steps", "-5"], "--steps must be >= 1"),
+    ],
+)
+def test_bad_input_is_refused_naming_it(tmp_path, args, message):
+    r = reproduce("--work", str(tmp_path / "w"), *args)
+    assert r.returncode == 2 and message in r.stderr, r.stderr
+    assert not (tmp_path / "w").exists()
+
+
+def test_a_work_path_that_is_a_file_is_refused(tmp_path):
+    (tmp_path / "w").write_text("x")
+    r = reproduce("--work", str(tmp_path / "w"))
+    assert r.returncode == 2 and "exists and is not a directory" in r.stderr, r.stderr
+
+
+def test_each_stage_needs_the_one_before_it(tmp_path):
+    w = str(tmp_path / "w")
+    for stage, before in (("convert", "demos"), ("train_compvla", "convert"), ("train_pi0", "convert")):
+        r = reproduce("--work", w, "--stages", stage)
+        assert r.returncode == 2 and f"run the {before} stage first" in r.stderr, r.stderr
+    r = reproduce("--work", w, "--stages", "eval")
+    assert r.returncode == 2 and "no compvla checkpoint" in r.stderr and "run train_compvla first" in r.stderr
+
+
+def test_dry_run_names_every_command_with_held_out_seeds(tmp_path):
+    r = reproduce("--work", str(tmp_path / "w"), "--dry-run", "--demos", "7", "--steps", "50")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    demos = [ln for ln in lines if ln.startswith("[demos] would run")]
+    assert len(demos) == 4 and all("--episodes 7 --seed 1000" in ln and "--camera-size 64x64" in ln for ln in demos)
+    assert any("[train_pi0] would run" in ln and "--baseline pi0" in ln and "--steps 50" in ln for ln in lines)
+    (ev,) = [ln for ln in lines if ln.startswith("[eval] would run")]
+    assert "--table" in ev and "--seed 0" in ev and "--perturb" in ev and "--episodes 20" in ev
+    assert not (tmp_path / "w").exists()
+
+
+def test_demos_and_convert_run_and_are_skipped_when_done(tmp_path):
+    w = tmp_path / "w"
+    r = reproduce("--work", str(w), "--tasks", "erase", "--demos", "1", "--stages", "demos,convert")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    stages = json.loads((w / "stages.json").read_text())
+    assert set(stages) == {"demos", "convert"} and all(s["bytes"] > 0 for s in stages.values())
+    info = json.loads((w / "dataset" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 1 and "observation.images.wrist" in info["features"]
+    assert info["features"]["observation.images.wrist"]["shape"][:2] == [64, 64]
+    r = reproduce("--work", str(w), "--tasks", "erase", "--demos", "1", "--stages", "demos,convert")
+    assert r.returncode == 0 and r.stdout.count("done already") == 2, r.stdout
