@@ -140,3 +140,25 @@ def test_cameras_render_at_their_rate(env):
     assert {n: names.count(n) for n in set(names)} == {"front": 10, "side": 10, "wrist": 10}
     f = frames[0]
     assert f.data.shape == (224, 224, 3) and f.data.dtype == np.uint8 and f.data.std() > 5  # not blank
+
+
+def test_cameras_draw_the_arms_collision_geometry_by_default():
+    """The default draws the FR3's collision geometry (what a CPU renderer draws in ~1 ms): no
+    visual mesh (geom group 2) in the scene; `camera_geoms="visual"` draws those instead. The two
+    images differ only where the arm is."""
+    from services.sim.model import SceneOptions
+
+    fast = SimEnv("erase", 0, options=SceneOptions(width=64, height=64))
+    pretty = SimEnv("erase", 0, options=SceneOptions(width=64, height=64, camera_geoms="visual"))
+    a, b = fast.render("front").data, pretty.render("front").data
+
+    def drawn_groups(env):
+        scene = env._renderer.scene
+        return {int(env.model.geom_group[g.objid]) for g in scene.geoms[: scene.ngeom]}
+
+    assert 2 not in drawn_groups(fast) and 3 in drawn_groups(fast)
+    assert 2 in drawn_groups(pretty) and 3 not in drawn_groups(pretty)
+    diff = np.abs(a.astype(int) - b.astype(int)).sum(axis=2) > 30
+    assert 0 < diff.mean() < 0.2, diff.mean()  # the arm's pixels, not the scene's
+    with pytest.raises(ValueError, match="unknown camera_geoms 'wire'"):
+        SimEnv("erase", options=SceneOptions(camera_geoms="wire"))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from services.sim.model import CAMERAS, SceneOptions
+from services.sim.model import CAMERA_GEOMS, CAMERAS, SceneOptions
 from services.sim.robot import SafetyThresholds
 from services.sim.tasks import TASKS
 from shared.logs import add_logging_arguments, setup_logging
@@ -34,6 +34,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", default=",".join(CAMERAS), help="comma list of cameras to publish")
     p.add_argument("--width", type=int, default=224)
     p.add_argument("--height", type=int, default=224)
+    p.add_argument(
+        "--camera-geoms",
+        choices=sorted(CAMERA_GEOMS),
+        default=SceneOptions.camera_geoms,
+        help="what the cameras draw of the arm: its collision geometry (default; ~1 ms a frame on a CPU "
+        "renderer) or its visual meshes (~19 ms)",
+    )
     p.add_argument("--grasp-force", type=float, default=SceneOptions.grasp_force, help="gripper force limit (N)")
     p.add_argument(
         "--max-tcp-force", type=float, default=SafetyThresholds.tcp_force, help="safety stop: external TCP force (N)"
@@ -65,7 +72,9 @@ def main(argv: list[str] | None = None) -> int:
         env = SimEnv(
             args.task,
             args.seed,
-            options=SceneOptions(width=args.width, height=args.height, grasp_force=args.grasp_force),
+            options=SceneOptions(
+                width=args.width, height=args.height, grasp_force=args.grasp_force, camera_geoms=args.camera_geoms
+            ),
             safety=SafetyThresholds(tcp_force=args.max_tcp_force, tcp_torque=args.max_tcp_torque),
             camera_hz=args.camera_hz,
             cameras=cameras,

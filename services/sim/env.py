@@ -11,7 +11,7 @@ import time
 import mujoco
 import numpy as np
 
-from services.sim.model import CAMERAS, READY_Q, SceneOptions, fr3_spec
+from services.sim.model import CAMERA_GEOMS, CAMERAS, READY_Q, SceneOptions, fr3_spec
 from services.sim.robot import RobotInterface, SafetyThresholds
 from services.sim.tasks import TASKS, Task, task_class
 from services.sim.tasks.base import PERCEPTION_POS_M, PERCEPTION_ROT_DEG
@@ -40,6 +40,10 @@ class SimEnv:
         if camera_hz <= 0:
             raise ValueError("camera_hz must be positive")
         self.options = options or SceneOptions()
+        if self.options.camera_geoms not in CAMERA_GEOMS:
+            raise ValueError(
+                f"unknown camera_geoms {self.options.camera_geoms!r}; choose one of {', '.join(CAMERA_GEOMS)}"
+            )
         self.safety = safety or SafetyThresholds()
         self.camera_hz = camera_hz
         self.cameras = tuple(cameras)
@@ -203,7 +207,11 @@ class SimEnv:
             raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.options.height, self.options.width)
-        self._renderer.update_scene(self.data, camera=camera)
+            self._render_option = mujoco.MjvOption()
+            self._render_option.geomgroup[:] = 0
+            for group in CAMERA_GEOMS[self.options.camera_geoms]:
+                self._render_option.geomgroup[group] = 1
+        self._renderer.update_scene(self.data, camera=camera, scene_option=self._render_option)
         img = self._renderer.render()
         return CameraFrame(stamp_ns=self.stamp_ns, name=camera, width=img.shape[1], height=img.shape[0], data=img)
 

@@ -59,10 +59,19 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> list[float]:
     return se3.rot_to_quat(np.column_stack([x, y, z])).tolist()
 
 
+# What the cameras draw of the FR3: its collision geometry (geom group 3, 3.2k faces) or its
+# visual meshes (group 2, 241k faces); groups 0-1 are the table and the task's objects. On a CPU
+# renderer (Mesa llvmpipe) a frame's cost is the arm's faces: ~1 ms collision, ~19 ms visual, at
+# any image size up to 224x224, with hardly a visible difference at a policy's resolution. The
+# recorder and the sim render alike, so a policy sees in deployment what it was trained on.
+CAMERA_GEOMS: dict[str, tuple[int, ...]] = {"collision": (0, 1, 3), "visual": (0, 1, 2)}
+
+
 @dataclass(frozen=True)
 class SceneOptions:
     width: int = 224
     height: int = 224
+    camera_geoms: str = "collision"  # a key of CAMERA_GEOMS
     grasp_force: float = DEFAULT_GRASP_FORCE
     friction_residual: float = FRICTION_RESIDUAL
 
