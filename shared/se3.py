@@ -7,7 +7,9 @@ unit quaternion (w, x, y, z) (4) on the wire (`pose_to_matrix`, `matrix_to_pose`
 Everything is a small closed form on plain floats: at this size generic numpy calls
 (np.cross, np.linalg.*) cost more than the arithmetic, and the controller calls these at 1 kHz.
 The `*_rows` functions are the same maps on nested lists of floats (a matrix as its rows, e.g.
-`T.tolist()`): the controller's law chains them without building an array in between.
+`T.tolist()`), for the per-tick callers that chain them without building an array in between
+(the chunk scheduler, `interpolate_pose`); the control law's compiled forms are in
+`services/controller/gic_compiled.py`.
 """
 
 from __future__ import annotations
@@ -89,15 +91,11 @@ def _rows(x: float, y: float, z: float, a: float, b: float) -> list[list[float]]
     ]
 
 
-def exp_so3_rows(x: float, y: float, z: float) -> list[list[float]]:
-    """Exp of w = (x, y, z) as 3 rows (Rodrigues' formula)."""
-    A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
-    return _rows(x, y, z, A, B)
-
-
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Exp: R^3 -> SO(3), Rodrigues' formula."""
-    return np.array(exp_so3_rows(*_vals(w)[:3]))
+    x, y, z = _vals(w)[:3]
+    A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
+    return np.array(_rows(x, y, z, A, B))
 
 
 def log_so3_rows(R) -> tuple[float, float, float]:
@@ -252,25 +250,22 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 # Ad applied to a twist without forming the 6x6 matrix: at 1 kHz building Ad_T costs more than
 # the action itself, Ad_(R, p) V = (R w, p x R w + R v) for V = (w, v).
-def adjoint_apply_rows(R, p, V) -> list[float]:
-    """Ad_T V for T = (R, p) with R as rows and p, V as float sequences: 6 floats."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
-    px, py, pz = p[0], p[1], p[2]
-    wx, wy, wz, vx, vy, vz = V[0], V[1], V[2], V[3], V[4], V[5]
-    ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
-    return [
-        ax,
-        ay,
-        az,
-        r00 * vx + r01 * vy + r02 * vz + py * az - pz * ay,
-        r10 * vx + r11 * vy + r12 * vz + pz * ax - px * az,
-        r20 * vx + r21 * vy + r22 * vz + px * ay - py * ax,
-    ]
-
-
 def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_T V for T = (R, p): a body twist at T's child frame, expressed in its parent frame."""
-    return np.array(adjoint_apply_rows(_matrix_rows(R), _vals(p), _vals(V)))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (row[:3] for row in _matrix_rows(R)[:3])
+    px, py, pz = _vals(p)[:3]
+    wx, wy, wz, vx, vy, vz = _vals(V)[:6]
+    ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
+    return np.array(
+        [
+            ax,
+            ay,
+            az,
+            r00 * vx + r01 * vy + r02 * vz + py * az - pz * ay,
+            r10 * vx + r11 * vy + r12 * vz + pz * ax - px * az,
+            r20 * vx + r21 * vy + r22 * vz + px * ay - py * ax,
+        ]
+    )
 
 
 def adjoint_inv_apply_rows(R, p, V) -> list[float]:

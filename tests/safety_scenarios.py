@@ -107,6 +107,7 @@ def clamp_stream(
     gains: GICGains | None = None,
     limits_: SafetyLimits | None = None,
     trace: list | None = None,
+    on_tick=None,
 ) -> StreamResult:
     """A hostile policy: every `every_ms` (3 Hz) a chunk whose reference rests at the arm's
     measured pose (re-anchored, as a policy does on what it observes) and whose d sits at its
@@ -116,7 +117,7 @@ def clamp_stream(
 
     The erase scene: the arm is first lifted `rise_m` above its start so that d drives it
     through free space onto the board; the stream runs until the tool has pressed on it for
-    `hold_contact_s` (or `seconds` pass)."""
+    `hold_contact_s` (or `seconds` pass). `on_tick(loop)` is called after each of the stream's ticks."""
     env, loop = make_rig(gains=gains, limits_=limits_)
     L = loop.controller.safety.limits
     seq = 0
@@ -141,6 +142,8 @@ def clamp_stream(
                 reference[:3, 3] += walk_m * (reference[:3, :3] @ _unit(d_p))
             loop.offer_chunk(still_chunk(seq, env.stamp_ns, reference, k, d))
         loop.tick()
+        if on_tick is not None:
+            on_tick(loop)
         st = env.robot
         v = np.linalg.norm(st.tcp_twist()[3:])
         res.peak_speed_mps = max(res.peak_speed_mps, float(v))

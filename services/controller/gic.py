@@ -15,6 +15,9 @@ not provide itself (it compensates gravity only):
 - optionally the feed-forward Lambda dV_d/dt.
 The stretch of the spring, the virtual target's distance from the measured pose, is bounded
 (`error_bound`): a reference walked away from the arm cannot make the spring pull harder.
+
+The functions here are the readable numpy forms; the loop runs their compiled twins of the same
+names in `gic_compiled` (`GICGains.compiled`), which the tests hold to these to 1e-9 Nm.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from scipy.linalg.lapack import dposv
 
 from shared import se3
 from shared.compliance import DAMPING_FORMS, damping_coefficients, spring_energy, stiffness_damping_apply
+
+from . import gic_compiled
 
 
 class ArmState(Protocol):
@@ -51,54 +56,43 @@ class ReferenceLike(Protocol):
     displacement: np.ndarray  # (6,) d = (d_R, d_p) in the TCP frame
 
 
+def displacement_transform(d: np.ndarray) -> np.ndarray:
+    """D = (Exp(d_R), d_p) as a 4x4: the virtual target is X_v = X_d D."""
+    d = np.asarray(d, dtype=float)
+    D = np.eye(4)
+    D[:3, :3] = se3.exp_so3(d[:3])
+    D[:3, 3] = d[3:6]
+    return D
+
+
 def virtual_target(R: np.ndarray, p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """X_v: R_v = R Exp(d_R), p_v = p + R d_p, i.e. X_v = X_d D with D = (Exp(d_R), d_p).
 
     d lives in the reference's TCP frame, hence R d_p for the base-frame offset.
     """
-    rows = [[*r, t] for r, t in zip(np.asarray(R).tolist(), np.asarray(p).tolist(), strict=True)]
-    X_v = np.array(_compose_displacement(rows, np.asarray(d, dtype=float).tolist()))
-    return X_v[:, :3], X_v[:, 3]
+    R, d = np.asarray(R, dtype=float), np.asarray(d, dtype=float)
+    return R @ se3.exp_so3(d[:3]), np.asarray(p, dtype=float) + R @ d[3:6]
 
 
-def _compose_displacement(E: list[list[float]], d: list[float]) -> list[list[float]]:
-    """E D for E as 3 rows of 4 and D = (Exp(d_R), d_p): rows of the product (3 of 4).
+def law_errors(T, V_b, T_d, V_d, d) -> tuple[np.ndarray, np.ndarray]:
+    """Pose error X_e to the virtual target X_v = X_d D and twist error V_e, (6,) each.
 
-    With E = X_d this is the virtual target; the law uses it with E = X^-1 X_d."""
-    (e00, e01, e02, ex), (e10, e11, e12, ey), (e20, e21, e22, ez) = E
-    px, py, pz = d[3], d[4], d[5]
-    t = (ex + e00 * px + e01 * py + e02 * pz, ey + e10 * px + e11 * py + e12 * pz, ez + e20 * px + e21 * py + e22 * pz)
-    if d[0] == 0.0 and d[1] == 0.0 and d[2] == 0.0:
-        return [[e00, e01, e02, t[0]], [e10, e11, e12, t[1]], [e20, e21, e22, t[2]]]
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = se3.exp_so3_rows(d[0], d[1], d[2])
-    return [
-        [e00 * a00 + e01 * a10 + e02 * a20, e00 * a01 + e01 * a11 + e02 * a21, e00 * a02 + e01 * a12 + e02 * a22, t[0]],
-        [e10 * a00 + e11 * a10 + e12 * a20, e10 * a01 + e11 * a11 + e12 * a21, e10 * a02 + e11 * a12 + e12 * a22, t[1]],
-        [e20 * a00 + e21 * a10 + e22 * a20, e20 * a01 + e21 * a11 + e22 * a21, e20 * a02 + e21 * a12 + e22 * a22, t[2]],
-    ]
-
-
-def law_errors(T, V_b, T_d, V_d, d) -> tuple[list[float], list[float]]:
-    """Pose error X_e to the virtual target X_v = X_d D and twist error V_e, 6 floats each.
-
-    T, T_d: current and reference TCP poses as rows (`.tolist()` of the 4x4); V_b, V_d, d:
-    6 floats. Both errors come out of one relative transform E = X^-1 X_d:
-    - X_e = [Log(R_v^T R); R^T (p - p_v)] is minus the decoupled Log of X^-1 X_v = E D
+    T, T_d: current and reference TCP poses (4x4); V_b, V_d, d: 6-vectors. Both errors come out
+    of one relative transform E = X^-1 X_d:
+    - X_e = [Log(R_v^T R); R^T (p - p_v)] is minus the decoupled Log of G = X^-1 X_v = E D
       (Log(R^T) = -Log(R)), see `pose_error`;
     - V_e = V_b - Ad_E V_d, see `twist_error` (relative to the virtual target, through
       Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_E V_d).
     """
-    E = se3.relative_rows(T, T_d)
-    G = _compose_displacement(E, d)  # X^-1 X_v
-    wx, wy, wz = se3.log_so3_rows(G)
-    X_e = [-wx, -wy, -wz, -G[0][3], -G[1][3], -G[2][3]]
-    AdV = se3.adjoint_apply_rows(E, (E[0][3], E[1][3], E[2][3]), V_d)
-    V_e = [V_b[0] - AdV[0], V_b[1] - AdV[1], V_b[2] - AdV[2], V_b[3] - AdV[3], V_b[4] - AdV[4], V_b[5] - AdV[5]]
+    E = se3.inverse(np.asarray(T, dtype=float)) @ np.asarray(T_d, dtype=float)
+    G = E @ displacement_transform(d)
+    X_e = -np.concatenate([se3.log_so3(G[:3, :3]), G[:3, 3]])
+    V_e = np.asarray(V_b, dtype=float) - se3.adjoint_apply(E[:3, :3], E[:3, 3], np.asarray(V_d, dtype=float))
     return X_e, V_e
 
 
-_NO_DISPLACEMENT = [0.0] * 6
-_NO_TWIST = [0.0] * 6
+_NO_DISPLACEMENT = np.zeros(6)
+_NO_TWIST = np.zeros(6)
 
 
 def _norm3(v, i: int = 0) -> float:
@@ -111,7 +105,7 @@ def pose_error(T: np.ndarray, T_v: np.ndarray) -> np.ndarray:
     R is the current TCP rotation, so p_e is expressed in the current TCP frame like the wrench
     that J_b^T maps; it depends only on X_v^-1 X, which makes the law coordinate-free.
     """
-    return np.array(law_errors(T.tolist(), _NO_TWIST, T_v.tolist(), _NO_TWIST, _NO_DISPLACEMENT)[0])
+    return law_errors(T, _NO_TWIST, T_v, _NO_TWIST, _NO_DISPLACEMENT)[0]
 
 
 def virtual_target_twist(V_d: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -131,7 +125,7 @@ def twist_error(V_b: np.ndarray, V_v: np.ndarray, T: np.ndarray, T_v: np.ndarray
     X_v = X_d D, Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_{X^-1 X_d} V_d: the same error comes out of
     twist_error(V_b, V_d, T, T_d), which `law_errors` uses (one adjoint instead of two).
     """
-    return np.array(law_errors(T.tolist(), V_b.tolist(), T_v.tolist(), V_v.tolist(), _NO_DISPLACEMENT)[1])
+    return law_errors(T, V_b, T_v, V_v, _NO_DISPLACEMENT)[1]
 
 
 def task_wrench(k, d, X_e, V_e, c=None) -> np.ndarray:
@@ -141,7 +135,7 @@ def task_wrench(k, d, X_e, V_e, c=None) -> np.ndarray:
     return -np.array(stiffness_damping_apply(k, d, X_e, V_e, c))
 
 
-def bound_error(X_e: list[float], pos_max: float, rot_max: float) -> bool:
+def bound_error(X_e: np.ndarray, pos_max: float, rot_max: float) -> bool:
     """Shrink X_e in place to |X_e,R| <= rot_max, |X_e,p| <= pos_max; True when it did.
 
     |X_e,p| = |p - p_v| is the virtual target's distance from the measured TCP, so this bounds
@@ -158,12 +152,31 @@ def bound_error(X_e: list[float], pos_max: float, rot_max: float) -> bool:
 
 
 def spring_potential(T, T_d, k, d, error_bound: tuple[float, float] | None = None) -> float:
-    """The spring's potential 1/2 X_e^T K X_e (J) at pose T (rows) for the reference T_d (rows),
-    k and d (6 floats each), with the law's bound on X_e: what the energy tank meters."""
+    """The spring's potential 1/2 X_e^T K X_e (J) at pose T (4x4) for the reference T_d (4x4),
+    k and d (6-vectors), with the law's bound on X_e: what the energy tank meters."""
     X_e, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, d)
     if error_bound is not None:
         bound_error(X_e, *error_bound)
     return spring_energy(k, d, X_e)
+
+
+def law_params(error_bound=None, force_bound=None, gains: GICGains | None = None, dt: float = 1e-3) -> np.ndarray:
+    """The constant `params` vector of the compiled law (`gic_compiled.P_*`)."""
+    g = gains or GICGains()
+    p = np.zeros(gic_compiled.N_PARAMS)
+    if error_bound is not None:
+        p[gic_compiled.P_HAS_ERROR_BOUND] = 1.0
+        p[gic_compiled.P_POS_MAX], p[gic_compiled.P_ROT_MAX] = error_bound
+    if force_bound is not None:
+        p[gic_compiled.P_HAS_FORCE_BOUND] = 1.0
+        p[gic_compiled.P_MOMENT_MAX], p[gic_compiled.P_FORCE_MAX] = force_bound
+    p[gic_compiled.P_CRITICAL] = 1.0 if g.damping == "critical" else 0.0
+    p[gic_compiled.P_XI] = g.xi
+    p[gic_compiled.P_SINGULAR_DAMPING] = g.singular_damping
+    p[gic_compiled.P_POSTURE_K] = g.posture_stiffness
+    p[gic_compiled.P_POSTURE_D] = g.posture_damping
+    p[gic_compiled.P_TWIST_FILTER_A] = dt / (g.twist_filter_s + dt) if g.twist_filter_s > 0.0 else -1.0
+    return p
 
 
 def operational_inertia(J: np.ndarray, Minv: np.ndarray, damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
@@ -172,6 +185,7 @@ def operational_inertia(J: np.ndarray, Minv: np.ndarray, damping: float = 1e-3) 
     Lambda^-1 gets `damping` on its diagonal to stay invertible at singularities; it is symmetric
     positive definite, so LAPACK's Cholesky solve (dposv) inverts it at a fifth of
     np.linalg.inv's call overhead at 6x6, with a least-squares fallback when exactly singular.
+    (`gic_compiled.operational_inertia` writes the Cholesky solve out.)
     """
     JMinv = J @ Minv
     Lambda_inv = JMinv @ J.T
@@ -222,6 +236,8 @@ class GICGains:
     # per step and jumps at its knots; a critically damped law (c ~ 2 sqrt(10 kg k)) would turn
     # each jump into a torque step beyond the FCI's 1 Nm/ms.
     twist_filter_s: float = 0.01
+    # Run the compiled law (`gic_compiled`); False runs the numpy forms here, the oracle it is tested against.
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if self.damping not in DAMPING_FORMS:
@@ -298,6 +314,8 @@ class GICController:
     damping's inertia come from the arm state (`ArmState.coriolis`, `J`, `Minv`).
     `error_bound` (m, rad): the largest spring stretch |X_e| (None: unbounded).
     `force_bound` (Nm, N): what the spring may exert while d presses, see `_press_within_bound`.
+    `gains.compiled` (default) runs `gic_compiled.gic_tick`; otherwise the numpy forms below.
+    The Coriolis torque and the feed-forward are added in Python either way: one vector sum each.
     """
 
     def __init__(
@@ -312,9 +330,12 @@ class GICController:
         self.posture = None if self.gains.posture is None else np.array(self.gains.posture, dtype=float)
         self._V_d_prev: np.ndarray | None = None
         self._A_d = np.zeros(6)  # low-passed dV_d/dt (feed-forward)
-        self._V_f: list[float] | None = None  # low-passed V_d (the damper's reference twist)
+        self._V_f: np.ndarray | None = None  # low-passed V_d (the damper's reference twist), oracle
+        self._filter = np.zeros(7)  # the compiled law's: [started, V_f]
+        self._dt = 1e-3
+        self._params = law_params(error_bound, force_bound, self.gains, self._dt)
 
-    def _press_within_bound(self, T, T_d, k, d, X_e) -> tuple[list[float], bool]:
+    def _press_within_bound(self, T, T_d, k, d, X_e) -> tuple[np.ndarray, bool]:
         """X_e with d shortened (per space, along its own direction) so that the spring's moment and
         force |K X_e| stay within `force_bound`, or within what the reference alone already asks
         (d = 0) where that is more; (X_e, whether it shortened d).
@@ -324,14 +345,14 @@ class GICController:
         sliding tool. d exists to press: it adds force only up to the bound. Position control
         (d = 0) is untouched. The compliance frames stay those of the predicted d."""
         Kx = stiffness_damping_apply(k, d, X_e, _NO_TWIST, _NO_TWIST)
-        out, hit = X_e, False
+        out, hit = np.array(X_e, dtype=float), False
         for i, bound in ((0, self.force_bound[0]), (3, self.force_bound[1])):
             if _norm3(Kx, i) <= bound or (d[i] == 0.0 and d[i + 1] == 0.0 and d[i + 2] == 0.0):
                 continue
 
-            def spring(s: float, i=i) -> tuple[list[float], float]:
-                ds = list(d)
-                ds[i], ds[i + 1], ds[i + 2] = s * d[i], s * d[i + 1], s * d[i + 2]
+            def spring(s: float, i=i) -> tuple[np.ndarray, float]:
+                ds = np.array(d, dtype=float)
+                ds[i : i + 3] = s * ds[i : i + 3]
                 X, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, ds)
                 if self.error_bound is not None:
                     bound_error(X, *self.error_bound)
@@ -348,7 +369,7 @@ class GICController:
                     lo, X_lo = mid, X_mid
                 else:
                     hi = mid
-            out = [*X_lo[:3], *out[3:]] if i == 0 else [*out[:3], *X_lo[3:]]
+            out[i : i + 3] = X_lo[i : i + 3]
             hit = True
         return out, hit
 
@@ -363,8 +384,8 @@ class GICController:
             n = math.sqrt(F[i] ** 2 + F[i + 1] ** 2 + F[i + 2] ** 2)
             if n <= bound or (d[i] == 0.0 and d[i + 1] == 0.0 and d[i + 2] == 0.0):
                 continue
-            d0 = list(d)
-            d0[i] = d0[i + 1] = d0[i + 2] = 0.0
+            d0 = np.array(d, dtype=float)
+            d0[i : i + 3] = 0.0
             X0, _ = law_errors(T, _NO_TWIST, T_d, _NO_TWIST, d0)
             if self.error_bound is not None:
                 bound_error(X0, *self.error_bound)
@@ -378,55 +399,101 @@ class GICController:
     def compute_torque(
         self, state: ArmState, reference: ReferenceLike, dt: float = 1e-3
     ) -> tuple[np.ndarray, np.ndarray, GICDiagnostics]:
-        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics); `dt` the tick (feed-forward only).
-
-        The errors and the wrench are computed on Python floats (`law_errors`, `task_wrench`):
-        at 3x3 and 6-vectors a numpy call costs more than its arithmetic, and this runs at 1 kHz.
-        """
+        """(tau (7,), wrench F (6,) in the TCP frame, diagnostics); `dt` the tick (twist filter, feed-forward)."""
+        if self.posture is None:
+            self.posture = np.array(state.q, dtype=float)
+        if self.gains.compiled:
+            tau, F, diag = self._compiled(state, reference, dt)
+        else:
+            tau, F, diag = self._oracle(state, reference, dt)
         g = self.gains
-        T_d = reference.pose
-        k = reference.stiffness.tolist()
-        d = reference.displacement.tolist()
-        V_d = reference.twist.tolist()
-        if g.twist_filter_s > 0.0:
-            if self._V_f is None:
-                self._V_f = V_d
-            else:
-                a = dt / (g.twist_filter_s + dt)
-                self._V_f = V_d = [x + a * (v - x) for x, v in zip(self._V_f, V_d, strict=True)]
-        T_rows, T_d_rows = state.T.tolist(), T_d.tolist()
-        X_e, V_e = law_errors(T_rows, state.V.tolist(), T_d_rows, V_d, d)
-        bounded = self.error_bound is not None and bound_error(X_e, *self.error_bound)
-        pressed = False
-        if self.force_bound is not None:
-            X_e, pressed = self._press_within_bound(T_rows, T_d_rows, k, d, X_e)
-        inertia = operational_inertia(state.J, state.Minv, g.singular_damping)
-        Lambda = inertia[1]
-        c = damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi)
-        F = task_wrench(k, d, X_e, V_e, c)
-        if self.force_bound is not None:
-            pressed = self._wrench_within_bound(T_rows, T_d_rows, k, d, V_e, c, F) or pressed
-        # Power the damper dissipates: V_e^T C V_e, with C applied in the compliance frames.
-        CV = stiffness_damping_apply(_NO_TWIST, d, _NO_TWIST, V_e, c)
-        dissipation = sum(a * b for a, b in zip(CV, V_e, strict=True))
-        tau_dyn = None
         if g.feedforward:
             V_d = reference.twist
             if self._V_d_prev is not None and dt > 0.0:
                 a = dt / (g.feedforward_tau_s + dt)
                 self._A_d += a * ((V_d - self._V_d_prev) / dt - self._A_d)
             self._V_d_prev = np.array(V_d, dtype=float)
-            F = F + Lambda @ self._A_d
-        tau_task = state.J.T @ F
+            F = F + diag.Lambda @ self._A_d
+            diag.tau_task = state.J.T @ F
+            tau = diag.tau_task + diag.tau_null
         if g.coriolis and getattr(state, "coriolis", None) is not None:
-            tau_dyn = state.coriolis
-        if self.posture is None:
-            self.posture = np.array(state.q, dtype=float)
+            diag.tau_dyn = state.coriolis
+            tau = tau + diag.tau_dyn
+        return tau, F, diag
+
+    def _compiled(self, state: ArmState, reference: ReferenceLike, dt: float):
+        if dt != self._dt:  # the twist filter's coefficient depends on the tick
+            self._dt = dt
+            self._params = law_params(self.error_bound, self.force_bound, self.gains, dt)
+        out = np.empty(gic_compiled.OUT_SIZE)  # fresh per tick: the outputs below are views of it
+        d = reference.displacement
+        dissipation, bounded, pressed = gic_compiled.gic_tick(
+            state.T,
+            state.V,
+            reference.pose,
+            reference.twist,
+            reference.stiffness,
+            d,
+            state.J,
+            state.Minv,
+            state.q,
+            state.dq,
+            self.posture,
+            self._params,
+            self._filter,
+            out,
+        )
+        o = gic_compiled
+        F = out[o.O_F : o.O_F + 6]
+        diag = GICDiagnostics(
+            out[o.O_X_E : o.O_X_E + 6],
+            out[o.O_V_E : o.O_V_E + 6],
+            reference.pose,
+            d,
+            out[o.O_TAU_TASK : o.O_TAU_TASK + 7],
+            out[o.O_TAU_NULL : o.O_TAU_NULL + 7],
+            None,
+            out[o.O_C : o.O_C + 6],
+            dissipation,
+            bounded,
+            pressed,
+            out[o.O_LAMBDA : o.O_LAMBDA + 36].reshape(6, 6),
+        )
+        return out[o.O_TAU : o.O_TAU + 7], F, diag
+
+    def _oracle(self, state: ArmState, reference: ReferenceLike, dt: float):
+        """The law in its numpy forms, the paper's symbols one to one."""
+        g = self.gains
+        T_d = reference.pose
+        k = reference.stiffness
+        d = reference.displacement
+        V_d = reference.twist
+        if g.twist_filter_s > 0.0:
+            if self._V_f is None:
+                self._V_f = np.array(V_d, dtype=float)
+            else:
+                a = dt / (g.twist_filter_s + dt)
+                self._V_f = V_d = self._V_f + a * (V_d - self._V_f)
+        X_e, V_e = law_errors(state.T, state.V, T_d, V_d, d)
+        bounded = self.error_bound is not None and bound_error(X_e, *self.error_bound)
+        pressed = False
+        if self.force_bound is not None:
+            X_e, pressed = self._press_within_bound(state.T, T_d, k, d, X_e)
+        inertia = operational_inertia(state.J, state.Minv, g.singular_damping)
+        Lambda = inertia[1]
+        c = np.array(damping_coefficients(k, d, Lambda if g.damping == "critical" else None, g.xi))
+        F = task_wrench(k, d, X_e, V_e, c)
+        if self.force_bound is not None:
+            pressed = self._wrench_within_bound(state.T, T_d, k, d, V_e, c, F) or pressed
+        # Power the damper dissipates: V_e^T C V_e, with C applied in the compliance frames.
+        CV = stiffness_damping_apply(_NO_TWIST, d, _NO_TWIST, V_e, c)
+        dissipation = float(np.dot(CV, V_e))
+        tau_task = state.J.T @ F
         tau0 = g.posture_stiffness * (self.posture - state.q) - g.posture_damping * state.dq
         tau_null = nullspace_torque(state.J, state.Minv, tau0, inertia=inertia)
-        tau = tau_task + tau_null if tau_dyn is None else tau_task + tau_null + tau_dyn
+        tau = tau_task + tau_null
         return (
             tau,
             F,
-            GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, tau_dyn, c, dissipation, bounded, pressed, Lambda),
+            GICDiagnostics(X_e, V_e, T_d, d, tau_task, tau_null, None, c, dissipation, bounded, pressed, Lambda),
         )

@@ -47,7 +47,8 @@ from shared import se3
 from shared.fr3 import DQ_MAX, Q_MAX_DATASHEET, Q_MIN_DATASHEET, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
 
-from .gic import spring_potential
+from .gic import law_params
+from .gic_compiled import spring_potential
 from .scheduler import Reference
 
 
@@ -247,6 +248,7 @@ class SafetyLayer:
         self._k_out: list[float] | None = None  # (k, d) the law got last tick (after the tank)
         self._d_out: list[float] | None = None
         self._error_bound = (L.target_pos_max, L.target_rot_max)
+        self._law_params = law_params(self._error_bound)  # the compiled spring_potential's bound
         self.energy_j = min(L.tank_initial_j, L.tank_max_j)  # the tank's level
         self.energy_drawn_j = 0.0  # what (k, d) changes put into the spring since the start (J)
 
@@ -420,9 +422,10 @@ class SafetyLayer:
         self._k_out, self._d_out = k, d
         if k0 is None or (k == k0 and d == d0):
             return ref
-        Tr, Pr, bound = T.tolist(), ref.pose.tolist(), self._error_bound
-        V0 = spring_potential(Tr, Pr, k0, d0, bound)
-        dV = spring_potential(Tr, Pr, k, d, bound) - V0
+        P, params = ref.pose, self._law_params
+        ka, da, k0a, d0a = ref.stiffness, ref.displacement, np.array(k0), np.array(d0)
+        V0 = spring_potential(T, P, k0a, d0a, params)
+        dV = spring_potential(T, P, ka, da, params) - V0
         if not L.energy_tank or dV <= self.energy_j:
             if dV > 0.0:
                 self.energy_drawn_j += dV
@@ -434,9 +437,7 @@ class SafetyLayer:
         lo, hi, dV_lo = 0.0, 1.0, 0.0
         for _ in range(10):
             s = 0.5 * (lo + hi)
-            ks = [a + s * (b - a) for a, b in zip(k0, k, strict=True)]
-            ds = [a + s * (b - a) for a, b in zip(d0, d, strict=True)]
-            dV_s = spring_potential(Tr, Pr, ks, ds, bound) - V0
+            dV_s = spring_potential(T, P, k0a + s * (ka - k0a), d0a + s * (da - d0a), params) - V0
             if dV_s <= self.energy_j:
                 lo, dV_lo = s, dV_s
             else:

@@ -1,0 +1,485 @@
+"""The GIC law of `gic.py`, compiled with numba: what the 1 kHz loop runs.
+
+Each function here has the name of its readable form in `gic.py`, `shared.compliance` or
+`shared.se3` and computes the same map on float64 arrays (6-vectors rotation first, TCP frame);
+the numpy forms are the oracle the tests hold these to (1e-9 Nm on recorded episodes). At 3x3
+and 6-vectors an interpreted call costs more than its arithmetic, so the tick is one call into
+`gic_tick`, which writes every output into one buffer.
+
+The entry points carry explicit signatures (any array layout): they are compiled, or loaded
+from numba's on-disk cache, when this module is imported, never at a service's first tick.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+
+import numba
+import numpy as np
+
+
+def cache_dir(package_dir: str, env=os.environ) -> str | None:
+    """Where numba should cache the compiled law: None for its default (a __pycache__ beside this
+    file), else a directory this user can write.
+
+    numba itself falls back to a user-wide directory when the package is read-only (an installed
+    wheel, another user's checkout), and raises at import when that is not writable either (a
+    service user without a home). NUMBA_CACHE_DIR, when set, is left to numba."""
+    if env.get("NUMBA_CACHE_DIR"):
+        return None
+    in_tree = os.path.join(package_dir, "__pycache__")
+    if _writable(in_tree if os.path.isdir(in_tree) else package_dir):
+        return None
+    user = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    for path in (
+        os.path.join(user, "compvla", "numba"),
+        os.path.join(tempfile.gettempdir(), f"compvla-numba-{os.getuid()}"),
+    ):
+        try:
+            os.makedirs(path, exist_ok=True)
+        except OSError:
+            continue
+        if _writable(path):
+            return path
+    return None
+
+
+def _writable(path: str) -> bool:
+    try:
+        with tempfile.TemporaryFile(dir=path):
+            return True
+    except OSError:
+        return False
+
+
+_dir = cache_dir(os.path.dirname(os.path.abspath(__file__)))
+if _dir is not None:
+    numba.config.CACHE_DIR = _dir  # read when the decorators below set up their caches
+
+_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+
+# Below this angle the closed forms lose precision and Taylor series take over (as in shared.se3).
+_SMALL_ANGLE = 1e-6
+_NEAR_PI = 1e-3
+DIRECTION_EPS = 1e-9  # shared.compliance.DIRECTION_EPS
+
+# Layout of `gic_tick`'s output buffer: the offsets of tau (7), F (6), X_e (6), V_e (6), c (6),
+# tau_task (7), tau_null (7) and Lambda (36, row-major).
+O_TAU, O_F, O_X_E, O_V_E, O_C, O_TAU_TASK, O_TAU_NULL, O_LAMBDA, OUT_SIZE = 0, 7, 13, 19, 25, 31, 38, 45, 81
+# `params`, fixed per controller: error bound, force bound, damping form and the posture gains.
+(P_HAS_ERROR_BOUND, P_POS_MAX, P_ROT_MAX, P_HAS_FORCE_BOUND, P_MOMENT_MAX, P_FORCE_MAX, P_CRITICAL, P_XI) = range(8)
+(P_SINGULAR_DAMPING, P_POSTURE_K, P_POSTURE_D, P_TWIST_FILTER_A) = range(8, 12)
+N_PARAMS = 12
+
+
+@_jit
+def exp_so3(x, y, z, R):
+    """R = Exp(w) for w = (x, y, z), Rodrigues' formula (`se3.exp_so3`), into the 3x3 R."""
+    theta = math.sqrt(x * x + y * y + z * z)
+    if theta < _SMALL_ANGLE:
+        t2 = theta * theta
+        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    bx, by, bz = b * x, b * y, b * z
+    bxy, bxz, byz = bx * y, bx * z, by * z
+    ax, ay, az = a * x, a * y, a * z
+    R[0, 0], R[0, 1], R[0, 2] = 1.0 - by * y - bz * z, bxy - az, bxz + ay
+    R[1, 0], R[1, 1], R[1, 2] = bxy + az, 1.0 - bx * x - bz * z, byz - ax
+    R[2, 0], R[2, 1], R[2, 2] = bxz - ay, byz + ax, 1.0 - bx * x - by * y
+
+
+@_jit
+def log_so3(G):
+    """Log of the rotation in G's top-left 3x3 as three floats (`se3.log_so3`)."""
+    r00, r01, r02 = G[0, 0], G[0, 1], G[0, 2]
+    r10, r11, r12 = G[1, 0], G[1, 1], G[1, 2]
+    r20, r21, r22 = G[2, 0], G[2, 1], G[2, 2]
+    cos_theta = min(1.0, max(-1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
+    sx, sy, sz = r21 - r12, r02 - r20, r10 - r01
+    sin_theta = 0.5 * math.sqrt(sx * sx + sy * sy + sz * sz)
+    theta = math.atan2(sin_theta, cos_theta)
+    if theta < _SMALL_ANGLE:
+        f = 0.5 * (1.0 + theta * theta / 6.0)
+        return f * sx, f * sy, f * sz
+    if math.pi - theta > _NEAR_PI:
+        f = 0.5 * theta / sin_theta
+        return f * sx, f * sy, f * sz
+    # Near pi: the axis from R + R^T = 2 cos(t) I + 2 (1 - cos(t)) n n^T, its sign from the skew part.
+    den = 2.0 * (1.0 - cos_theta)
+    B = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            B[i, j] = (G[i, j] + G[j, i] - (2.0 * cos_theta if i == j else 0.0)) / den
+    i = 0
+    for j in (1, 2):
+        if B[j, j] > B[i, i]:
+            i = j
+    s = math.sqrt(max(B[i, i], 1e-300))
+    n0, n1, n2 = B[0, i] / s, B[1, i] / s, B[2, i] / s
+    if n0 * sx + n1 * sy + n2 * sz < 0.0:
+        n0, n1, n2 = -n0, -n1, -n2
+    return theta * n0, theta * n1, theta * n2
+
+
+@_jit
+def compliance_frame(x, y, z, R):
+    """R~ whose first axis is along (x, y, z), the shortest rotation from the TCP axes
+    (`shared.compliance.compliance_frame`), into the 3x3 R."""
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < DIRECTION_EPS:
+        R[:] = 0.0
+        R[0, 0] = R[1, 1] = R[2, 2] = 1.0
+        return
+    x, y, z = x / n, y / n, z / n
+    s2 = y * y + z * z
+    if x < 0.0 and s2 < 1e-24:
+        R[:] = 0.0
+        R[0, 0], R[1, 1], R[2, 2] = -1.0, -1.0, 1.0
+        return
+    f = 1.0 / (1.0 + x) if x > 0.0 else (1.0 - x) / s2
+    R[0, 0], R[0, 1], R[0, 2] = x, -y, -z
+    R[1, 0], R[1, 1], R[1, 2] = y, 1.0 - y * y * f, -y * z * f
+    R[2, 0], R[2, 1], R[2, 2] = z, -y * z * f, 1.0 - z * z * f
+
+
+@_jit
+def stiffness_damping_apply(k, d, x, v, c, out):
+    """out = K x + C v for the K, C of (k, d) in the compliance frames, c the damping coefficients
+    (`shared.compliance.stiffness_damping_apply`)."""
+    R = np.empty((3, 3))
+    for i in (0, 3):
+        compliance_frame(d[i], d[i + 1], d[i + 2], R)
+        x0, x1, x2, v0, v1, v2 = x[i], x[i + 1], x[i + 2], v[i], v[i + 1], v[i + 2]
+        f0 = k[i] * (R[0, 0] * x0 + R[1, 0] * x1 + R[2, 0] * x2) + c[i] * (R[0, 0] * v0 + R[1, 0] * v1 + R[2, 0] * v2)
+        f1 = k[i + 1] * (R[0, 1] * x0 + R[1, 1] * x1 + R[2, 1] * x2) + c[i + 1] * (
+            R[0, 1] * v0 + R[1, 1] * v1 + R[2, 1] * v2
+        )
+        f2 = k[i + 2] * (R[0, 2] * x0 + R[1, 2] * x1 + R[2, 2] * x2) + c[i + 2] * (
+            R[0, 2] * v0 + R[1, 2] * v1 + R[2, 2] * v2
+        )
+        out[i] = R[0, 0] * f0 + R[0, 1] * f1 + R[0, 2] * f2
+        out[i + 1] = R[1, 0] * f0 + R[1, 1] * f1 + R[1, 2] * f2
+        out[i + 2] = R[2, 0] * f0 + R[2, 1] * f1 + R[2, 2] * f2
+
+
+@_jit
+def law_errors(T, V_b, T_d, V_d, d, X_e, V_e):
+    """X_e and V_e (`gic.law_errors`) into the 6-vectors X_e, V_e: from E = X^-1 X_d,
+    X_e = -[Log(R_G); p_G] for G = E D = X^-1 X_v and V_e = V_b - Ad_E V_d."""
+    E = np.empty((3, 4))
+    dx, dy, dz = T_d[0, 3] - T[0, 3], T_d[1, 3] - T[1, 3], T_d[2, 3] - T[2, 3]
+    for i in range(3):
+        for j in range(3):
+            E[i, j] = T[0, i] * T_d[0, j] + T[1, i] * T_d[1, j] + T[2, i] * T_d[2, j]
+        E[i, 3] = T[0, i] * dx + T[1, i] * dy + T[2, i] * dz
+    # G = E D with D = (Exp(d_R), d_p).
+    G = np.empty((3, 4))
+    px, py, pz = d[3], d[4], d[5]
+    for i in range(3):
+        G[i, 3] = E[i, 3] + E[i, 0] * px + E[i, 1] * py + E[i, 2] * pz
+    if d[0] == 0.0 and d[1] == 0.0 and d[2] == 0.0:
+        G[:, :3] = E[:, :3]
+    else:
+        A = np.empty((3, 3))
+        exp_so3(d[0], d[1], d[2], A)
+        for i in range(3):
+            for j in range(3):
+                G[i, j] = E[i, 0] * A[0, j] + E[i, 1] * A[1, j] + E[i, 2] * A[2, j]
+    wx, wy, wz = log_so3(G)
+    X_e[0], X_e[1], X_e[2] = -wx, -wy, -wz
+    X_e[3], X_e[4], X_e[5] = -G[0, 3], -G[1, 3], -G[2, 3]
+    # Ad_E V_d = (R_E w, p_E x R_E w + R_E v).
+    w0, w1, w2 = V_d[0], V_d[1], V_d[2]
+    ax = E[0, 0] * w0 + E[0, 1] * w1 + E[0, 2] * w2
+    ay = E[1, 0] * w0 + E[1, 1] * w1 + E[1, 2] * w2
+    az = E[2, 0] * w0 + E[2, 1] * w1 + E[2, 2] * w2
+    ex, ey, ez = E[0, 3], E[1, 3], E[2, 3]
+    v0, v1, v2 = V_d[3], V_d[4], V_d[5]
+    V_e[0] = V_b[0] - ax
+    V_e[1] = V_b[1] - ay
+    V_e[2] = V_b[2] - az
+    V_e[3] = V_b[3] - (E[0, 0] * v0 + E[0, 1] * v1 + E[0, 2] * v2 + ey * az - ez * ay)
+    V_e[4] = V_b[4] - (E[1, 0] * v0 + E[1, 1] * v1 + E[1, 2] * v2 + ez * ax - ex * az)
+    V_e[5] = V_b[5] - (E[2, 0] * v0 + E[2, 1] * v1 + E[2, 2] * v2 + ex * ay - ey * ax)
+
+
+@_jit
+def bound_error(X_e, pos_max, rot_max):
+    """Shrink X_e in place to |X_e,R| <= rot_max, |X_e,p| <= pos_max; True when it did (`gic.bound_error`)."""
+    hit = False
+    for i in (0, 3):
+        bound = rot_max if i == 0 else pos_max
+        x, y, z = X_e[i], X_e[i + 1], X_e[i + 2]
+        n = math.sqrt(x * x + y * y + z * z)
+        if n > bound:
+            f = bound / n
+            X_e[i], X_e[i + 1], X_e[i + 2] = x * f, y * f, z * f
+            hit = True
+    return hit
+
+
+@_jit
+def _norm3(v, i):
+    return math.sqrt(v[i] * v[i] + v[i + 1] * v[i + 1] + v[i + 2] * v[i + 2])
+
+
+@_jit
+def _is_zero3(v, i):
+    return v[i] == 0.0 and v[i + 1] == 0.0 and v[i + 2] == 0.0
+
+
+@_jit
+def _pose_error_bounded(T, T_d, d, params, X):
+    """X_e for the reference T_d displaced by d, at rest, with the law's error bound."""
+    zero = np.zeros(6)
+    law_errors(T, zero, T_d, zero, d, X, np.empty(6))
+    if params[P_HAS_ERROR_BOUND] != 0.0:
+        bound_error(X, params[P_POS_MAX], params[P_ROT_MAX])
+
+
+@_jit
+def press_within_bound(T, T_d, k, d, X_e, params):
+    """X_e (in place) with d shortened per space along its own direction so that |K X_e| stays
+    within the force bound or what d = 0 asks; True when it shortened d (`_press_within_bound`)."""
+    zero = np.zeros(6)
+    Kx = np.empty(6)
+    stiffness_damping_apply(k, d, X_e, zero, zero, Kx)
+    hit = False
+    ds = np.empty(6)
+    X = np.empty(6)
+    KX = np.empty(6)
+    X_lo = np.empty(6)
+    for i in (0, 3):
+        bound = params[P_MOMENT_MAX] if i == 0 else params[P_FORCE_MAX]
+        if _norm3(Kx, i) <= bound or _is_zero3(d, i):
+            continue
+        # |K X_e(s)| grows with s from f0: bisect for the largest s within the limit.
+        ds[:] = d
+        ds[i] = ds[i + 1] = ds[i + 2] = 0.0
+        _pose_error_bounded(T, T_d, ds, params, X_lo)
+        stiffness_damping_apply(k, d, X_lo, zero, zero, KX)
+        limit = max(bound, _norm3(KX, i))
+        lo, hi = 0.0, 1.0
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            ds[i], ds[i + 1], ds[i + 2] = mid * d[i], mid * d[i + 1], mid * d[i + 2]
+            _pose_error_bounded(T, T_d, ds, params, X)
+            stiffness_damping_apply(k, d, X, zero, zero, KX)
+            if _norm3(KX, i) <= limit:
+                lo = mid
+                X_lo[:] = X
+            else:
+                hi = mid
+        X_e[i], X_e[i + 1], X_e[i + 2] = X_lo[i], X_lo[i + 1], X_lo[i + 2]
+        hit = True
+    return hit
+
+
+@_jit
+def wrench_within_bound(T, T_d, k, d, V_e, c, F, params):
+    """Scale F's moment and force in place to the force bound, or to what the law gives with d = 0
+    where that is more, while d presses; True when it did (`_wrench_within_bound`)."""
+    hit = False
+    d0 = np.empty(6)
+    X0 = np.empty(6)
+    F0 = np.empty(6)
+    for i in (0, 3):
+        bound = params[P_MOMENT_MAX] if i == 0 else params[P_FORCE_MAX]
+        n = math.sqrt(F[i] ** 2 + F[i + 1] ** 2 + F[i + 2] ** 2)
+        if n <= bound or _is_zero3(d, i):
+            continue
+        d0[:] = d
+        d0[i] = d0[i + 1] = d0[i + 2] = 0.0
+        _pose_error_bounded(T, T_d, d0, params, X0)
+        stiffness_damping_apply(k, d, X0, V_e, c, F0)  # the same gains, no displacement
+        limit = max(bound, _norm3(F0, i))
+        if n > limit:
+            f = limit / n
+            F[i] *= f
+            F[i + 1] *= f
+            F[i + 2] *= f
+            hit = True
+    return hit
+
+
+@_jit
+def damping_coefficients(k, d, Lambda, critical, xi, c):
+    """c (6) in the compliance frames: 2 xi sqrt(k_i a_i^T Lambda a_i) ("critical") or 2 sqrt(k_i)
+    ("unit-mass") (`shared.compliance.damping_coefficients`)."""
+    if not critical:
+        for i in range(6):
+            c[i] = 2.0 * math.sqrt(k[i])
+        return
+    R = np.empty((3, 3))
+    for i in (0, 3):
+        compliance_frame(d[i], d[i + 1], d[i + 2], R)
+        for j in range(3):
+            a0, a1, a2 = R[0, j], R[1, j], R[2, j]
+            m = (
+                a0 * (Lambda[i, i] * a0 + Lambda[i, i + 1] * a1 + Lambda[i, i + 2] * a2)
+                + a1 * (Lambda[i + 1, i] * a0 + Lambda[i + 1, i + 1] * a1 + Lambda[i + 1, i + 2] * a2)
+                + a2 * (Lambda[i + 2, i] * a0 + Lambda[i + 2, i + 1] * a1 + Lambda[i + 2, i + 2] * a2)
+            )
+            c[i + j] = 2.0 * xi * math.sqrt(k[i + j] * max(m, 0.0))
+
+
+@_jit
+def operational_inertia(J, Minv, damping, JMinv, Lambda):
+    """JMinv = J M^-1 and Lambda = (J M^-1 J^T + damping I)^-1 (`gic.operational_inertia`):
+    a Cholesky solve, the pseudo-inverse where Lambda^-1 is not positive definite."""
+    for i in range(6):
+        for j in range(7):
+            s = 0.0
+            for m in range(7):
+                s += J[i, m] * Minv[m, j]
+            JMinv[i, j] = s
+    A = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            s = 0.0
+            for m in range(7):
+                s += JMinv[i, m] * J[j, m]
+            A[i, j] = s
+        A[i, i] += damping
+    # A = L L^T, then L Y = I and L^T Lambda = Y.
+    L = np.zeros((6, 6))
+    for j in range(6):
+        s = A[j, j]
+        for m in range(j):
+            s -= L[j, m] * L[j, m]
+        if not s > 0.0:
+            Lambda[:] = np.linalg.pinv(A)
+            return
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for m in range(j):
+                s -= L[i, m] * L[j, m]
+            L[i, j] = s / L[j, j]
+    Y = np.zeros((6, 6))
+    for col in range(6):
+        for i in range(col, 6):
+            s = 1.0 if i == col else 0.0
+            for m in range(col, i):
+                s -= L[i, m] * Y[m, col]
+            Y[i, col] = s / L[i, i]
+        for i in range(5, -1, -1):
+            s = Y[i, col]
+            for m in range(i + 1, 6):
+                s -= L[m, i] * Lambda[m, col]
+            Lambda[i, col] = s / L[i, i]
+
+
+@_jit
+def nullspace_torque(J, JMinv, Lambda, tau0, out):
+    """out = tau0 - J^T Lambda (J M^-1 tau0): the dynamically consistent posture torque (`gic.nullspace_torque`)."""
+    a = np.empty(6)
+    for i in range(6):
+        s = 0.0
+        for m in range(7):
+            s += JMinv[i, m] * tau0[m]
+        a[i] = s
+    b = np.empty(6)
+    for i in range(6):
+        s = 0.0
+        for m in range(6):
+            s += Lambda[i, m] * a[m]
+        b[i] = s
+    for j in range(7):
+        s = 0.0
+        for i in range(6):
+            s += J[i, j] * b[i]
+        out[j] = tau0[j] - s
+
+
+# Inputs are typed read-only, any layout: writable arrays convert to that, and a chunk decoded
+# from its message arrives read-only.
+_A2 = numba.types.Array(numba.float64, 2, "A", readonly=True)
+_A1 = numba.types.Array(numba.float64, 1, "A", readonly=True)
+_OUT1 = numba.types.Array(numba.float64, 1, "A")
+
+
+@numba.njit(numba.float64(_A2, _A2, _A1, _A1, _A1), cache=True, nogil=True)
+def spring_potential(T, T_d, k, d, params):
+    """1/2 X_e^T K X_e (J) at the pose T for the reference T_d, k, d, with the law's error bound
+    (`gic.spring_potential`): what the energy tank meters."""
+    for i in range(6):
+        if k[i] < 0.0:
+            raise ValueError("stiffness must be non-negative")
+    X = np.empty(6)
+    _pose_error_bounded(T, T_d, d, params, X)
+    zero = np.zeros(6)
+    Kx = np.empty(6)
+    stiffness_damping_apply(k, d, X, zero, zero, Kx)
+    s = 0.0
+    for i in range(6):
+        s += Kx[i] * X[i]
+    return 0.5 * s
+
+
+@numba.njit(
+    numba.types.Tuple((numba.float64, numba.boolean, numba.boolean))(
+        _A2, _A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1, _OUT1, numba.float64[::1]
+    ),
+    cache=True,
+    nogil=True,
+)
+def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, V_f, out):
+    """One tick of `GICController.compute_torque` without its Python-side terms (Coriolis,
+    feed-forward): tau = J^T F + N tau0 and the diagnostics into `out` (layout above);
+    returns (dissipation V_e^T C V_e, error bound hit, d shortened by the force bound).
+
+    V_f (7): the twist low-pass's state, V_f[0] = 0 before the first tick, V_f[1:] the filtered V_d."""
+    for i in range(6):
+        if k[i] < 0.0:
+            raise ValueError("stiffness must be non-negative")
+    a = params[P_TWIST_FILTER_A]
+    V_r = np.empty(6)  # the reference twist the damper compares against
+    if a < 0.0:  # no filter
+        V_r[:] = V_d
+    elif V_f[0] == 0.0:
+        V_f[0] = 1.0
+        V_f[1:] = V_d
+        V_r[:] = V_d
+    else:
+        for i in range(6):
+            V_f[1 + i] = V_f[1 + i] + a * (V_d[i] - V_f[1 + i])
+        V_r[:] = V_f[1:]
+    X_e, V_e, c, F = out[O_X_E : O_X_E + 6], out[O_V_E : O_V_E + 6], out[O_C : O_C + 6], out[O_F : O_F + 6]
+    law_errors(T, V_b, T_d, V_r, d, X_e, V_e)
+    bounded = params[P_HAS_ERROR_BOUND] != 0.0 and bound_error(X_e, params[P_POS_MAX], params[P_ROT_MAX])
+    has_force_bound = params[P_HAS_FORCE_BOUND] != 0.0
+    pressed = False
+    if has_force_bound:
+        pressed = press_within_bound(T, T_d, k, d, X_e, params)
+    JMinv = np.empty((6, 7))
+    Lambda = out[O_LAMBDA : O_LAMBDA + 36].reshape((6, 6))
+    operational_inertia(J, Minv, params[P_SINGULAR_DAMPING], JMinv, Lambda)
+    damping_coefficients(k, d, Lambda, params[P_CRITICAL] != 0.0, params[P_XI], c)
+    stiffness_damping_apply(k, d, X_e, V_e, c, F)
+    for i in range(6):
+        F[i] = -F[i]  # task_wrench: F = -(K X_e + C V_e)
+    if has_force_bound:
+        pressed = wrench_within_bound(T, T_d, k, d, V_e, c, F, params) or pressed
+    zero = np.zeros(6)
+    CV = np.empty(6)
+    stiffness_damping_apply(zero, d, zero, V_e, c, CV)
+    dissipation = 0.0
+    for i in range(6):
+        dissipation += CV[i] * V_e[i]
+    tau_task, tau_null, tau = out[O_TAU_TASK : O_TAU_TASK + 7], out[O_TAU_NULL : O_TAU_NULL + 7], out[O_TAU : O_TAU + 7]
+    for j in range(7):
+        s = 0.0
+        for i in range(6):
+            s += J[i, j] * F[i]
+        tau_task[j] = s
+    tau0 = np.empty(7)
+    for j in range(7):
+        tau0[j] = params[P_POSTURE_K] * (posture[j] - q[j]) - params[P_POSTURE_D] * dq[j]
+    nullspace_torque(J, JMinv, Lambda, tau0, tau_null)
+    for j in range(7):
+        tau[j] = tau_task[j] + tau_null[j]
+    return dissipation, bounded, pressed
