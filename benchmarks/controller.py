@@ -24,6 +24,9 @@ The last line printed is a JSON object. Its parts (issue 4, "Benchmark"):
    order of the two calls alternates. Extra keys also give both without their update
    (`tick_law_*`: a shadow EdgeController fed the same inputs, its kinematics updated outside the
    timer; `osc_law_*`: `run_controller` on the inputs just computed) and the updates alone.
+   `tick_law_oracle_*`: a third such shadow running the GIC law's numpy oracle
+   (`GICGains(compiled=False)`) in place of the compiled law; `gic_law_*` / `gic_law_oracle_*`:
+   `GICController.compute_torque` alone, compiled and oracle, on the shadow's state and reference.
 3. `inproc_*`: `ControlLoop` in `realtime` clock against `SimInprocBackend` (erase scene, no
    cameras, no zenoh telemetry) for 3 s (quick) / 10 s (full) after 1 s of warm-up (hold). Chunks
    are pre-planned along the same kind of path, encoded with shared.codec, and delivered by a
@@ -59,6 +62,7 @@ import pinocchio as pin
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from services.controller.core import EdgeController  # noqa: E402
+from services.controller.gic import GICController, GICGains  # noqa: E402
 from services.controller.loop import MISS_FACTOR, ControlLoop  # noqa: E402
 from shared import chunks, codec, se3  # noqa: E402
 from shared.fr3 import HOME_Q, TAU_MAX  # noqa: E402
@@ -321,6 +325,12 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     skin.update = lambda q, dq, coriolis=None: (
         skin
     )  # the instance attribute shadows the method: step() reuses the update
+    oracle = EdgeController(gains=GICGains(compiled=False))  # the same, with the law's numpy oracle
+    okin = oracle.kinematics
+    okin.update = lambda q, dq, coriolis=None: okin
+    L = ctrl.safety.limits
+    bounds = (L.target_pos_max, L.target_rot_max), (L.moment_max, L.force_max)
+    laws = GICController(GICGains(), *bounds), GICController(GICGains(compiled=False), *bounds)
     osc = RobosuiteOSCPort()
     plant = Plant(HOME_Q)
     fk = FR3Kinematics()
@@ -328,7 +338,8 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     total = hold + warmup + n_ticks
     path = None
     observed: dict[int, tuple[int, np.ndarray]] = {}
-    rec = {k: np.zeros(n_ticks) for k in ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update", "fixed")}
+    keys = ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update", "fixed", "tick_law_oracle", "gic_law")
+    rec = {k: np.zeros(n_ticks) for k in (*keys, "gic_law_oracle")}
     offers, switches, modes = [], [], set()
     goal = fk.forward(plant.q)
     seq = 0
@@ -350,6 +361,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
             offers.append(time.perf_counter_ns() - a)
             switches.append(time.perf_counter_ns() - b)
             assert reason is None and shadow.offer_chunk(chunk, t) is None, reason
+            assert oracle.offer_chunk(chunk, t) is None
         osc.set_goal(goal)
         if i % 2:
             a = time.perf_counter_ns()
@@ -377,6 +389,17 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
         fixed_work()
         f = time.perf_counter_ns()
         assert np.array_equal(out.tau, out2.tau)  # the shadow really ran the same ticks
+        FR3Kinematics.update(okin, q, dq)
+        g = time.perf_counter_ns()
+        oracle.step(q, dq, t)
+        h = time.perf_counter_ns()
+        law = [0, 0]
+        ref = shadow.last_reference
+        if ref is not None:
+            for n, gic in enumerate(laws):
+                g0 = time.perf_counter_ns()
+                gic.compute_torque(skin, ref, 1e-3)
+                law[n] = time.perf_counter_ns() - g0
         j = i - hold - warmup
         if j >= 0:
             for key, v in (
@@ -387,6 +410,9 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
                 ("osc_update", d - c),
                 ("osc_law", e - d),
                 ("fixed", f - e),
+                ("tick_law_oracle", h - g),
+                ("gic_law", law[0]),
+                ("gic_law_oracle", law[1]),
             ):
                 rec[key][j] = v * 1e-3
             modes.add(out.mode)
@@ -650,6 +676,13 @@ def main() -> int:
         flush=True,
     )
     print(
+        f"  the GIC law's numpy oracle in place of the compiled law: tick law+safety p50 "
+        f"{c['tick_law_oracle_p50_us']} / p99 {c['tick_law_oracle_p99_us']} us; the law alone (compute_torque) "
+        f"compiled p50 {c['gic_law_p50_us']} / p99 {c['gic_law_p99_us']} us, oracle p50 "
+        f"{c['gic_law_oracle_p50_us']} / p99 {c['gic_law_oracle_p99_us']} us",
+        flush=True,
+    )
+    print(
         f"  updates alone: FR3Kinematics.update p50 {c['kin_p50_us']} / p99 {c['kin_p99_us']} us, "
         f"OSC pinocchio update p50 {c['osc_update_p50_us']} / p99 {c['osc_update_p99_us']} us; "
         f"offer_chunk p50 {c['offer_p50_us']} us (on the loop's thread: {c['switch_p50_us']} us)",
@@ -678,6 +711,12 @@ def main() -> int:
             "osc_law_p50_us": c["osc_law_p50_us"],
             "osc_law_p99_us": c["osc_law_p99_us"],
             "ratio_law_p99_vs_osc_law": round(c["tick_law_p99_us"] / c["osc_law_p99_us"], 3),
+            "tick_law_oracle_p50_us": c["tick_law_oracle_p50_us"],
+            "tick_law_oracle_p99_us": c["tick_law_oracle_p99_us"],
+            "gic_law_p50_us": c["gic_law_p50_us"],
+            "gic_law_p99_us": c["gic_law_p99_us"],
+            "gic_law_oracle_p50_us": c["gic_law_oracle_p50_us"],
+            "gic_law_oracle_p99_us": c["gic_law_oracle_p99_us"],
             "kin_update_p50_us": c["kin_p50_us"],
             "osc_update_p50_us": c["osc_update_p50_us"],
             "offer_chunk_p50_us": c["offer_p50_us"],

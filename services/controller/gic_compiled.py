@@ -58,7 +58,9 @@ _dir = cache_dir(os.path.dirname(os.path.abspath(__file__)))
 if _dir is not None:
     numba.config.CACHE_DIR = _dir  # read when the decorators below set up their caches
 
-_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+# The GIL stays held (no nogil): released mid-tick it would pass to the thread that prepares
+# chunks, and the loop would wait for it back (see `loop.ControlLoop.offer_chunk`).
+_jit = numba.njit(cache=True)
 
 # Below this angle the closed forms lose precision and Taylor series take over (as in shared.se3).
 _SMALL_ANGLE = 1e-6
@@ -402,7 +404,7 @@ _A1 = numba.types.Array(numba.float64, 1, "A", readonly=True)
 _OUT1 = numba.types.Array(numba.float64, 1, "A")
 
 
-@numba.njit(numba.float64(_A2, _A2, _A1, _A1, _A1), cache=True, nogil=True)
+@numba.njit(numba.float64(_A2, _A2, _A1, _A1, _A1), cache=True)
 def spring_potential(T, T_d, k, d, params):
     """1/2 X_e^T K X_e (J) at the pose T for the reference T_d, k, d, with the law's error bound
     (`gic.spring_potential`): what the energy tank meters."""
@@ -425,7 +427,6 @@ def spring_potential(T, T_d, k, d, params):
         _A2, _A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1, _OUT1, numba.float64[::1]
     ),
     cache=True,
-    nogil=True,
 )
 def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, V_f, out):
     """One tick of `GICController.compute_torque` without its Python-side terms (Coriolis,
