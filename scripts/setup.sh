@@ -65,5 +65,11 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     *,all,*|*,policy,*)  # lerobot-train --policy.type=compvla finds the policy through this plugin
       "$VENV/bin/python" -m pip install --progress-bar off -q --no-deps -e ./lerobot_policy_compvla ;;
   esac
+  # The controller's compiled law (numba, cached on disk): compile it once here, not in the
+  # first service or test that imports it (~15 s on two cores).
+  if "$VENV/bin/python" -c "import numba" >/dev/null 2>&1; then
+    echo "setup: compiling the controller's law (numba cache)"
+    "$VENV/bin/python" -c "import services.controller.gic_compiled" || echo "setup: warning: numba compile failed" >&2
+  fi
   echo "$want" > "$stamp"
 fi
