@@ -291,3 +291,23 @@ def test_failure_modes_are_told_apart(reason, stop, kept, mode):
     from services.cli.eval import failure_mode
 
     assert failure_mode(reason, stop, kept) == mode
+
+
+def test_a_model_sees_frames_of_the_size_it_was_trained_on(demos):
+    """A backend that declares `camera_size` (a model: its dataset's image size) gets frames
+    rendered at that size, as the recorder rendered its training images, not resized ones."""
+    from services.cli.eval import EpisodeRunner
+    from services.policy.replay import ReplayBackend
+
+    class Sized(ReplayBackend):
+        cameras = ("front", "wrist")
+        camera_size = (64, 48)
+        shapes: set = set()
+
+        def infer(self, obs):
+            self.shapes.update(img.shape for img in obs.images.values())
+            return super().infer(obs)
+
+    backend = Sized(demos)
+    EpisodeRunner(backend, f"replay:{demos}", max_seconds=0.5).run("erase", 0)
+    assert backend.shapes == {(48, 64, 3)}

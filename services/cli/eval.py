@@ -259,6 +259,7 @@ class EpisodeRunner:
         from services.policy import ablations
         from services.policy.serve import Observation
         from services.sim.env import SimEnv
+        from services.sim.model import SceneOptions
         from shared import chunks
 
         backend, ctrl = self.backend, self.controller
@@ -270,7 +271,14 @@ class EpisodeRunner:
                 seed = demo.seed
         # --perturb: the seed's scene (a replay's: its demonstration's) with the task's uncertain
         # parameters re-drawn, a different draw for every evaluation episode.
-        env = SimEnv(task, seed, cameras=tuple(backend.cameras), perturb=episode if self.perturb else None)
+        size = getattr(backend, "camera_size", None)  # a model's training images' (width, height)
+        env = SimEnv(
+            task,
+            seed,
+            cameras=tuple(backend.cameras),
+            perturb=episode if self.perturb else None,
+            options=SceneOptions(width=size[0], height=size[1]) if size else None,
+        )
         t_wall = time.perf_counter()
         try:
             ctrl.restart()

@@ -96,6 +96,10 @@ class CompVLABackend:
             for key, feat in config.input_features.items()
             if feat.type is FeatureType.VISUAL and not key.removeprefix(ds.IMAGE_PREFIX).startswith("empty_camera_")
         )
+        # the image size the checkpoint was trained on (its dataset's), (width, height): a sim
+        # renders at it, as the recorder did, rather than resizing a larger frame
+        shapes = [config.input_features[ds.image_key(c)].shape for c in self.cameras]
+        self.camera_size = (int(shapes[0][2]), int(shapes[0][1])) if shapes else None
         self.name = self.kind
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
