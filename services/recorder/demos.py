@@ -120,9 +120,26 @@ def progress_line(i: int, n: int, r: DemoResult, results: list[DemoResult]) -> s
 
 @dataclass
 class _Latest:
+    """What the operator sees: the newest RobotState, TaskStatus and SceneObjects."""
+
     state: RobotState | None = None
     status: TaskStatus | None = None
     scene: SceneObjects | None = None
+
+    def subscribe(self, session, keys: Keys) -> list:
+        """Keep them from `session` (a zenoh session, or the lockstep recorder's bus)."""
+
+        def keep(field: str):
+            return lambda msg, _sample: setattr(self, field, msg)
+
+        return [
+            subscribe(session, keys.robot_state, RobotState, keep("state")),
+            subscribe(session, keys.task_status, TaskStatus, keep("status")),
+            subscribe(session, keys.scene_objects, SceneObjects, keep("scene")),
+        ]
+
+    def clear(self) -> None:
+        self.state = self.status = self.scene = None
 
 
 def controller_command(task: str, cameras: str, camera_hz: float) -> list[str]:
@@ -153,21 +170,8 @@ class DemoRunner:
         self.recorder = Recorder(session, keys, out, flush_s=flush_s)
         self.commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
         self.targets = MessagePublisher(session, keys.teleop_target, first_put_wait_s=0, express=True)
-        self._subs = [
-            subscribe(session, keys.robot_state, RobotState, self._on_state),
-            subscribe(session, keys.task_status, TaskStatus, self._on_status),
-            subscribe(session, keys.scene_objects, SceneObjects, self._on_scene),
-        ]
+        self._subs = self.latest.subscribe(session, keys)
         self.seq = 0
-
-    def _on_state(self, msg: RobotState, _sample) -> None:
-        self.latest.state = msg
-
-    def _on_status(self, msg: TaskStatus, _sample) -> None:
-        self.latest.status = msg
-
-    def _on_scene(self, msg: SceneObjects, _sample) -> None:
-        self.latest.scene = msg
 
     def wait_follower(self, timeout_s: float, stop: threading.Event) -> None:
         """Until the follower publishes state and listens to teleop targets and task commands."""

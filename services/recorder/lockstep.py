@@ -41,8 +41,8 @@ import numpy as np
 
 from shared import se3
 from shared.keys import Keys
-from shared.messages import RobotState, SceneObjects, TaskCommand, TaskStatus, TeleopTarget
-from shared.pubsub import MessagePublisher, subscribe
+from shared.messages import TaskCommand, TaskStatus, TeleopTarget
+from shared.pubsub import MessagePublisher
 
 from .capture import EpisodeWriter, episode_name, outcome_metadata, start_metadata
 from .demos import AFTER_SUCCESS_S, TARGET_HZ, DemoResult, _Latest
@@ -186,24 +186,10 @@ class LockstepDemos:
             self.follower.frames = _InlineFrames(self.env, lambda f: pubs[f.name].put(f))
         self.loop = self.follower.loop
         self.latest = _Latest()
-        self._subs = [
-            subscribe(self.bus, self.keys.robot_state, RobotState, self._on_state),
-            subscribe(self.bus, self.keys.task_status, TaskStatus, self._on_status),
-            subscribe(self.bus, self.keys.scene_objects, SceneObjects, self._on_scene),
-        ]
+        self._subs = self.latest.subscribe(self.bus, self.keys)
         self.commands = MessagePublisher(self.bus, self.keys.task_command, first_put_wait_s=0)
         self.targets = MessagePublisher(self.bus, self.keys.teleop_target, first_put_wait_s=0, express=True)
         self.seq = 0
-
-    # -- what the operator sees --------------------------------------------------------------
-    def _on_state(self, msg: RobotState, _sample) -> None:
-        self.latest.state = msg
-
-    def _on_status(self, msg: TaskStatus, _sample) -> None:
-        self.latest.status = msg
-
-    def _on_scene(self, msg: SceneObjects, _sample) -> None:
-        self.latest.scene = msg
 
     # -- the recording -----------------------------------------------------------------------
     def _record(self, key: str, payload: bytes) -> None:
@@ -250,7 +236,7 @@ class LockstepDemos:
         self._begin(cmd)
         # What the operator saw of the last episode is gone: its stamps (sim time from the last
         # reset, ahead of the wall clock when faster than real time) can be later than this reset's.
-        self.latest = _Latest()
+        self.latest.clear()
         try:
             self._log_ns = cmd.stamp_ns
             self.commands.put(cmd)
