@@ -376,25 +376,35 @@ def operational_inertia(J, Minv, damping, JMinv, Lambda):
 
 
 @_jit
+def matvec(A, x, out):
+    """out = A x (rows of A; the sums in column order)."""
+    for i in range(A.shape[0]):
+        s = 0.0
+        for m in range(A.shape[1]):
+            s += A[i, m] * x[m]
+        out[i] = s
+
+
+@_jit
+def matTvec(A, x, out):
+    """out = A^T x (the sums in row order): J^T F without forming J^T."""
+    for j in range(A.shape[1]):
+        s = 0.0
+        for i in range(A.shape[0]):
+            s += A[i, j] * x[i]
+        out[j] = s
+
+
+@_jit
 def nullspace_torque(J, JMinv, Lambda, tau0, out):
     """out = tau0 - J^T Lambda (J M^-1 tau0): the dynamically consistent posture torque (`gic.nullspace_torque`)."""
     a = np.empty(6)
-    for i in range(6):
-        s = 0.0
-        for m in range(7):
-            s += JMinv[i, m] * tau0[m]
-        a[i] = s
+    matvec(JMinv, tau0, a)
     b = np.empty(6)
-    for i in range(6):
-        s = 0.0
-        for m in range(6):
-            s += Lambda[i, m] * a[m]
-        b[i] = s
+    matvec(Lambda, a, b)
+    matTvec(J, b, out)
     for j in range(7):
-        s = 0.0
-        for i in range(6):
-            s += J[i, j] * b[i]
-        out[j] = tau0[j] - s
+        out[j] = tau0[j] - out[j]
 
 
 # Inputs are typed read-only, any layout: writable arrays convert to that, and a chunk decoded
@@ -472,11 +482,7 @@ def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, V_f, out):
     for i in range(6):
         dissipation += CV[i] * V_e[i]
     tau_task, tau_null, tau = out[O_TAU_TASK : O_TAU_TASK + 7], out[O_TAU_NULL : O_TAU_NULL + 7], out[O_TAU : O_TAU + 7]
-    for j in range(7):
-        s = 0.0
-        for i in range(6):
-            s += J[i, j] * F[i]
-        tau_task[j] = s
+    matTvec(J, F, tau_task)
     tau0 = np.empty(7)
     for j in range(7):
         tau0[j] = params[P_POSTURE_K] * (posture[j] - q[j]) - params[P_POSTURE_D] * dq[j]
