@@ -24,9 +24,13 @@ The last line printed is a JSON object. Its parts (issue 4, "Benchmark"):
    order of the two calls alternates. Extra keys also give both without their update
    (`tick_law_*`: a shadow EdgeController fed the same inputs, its kinematics updated outside the
    timer; `osc_law_*`: `run_controller` on the inputs just computed) and the updates alone.
-   `tick_law_oracle_*`: a third such shadow running the GIC law's numpy oracle
-   (`GICGains(compiled=False)`) in place of the compiled law; `gic_law_*` / `gic_law_oracle_*`:
+   `tick_oracle_*`: the whole tick in its Python forms (`GICGains(compiled=False)`: scheduler,
+   safety layer and the law's numpy oracle in place of the one compiled call), kinematics update
+   included, on the same states (its torque checked against the compiled tick's to 1e-9 Nm);
+   `tick_law_oracle_*` the same without its update; `gic_law_*` / `gic_law_oracle_*`:
    `GICController.compute_torque` alone, compiled and oracle, on the shadow's state and reference.
+   `tick_p50_minus_kin_us`: what the tick costs beyond pinocchio's kinematics.
+   `startup_*`: a fresh process up to its first tick with numba's cache cold and warm.
 3. `inproc_*`: `ControlLoop` in `realtime` clock against `SimInprocBackend` (erase scene, no
    cameras, no zenoh telemetry) for 3 s (quick) / 10 s (full) after 1 s of warm-up (hold). Chunks
    are pre-planned along the same kind of path, encoded with shared.codec, and delivered by a
@@ -339,7 +343,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
     path = None
     observed: dict[int, tuple[int, np.ndarray]] = {}
     keys = ("tick", "osc", "tick_law", "osc_law", "kin", "osc_update", "fixed", "tick_law_oracle", "gic_law")
-    rec = {k: np.zeros(n_ticks) for k in (*keys, "gic_law_oracle")}
+    rec = {k: np.zeros(n_ticks) for k in (*keys, "gic_law_oracle", "tick_oracle")}
     offers, switches, modes = [], [], set()
     goal = fk.forward(plant.q)
     seq = 0
@@ -389,10 +393,12 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
         fixed_work()
         f = time.perf_counter_ns()
         assert np.array_equal(out.tau, out2.tau)  # the shadow really ran the same ticks
+        f1 = time.perf_counter_ns()
         FR3Kinematics.update(okin, q, dq)
         g = time.perf_counter_ns()
-        oracle.step(q, dq, t)
+        out3 = oracle.step(q, dq, t)
         h = time.perf_counter_ns()
+        assert np.abs(out3.tau - out.tau).max() <= 1e-9  # the Python forms give the same torque
         law = [0, 0]
         ref = shadow.last_reference
         if ref is not None:
@@ -411,6 +417,7 @@ def measure_compute(n_ticks: int, warmup: int = 500) -> dict:
                 ("osc_law", e - d),
                 ("fixed", f - e),
                 ("tick_law_oracle", h - g),
+                ("tick_oracle", h - f1),
                 ("gic_law", law[0]),
                 ("gic_law_oracle", law[1]),
             ):
@@ -584,6 +591,7 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
     from fixtures.franky import FrankySimUnavailable, franky_sim_missing, start_franky_sim
 
     from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess
+    from shared.fr3_loop import LoopStatus
 
     if (why := franky_sim_missing()) is not None:
         return None, why
@@ -601,23 +609,23 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
         path, s0, seq, windows = None, None, 0, {}
         next_chunk = time.monotonic() + warmup_s
         while loop.ended is None:
-            for kind, body in loop.poll(0.01):
-                if kind == "status" and body["stats"].ticks % 1000 == 0:
-                    windows[body["stats"].ticks] = body["stats"]
+            for msg in loop.poll(0.01):
+                if isinstance(msg, LoopStatus) and msg.stats.ticks % 1000 == 0:
+                    windows[msg.stats.ticks] = msg.stats
             if loop.ended is None and not loop.proc.is_alive():
                 break
             if time.monotonic() >= next_chunk and loop.state is not None:
                 next_chunk += CHUNK_EVERY_MS * 1e-3
                 st = loop.state
                 if path is None:
-                    path, s0 = TrackingPath(fk.forward(ready["q"])), st["stamp_ns"]
-                chunk = build_chunk(seq, st["stamp_ns"], st["tcp"], path, (st["stamp_ns"] - s0) * 1e-9)
+                    path, s0 = TrackingPath(fk.forward(ready.q)), st.stamp_ns
+                chunk = build_chunk(seq, st.stamp_ns, st.tcp, path, (st.stamp_ns - s0) * 1e-9)
                 loop.offer_chunk(chunk)
                 seq += 1
-        end = loop.ended or {}
-        if end.get("fault") or "stats" not in end:
-            return None, f"fr3 loop ended with a fault: {end.get('fault')}"
-        s = end["stats"]
+        end = loop.ended
+        if end is None or end.fault or end.status is None:
+            return None, f"fr3 loop ended with a fault: {end.fault if end else None}"
+        s = end.status.stats
         base = windows.get(warm)
         measured = [w for t, w in windows.items() if t > warm + 999]
         if base is None or not measured:
@@ -633,10 +641,10 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
             "tick_p99_us": round(float(np.median([w.tick_p99_us for w in measured])), 1),
             "deadline_misses": misses,
             "miss_rate": round(misses / max(ticks, 1), 5),
-            "late_reads": end.get("late_reads"),
+            "late_reads": end.status.late_reads,
             "chunks_accepted": s.chunks_accepted,
             "chunks_rejected": s.chunks_rejected,
-            "mode": end.get("mode"),
+            "mode": end.status.law.mode,
         }, ""
     except Exception as exc:
         return None, f"fr3 backend failed: {type(exc).__name__}: {exc}"
@@ -644,6 +652,44 @@ def measure_fr3(seconds: float, warmup_s: float = 1.0) -> tuple[dict | None, str
         if loop is not None:
             loop.stop()
         server.stop()
+
+
+# -- start-up ---------------------------------------------------------------------------------------
+
+_STARTUP = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from services.controller.core import EdgeController
+from shared.fr3 import HOME_Q
+c = EdgeController()
+c.step(np.array(HOME_Q), np.zeros(7), 0)
+t1 = time.perf_counter()
+c.step(np.array(HOME_Q), np.zeros(7), 1_000_000)
+print(t1 - t0, time.perf_counter() - t1)
+"""
+
+
+def measure_startup() -> dict:
+    """A fresh process up to its first tick (import, EdgeController, one step), with numba's cache
+    cold (an empty NUMBA_CACHE_DIR: everything compiles) and then warm (the same directory: loaded)."""
+    import subprocess
+    import tempfile
+
+    out: dict = {}
+    root = str(Path(__file__).resolve().parents[1])
+    with tempfile.TemporaryDirectory(prefix="compvla-numba-bench-") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache, "PYTHONPATH": root}
+        for name in ("cold", "warm"):
+            r = subprocess.run(
+                [sys.executable, "-c", _STARTUP], env=env, cwd=root, capture_output=True, text=True, timeout=900
+            )
+            if r.returncode != 0:
+                raise RuntimeError(f"start-up ({name} cache) failed: {r.stderr[-2000:]}")
+            first, second = (float(v) for v in r.stdout.split()[-2:])
+            out[f"startup_{name}_cache_s"] = round(first, 2)
+            out[f"startup_{name}_second_tick_ms"] = round(second * 1e3, 3)
+    return out
 
 
 # -- main ---------------------------------------------------------------------------------------------
@@ -676,7 +722,13 @@ def main() -> int:
         flush=True,
     )
     print(
-        f"  the GIC law's numpy oracle in place of the compiled law: tick law+safety p50 "
+        f"  the whole tick in its Python forms (GICGains(compiled=False), kinematics included), same states: "
+        f"p50 {c['tick_oracle_p50_us']} / p99 {c['tick_oracle_p99_us']} us (compiled: p50 {c['tick_p50_us']} / "
+        f"p99 {c['tick_p99_us']} us)",
+        flush=True,
+    )
+    print(
+        f"  the Python forms in place of the compiled tick: tick law+safety p50 "
         f"{c['tick_law_oracle_p50_us']} / p99 {c['tick_law_oracle_p99_us']} us; the law alone (compute_torque) "
         f"compiled p50 {c['gic_law_p50_us']} / p99 {c['gic_law_p99_us']} us, oracle p50 "
         f"{c['gic_law_oracle_p50_us']} / p99 {c['gic_law_oracle_p99_us']} us",
@@ -711,6 +763,8 @@ def main() -> int:
             "osc_law_p50_us": c["osc_law_p50_us"],
             "osc_law_p99_us": c["osc_law_p99_us"],
             "ratio_law_p99_vs_osc_law": round(c["tick_law_p99_us"] / c["osc_law_p99_us"], 3),
+            "tick_oracle_p50_us": c["tick_oracle_p50_us"],
+            "tick_oracle_p99_us": c["tick_oracle_p99_us"],
             "tick_law_oracle_p50_us": c["tick_law_oracle_p50_us"],
             "tick_law_oracle_p99_us": c["tick_law_oracle_p99_us"],
             "gic_law_p50_us": c["gic_law_p50_us"],
@@ -726,8 +780,17 @@ def main() -> int:
             "host_p99_over_p50": round(noise, 2),
             "tick_p99_over_p50": round(c["tick_p99_us"] / c["tick_p50_us"], 2),
             "compute_ticks": n_ticks,
+            "tick_p50_minus_kin_us": round(c["tick_p50_us"] - c["kin_p50_us"], 1),
         }
     )
+
+    st = measure_startup()
+    print(
+        f"start-up to the first tick (fresh process): cold numba cache {st['startup_cold_cache_s']} s, warm "
+        f"{st['startup_warm_cache_s']} s (the next tick {st['startup_warm_second_tick_ms']} ms)",
+        flush=True,
+    )
+    result.update(st)
 
     r = measure_inproc(rt_s)
     print(

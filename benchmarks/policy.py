@@ -106,7 +106,8 @@ def measure_train_step(preset: str, device: str, batch_size: int, iters: int) ->
 
     from services.policy.compvla import CompVLAConfig, CompVLAPolicy
 
-    variants = [(preset, preset, {}), (f"{preset}@96x96x3", preset, {"image_resolution": (96, 96), "num_cameras": 3, "vision_patch_size": 12})]
+    wide = {"image_resolution": (96, 96), "num_cameras": 3, "vision_patch_size": 12}
+    variants = [(preset, preset, {}), (f"{preset}@96x96x3", preset, wide)]
     if preset != "tiny":
         variants.insert(1, ("tiny", "tiny", {}))
     runs = {}

@@ -37,17 +37,19 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # tests/fixtures: the message builders
 
 
 def publisher(seconds: float) -> None:
+    from fixtures.messages import robot_state
+
     from shared.keys import Keys
-    from shared.messages import CameraFrame, RobotState
+    from shared.messages import CameraFrame
     from shared.pubsub import MessagePublisher
     from shared.session import session_scope
 
     keys = Keys.for_robot()
     rng = np.random.default_rng(0)
-    z7 = np.zeros(7)
     with session_scope() as s:
         import zenoh
 
@@ -66,17 +68,7 @@ def publisher(seconds: float) -> None:
         while time.monotonic() - t0 < seconds:
             now = time.monotonic()
             if now >= next_state:
-                state.put(
-                    RobotState(
-                        stamp_ns=time.time_ns(),
-                        q=z7,
-                        dq=z7,
-                        tau_measured=z7,
-                        tcp_pose=[0.4, 0, 0.3, 1, 0, 0, 0],
-                        tcp_twist=np.zeros(6),
-                        wrench_tcp=np.zeros(6),
-                    )
-                )
+                state.put(robot_state(time.time_ns(), tcp_pose=(0.4, 0, 0.3, 1, 0, 0, 0)))
                 counts["state"] += 1
                 next_state += 0.01
             if now >= next_cam:

@@ -45,6 +45,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # tests/fixtures: the message builders
 
 from shared import se3  # noqa: E402
 from shared.codec import encode  # noqa: E402
@@ -126,8 +127,9 @@ def zenoh_subscriber(expected: int, timeout_s: float) -> None:
     """Child: decode each chunk in the callback, record latency per phase, print JSON at the end."""
     import threading
 
+    from fixtures.messages import robot_state
+
     from shared.keys import Keys
-    from shared.messages import RobotState
     from shared.pubsub import MessagePublisher, subscribe
     from shared.session import session_scope
 
@@ -160,21 +162,10 @@ def zenoh_subscriber(expected: int, timeout_s: float) -> None:
 
     def state_stream(pub: MessagePublisher) -> None:
         loaded.wait()
-        z7 = np.zeros(7)
         for _ in pace(0.01, 1 << 30):
             if done.is_set():
                 return
-            pub.put(
-                RobotState(
-                    stamp_ns=time.time_ns(),
-                    q=z7,
-                    dq=z7,
-                    tau_measured=z7,
-                    tcp_pose=[0.4, 0, 0.3, 1, 0, 0, 0],
-                    tcp_twist=np.zeros(6),
-                    wrench_tcp=np.zeros(6),
-                )
-            )
+            pub.put(robot_state(time.time_ns(), tcp_pose=(0.4, 0, 0.3, 1, 0, 0, 0)))
 
     keys = Keys.for_robot()
     with session_scope() as s:

@@ -9,8 +9,9 @@
 - `demos`: `compvla-recorder demos` in lockstep, `--demos` per task from scene seed 1000 (the
   evaluation's seeds 0.. stay held out), the small preset's cameras (front and wrist, 64x64 at
   the dataset's 10 Hz), every task into one MCAP directory; `--jobs` tasks at a time;
-- `convert`: `compvla-recorder convert` of that directory into one LeRobot dataset (every task,
-  each frame labelled with its episode's instruction: one multi-task dataset);
+- `convert`: `compvla-recorder convert --images` of that directory into one LeRobot dataset
+  (every task, each frame labelled with its episode's instruction: one multi-task dataset; PNG
+  frames, which a data loader on two cores reads fast enough, unlike AV1 video);
 - `train_compvla`, `train_pi0`: `compvla-policy train --preset small` (lerobot-train), CompVLA
   and the pi0 baseline of the same backbone, on that dataset;
 - `eval`: `compvla eval --table` with both checkpoints on held-out seeds with `--perturb`:
@@ -144,10 +145,13 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
             for task in args.tasks
         ], demos
     if stage == "convert":
-        return [[_bin("compvla-recorder"), "convert", str(demos), str(dataset), "--cameras", CAMERAS]], dataset
+        # PNG frames, not AV1 video: seeking video frames cannot feed the training on two cores.
+        cmd = [_bin("compvla-recorder"), "convert", str(demos), str(dataset), "--cameras", CAMERAS, "--images"]
+        return [cmd], dataset
     if stage in ("train_compvla", "train_pi0"):
         run = w / "runs" / stage.removeprefix("train_")
         cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
+        cmd += ["--num-workers", "1", "--save-freq", "500"]  # one loader beside the trainer; resume loses <= 500 steps
         if stage == "train_pi0":
             cmd += ["--baseline", "pi0"]
         if args.steps is not None:

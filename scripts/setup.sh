@@ -65,11 +65,12 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     *,all,*|*,policy,*)  # lerobot-train --policy.type=compvla finds the policy through this plugin
       "$VENV/bin/python" -m pip install --progress-bar off -q --no-deps -e ./lerobot_policy_compvla ;;
   esac
-  # The controller's compiled law (numba, cached on disk): compile it once here, not in the
-  # first service or test that imports it (~15 s on two cores).
+  # The controller's compiled tick (numba, cached on disk: the law, the safety layer, the
+  # scheduler): compile it once here, not in the first service or test that imports it
+  # (~60 s on two cores).
   if "$VENV/bin/python" -c "import numba" >/dev/null 2>&1; then
-    echo "setup: compiling the controller's law (numba cache)"
-    "$VENV/bin/python" -c "import services.controller.gic_compiled" || echo "setup: warning: numba compile failed" >&2
+    echo "setup: compiling the controller's tick (numba cache)"
+    "$VENV/bin/python" -c "import services.controller.tick_compiled" || echo "setup: warning: numba compile failed" >&2
   fi
   echo "$want" > "$stamp"
 fi

@@ -42,24 +42,3 @@ def drain(q, timeout_s: float = 0.0) -> list:
     except queue.Empty:
         pass
     return out
-
-
-def newest(q):
-    """The newest queued item (the others discarded), or None."""
-    items = drain(q)
-    return items[-1] if items else None
-
-
-def wait_ready(handle, timeout_s: float, what: str) -> dict:
-    """Poll a loop-process handle (`ready`, `ended`, `poll(timeout)`, `stop()`) until its loop
-    reports ready; stop it and raise RuntimeError with its fault (or the timeout) otherwise."""
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while handle.ready is None and handle.ended is None and time.monotonic() < deadline:
-        handle.poll(0.1)
-    if handle.ready is None:
-        reason = (handle.ended or {}).get("fault") or f"no answer from {what} in {timeout_s} s"
-        handle.stop()
-        raise RuntimeError(reason)
-    return handle.ready

@@ -5,11 +5,9 @@ wrench = (torque, force). Poses are 4x4 homogeneous matrices here and position (
 unit quaternion (w, x, y, z) (4) on the wire (`pose_to_matrix`, `matrix_to_pose`).
 
 Everything is a small closed form on plain floats: at this size generic numpy calls
-(np.cross, np.linalg.*) cost more than the arithmetic, and the controller calls these at 1 kHz.
-The `*_rows` functions are the same maps on nested lists of floats (a matrix as its rows, e.g.
-`T.tolist()`), for the per-tick callers that chain them without building an array in between
-(the chunk scheduler, `interpolate_pose`); the control law's compiled forms are in
-`services/controller/gic_compiled.py`.
+(np.cross, np.linalg.*) cost more than the arithmetic. These are the readable forms and the
+oracle of the compiled ones the controller's 1 kHz tick runs
+(`services/controller/se3_compiled.py`, tested against these).
 """
 
 from __future__ import annotations
@@ -79,28 +77,38 @@ def _exp_coefficients(theta: float) -> tuple[float, float, float]:
     return s / theta, (1.0 - math.cos(theta)) / (theta * theta), (theta - s) / (theta**3)
 
 
-def _rows(x: float, y: float, z: float, a: float, b: float) -> list[list[float]]:
+def _rodrigues(x: float, y: float, z: float, a: float, b: float) -> np.ndarray:
     """I + a hat(w) + b hat(w)^2 for w = (x, y, z), with hat(w)^2 = w w^T - |w|^2 I written out."""
     bx, by, bz = b * x, b * y, b * z
     bxy, bxz, byz = bx * y, bx * z, by * z
     ax, ay, az = a * x, a * y, a * z
-    return [
-        [1.0 - by * y - bz * z, bxy - az, bxz + ay],
-        [bxy + az, 1.0 - bx * x - bz * z, byz - ax],
-        [bxz - ay, byz + ax, 1.0 - bx * x - by * y],
-    ]
+    return np.array(
+        [
+            [1.0 - by * y - bz * z, bxy - az, bxz + ay],
+            [bxy + az, 1.0 - bx * x - bz * z, byz - ax],
+            [bxz - ay, byz + ax, 1.0 - bx * x - by * y],
+        ]
+    )
 
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """Exp: R^3 -> SO(3), Rodrigues' formula."""
     x, y, z = _vals(w)[:3]
     A, B = _so3_coefficients(math.sqrt(x * x + y * y + z * z))
-    return np.array(_rows(x, y, z, A, B))
+    return _rodrigues(x, y, z, A, B)
 
 
-def log_so3_rows(R) -> tuple[float, float, float]:
-    """Log of a rotation given as rows (nested lists; extra columns ignored), as three floats; see `log_so3`."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
+def _entries(M) -> list:
+    """M's entries as nested lists of Python floats (ndarray.tolist is the cheapest way out)."""
+    return np.asarray(M, dtype=float).tolist()
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Log: SO(3) -> R^3 with |w| <= pi. Stable near the identity and near a half turn.
+
+    R may be a transform: only its top-left 3x3 is read."""
+    E = _entries(R)
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = E[0][:3], E[1][:3], E[2][:3]
     cos_theta = 0.5 * (r00 + r11 + r22 - 1.0)
     cos_theta = min(1.0, max(-1.0, cos_theta))
     sx, sy, sz = r21 - r12, r02 - r20, r10 - r01
@@ -110,10 +118,10 @@ def log_so3_rows(R) -> tuple[float, float, float]:
     if theta < _SMALL_ANGLE:
         # R ~ I + hat(w): w = vee(R - R^T) / 2 to first order, (1 + t^2/6) corrects the rest.
         f = 0.5 * (1.0 + theta * theta / 6.0)
-        return f * sx, f * sy, f * sz
+        return np.array([f * sx, f * sy, f * sz])
     if math.pi - theta > _NEAR_PI:
         f = 0.5 * theta / sin_theta
-        return f * sx, f * sy, f * sz
+        return np.array([f * sx, f * sy, f * sz])
     # Near pi sin(theta) -> 0: the axis comes from R + R^T = 2 cos(t) I + 2 (1 - cos(t)) n n^T.
     # Take the column of n n^T with the largest diagonal, then fix its sign with the skew part.
     M = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
@@ -122,23 +130,14 @@ def log_so3_rows(R) -> tuple[float, float, float]:
     n = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
     if float(n[0] * sx + n[1] * sy + n[2] * sz) < 0.0:
         n = -n
-    return theta * float(n[0]), theta * float(n[1]), theta * float(n[2])
-
-
-def _matrix_rows(M) -> list:
-    return M.tolist() if isinstance(M, np.ndarray) else [list(map(float, row)) for row in M]
-
-
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """Log: SO(3) -> R^3 with |w| <= pi. Stable near the identity and near a half turn."""
-    return np.array(log_so3_rows(_matrix_rows(R)))
+    return theta * n
 
 
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     """J_l(w) = I + B hat(w) + C hat(w)^2, the V matrix of Exp on SE(3)."""
     x, y, z = _vals(w)[:3]
     _, B, C = _exp_coefficients(math.sqrt(x * x + y * y + z * z))
-    return np.array(_rows(x, y, z, B, C))
+    return _rodrigues(x, y, z, B, C)
 
 
 def _jinv_coefficient(theta: float) -> float:
@@ -151,83 +150,29 @@ def _jinv_coefficient(theta: float) -> float:
 def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
     """J_l(w)^-1 = I - hat(w)/2 + D hat(w)^2, with D = 1/t^2 - (1 + cos t) / (2 t sin t)."""
     x, y, z = _vals(w)[:3]
-    return np.array(_rows(x, y, z, -0.5, _jinv_coefficient(math.sqrt(x * x + y * y + z * z))))
-
-
-def exp_se3_rows(wx, wy, wz, vx, vy, vz) -> list[list[float]]:
-    """Exp of the twist (w, v) given as 6 floats, as 4 rows.
-
-    R = I + A W + B W^2, t = J_l v = v + B w x v + C w x (w x v).
-    """
-    t2 = wx * wx + wy * wy + wz * wz
-    A, B, C = _exp_coefficients(math.sqrt(t2))
-    r0, r1, r2 = _rows(wx, wy, wz, A, B)
-    cx, cy, cz = wy * vz - wz * vy, wz * vx - wx * vz, wx * vy - wy * vx  # w x v
-    wv = wx * vx + wy * vy + wz * vz  # w x (w x v) = w (w.v) - v |w|^2
-    r0.append(vx + B * cx + C * (wx * wv - vx * t2))
-    r1.append(vy + B * cy + C * (wy * wv - vy * t2))
-    r2.append(vz + B * cz + C * (wz * wv - vz * t2))
-    return [r0, r1, r2, [0.0, 0.0, 0.0, 1.0]]
+    return _rodrigues(x, y, z, -0.5, _jinv_coefficient(math.sqrt(x * x + y * y + z * z)))
 
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
-    """Exp: R^6 -> SE(3) for a twist (omega, v)."""
-    return np.array(exp_se3_rows(*_vals(xi)[:6]))
-
-
-def _log_se3_vals(M) -> list[float]:
-    """Log of a transform given as rows (nested lists): the twist (w, v) as 6 floats."""
-    wx, wy, wz = log_so3_rows(M)
-    px, py, pz = M[0][3], M[1][3], M[2][3]
-    D = _jinv_coefficient(math.sqrt(wx * wx + wy * wy + wz * wz))
-    cx, cy, cz = wy * pz - wz * py, wz * px - wx * pz, wx * py - wy * px  # w x p
-    wp = wx * px + wy * py + wz * pz
-    t2 = wx * wx + wy * wy + wz * wz
-    return [
-        wx,
-        wy,
-        wz,
-        px - 0.5 * cx + D * (wx * wp - px * t2),
-        py - 0.5 * cy + D * (wy * wp - py * t2),
-        pz - 0.5 * cz + D * (wz * wp - pz * t2),
-    ]
+    """Exp: R^6 -> SE(3) for a twist (omega, v): R = Exp(w), t = J_l(w) v."""
+    xi = np.asarray(xi, dtype=float)
+    T = np.eye(4)
+    T[:3, :3] = exp_so3(xi[:3])
+    T[:3, 3] = left_jacobian_so3(xi[:3]) @ xi[3:6]
+    return T
 
 
 def log_se3(T: np.ndarray) -> np.ndarray:
-    """Log: SE(3) -> R^6, the twist (omega, v) with Exp(twist) == T and |omega| <= pi."""
-    return np.array(_log_se3_vals(_matrix_rows(T)))
-
-
-def relative_rows(A, B) -> list[list[float]]:
-    """A^-1 B for transforms given as rows (3 or 4 of 4): (R_a^T R_b, R_a^T (p_b - p_a)), 3 rows of 4."""
-    (a00, a01, a02, ax), (a10, a11, a12, ay), (a20, a21, a22, az) = A[0][:4], A[1][:4], A[2][:4]
-    (b00, b01, b02, bx), (b10, b11, b12, by), (b20, b21, b22, bz) = B[0][:4], B[1][:4], B[2][:4]
-    dx, dy, dz = bx - ax, by - ay, bz - az
-    return [
-        [
-            a00 * b00 + a10 * b10 + a20 * b20,
-            a00 * b01 + a10 * b11 + a20 * b21,
-            a00 * b02 + a10 * b12 + a20 * b22,
-            a00 * dx + a10 * dy + a20 * dz,
-        ],
-        [
-            a01 * b00 + a11 * b10 + a21 * b20,
-            a01 * b01 + a11 * b11 + a21 * b21,
-            a01 * b02 + a11 * b12 + a21 * b22,
-            a01 * dx + a11 * dy + a21 * dz,
-        ],
-        [
-            a02 * b00 + a12 * b10 + a22 * b20,
-            a02 * b01 + a12 * b11 + a22 * b21,
-            a02 * b02 + a12 * b12 + a22 * b22,
-            a02 * dx + a12 * dy + a22 * dz,
-        ],
-    ]
+    """Log: SE(3) -> R^6, the twist (omega, v) with Exp(twist) == T and |omega| <= pi: w = Log(R),
+    v = J_l(w)^-1 p."""
+    T = np.asarray(T, dtype=float)
+    w = log_so3(T)
+    return np.concatenate([w, left_jacobian_inv_so3(w) @ T[:3, 3]])
 
 
 def inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a homogeneous transform without a general matrix inverse."""
-    (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = _matrix_rows(T)[:3]
+    (r00, r01, r02, px), (r10, r11, r12, py), (r20, r21, r22, pz) = _entries(T)[:3]
     return np.array(
         [
             [r00, r10, r20, -(r00 * px + r10 * py + r20 * pz)],
@@ -252,7 +197,7 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 # the action itself, Ad_(R, p) V = (R w, p x R w + R v) for V = (w, v).
 def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_T V for T = (R, p): a body twist at T's child frame, expressed in its parent frame."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (row[:3] for row in _matrix_rows(R)[:3])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (row[:3] for row in _entries(R)[:3])
     px, py, pz = _vals(p)[:3]
     wx, wy, wz, vx, vy, vz = _vals(V)[:6]
     ax, ay, az = r00 * wx + r01 * wy + r02 * wz, r10 * wx + r11 * wy + r12 * wz, r20 * wx + r21 * wy + r22 * wz
@@ -268,25 +213,11 @@ def adjoint_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     )
 
 
-def adjoint_inv_apply_rows(R, p, V) -> list[float]:
-    """Ad_{T^-1} V for T = (R, p) with R as rows and p, V as float sequences: 6 floats."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[0][:3], R[1][:3], R[2][:3]
-    px, py, pz = p[0], p[1], p[2]
-    wx, wy, wz, vx, vy, vz = V[0], V[1], V[2], V[3], V[4], V[5]
-    ux, uy, uz = vx - (py * wz - pz * wy), vy - (pz * wx - px * wz), vz - (px * wy - py * wx)
-    return [
-        r00 * wx + r10 * wy + r20 * wz,
-        r01 * wx + r11 * wy + r21 * wz,
-        r02 * wx + r12 * wy + r22 * wz,
-        r00 * ux + r10 * uy + r20 * uz,
-        r01 * ux + r11 * uy + r21 * uz,
-        r02 * ux + r12 * uy + r22 * uz,
-    ]
-
-
 def adjoint_inv_apply(R: np.ndarray, p: np.ndarray, V: np.ndarray) -> np.ndarray:
     """Ad_{T^-1} V for T = (R, p): (R^T w, R^T (v - p x w)), with no inverse formed."""
-    return np.array(adjoint_inv_apply_rows(_matrix_rows(R), _vals(p), _vals(V)))
+    R = np.asarray(R, dtype=float)[:3, :3]
+    w, v = np.asarray(V, dtype=float)[:3], np.asarray(V, dtype=float)[3:6]
+    return np.concatenate([R.T @ w, R.T @ (v - cross(p, w))])
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -385,6 +316,5 @@ def interpolate_pose(T0: np.ndarray, T1: np.ndarray, s: float) -> np.ndarray:
     This is the path a constant body twist traces between two knots of an integrated
     trajectory, so interpolating the knots reproduces the integrated motion exactly.
     """
-    xi = _log_se3_vals(relative_rows(_matrix_rows(T0), _matrix_rows(T1)))
-    s = float(s)
-    return np.asarray(T0, dtype=float) @ np.array(exp_se3_rows(*(s * x for x in xi)))
+    T0 = np.asarray(T0, dtype=float)
+    return T0 @ exp_se3(float(s) * log_se3(inverse(T0) @ T1))

@@ -120,16 +120,3 @@ class ServiceRuntime:
             with contextlib.suppress(Exception):
                 signal.signal(sig, handler)
         self._previous_handlers.clear()
-
-
-def not_available(prog: str, description: str, issue: int, argv: list[str] | None = None) -> int:
-    """Entry point of a service that is not built yet: `--help` works, running says so, exit 2."""
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(
-        prog=prog, description=description, epilog=f"status: not available yet (tracked in issue {issue})"
-    )
-    parser.parse_known_args(argv)
-    print(f"{prog}: not available yet (tracked in issue {issue}); nothing was started.", file=sys.stderr)
-    return 2

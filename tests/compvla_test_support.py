@@ -32,47 +32,21 @@ def wait_until(pred, timeout=10.0, step=0.02) -> bool:
 
 def chunk_towards(seq: int, obs_ns: int, start, desired, k=(30.0, 30.0, 30.0, 500.0, 500.0, 500.0), dt=0.1, steps=25):
     """A chunk from `start` (4x4) whose knot i + 1 is desired(obs_ns + (i + 1) dt) (times in ns)."""
-    import numpy as np
-
-    from shared import chunks
+    from fixtures.chunks import chunk_of_knots
 
     knots = [start] + [desired(obs_ns + int((i + 1) * dt * 1e9)) for i in range(steps)]
-    return chunks.from_knots(
-        knots,
-        dt,
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        gripper=np.full(steps, 0.04),
-        stiffness=np.tile(np.asarray(k, dtype=float), (steps, 1)),
-        displacement=np.zeros((steps, 6)),
-    )
+    return chunk_of_knots(seq, obs_ns, knots, dt=dt, k=k)
 
 
 def stream_states(pub, stop, pose, gripper: float = 0.04, period_s: float = 0.02):
     """A started thread that puts a resting RobotState at `pose` (7) on `pub` until `stop` is set."""
     import threading
 
-    import numpy as np
-
-    from shared.messages import RobotState
+    from fixtures.messages import robot_state
 
     def run() -> None:
-        z = np.zeros(7)
         while not stop.wait(period_s):
-            pub.put(
-                RobotState(
-                    stamp_ns=time.time_ns(),
-                    q=z,
-                    dq=z,
-                    tau_measured=z,
-                    tcp_pose=pose,
-                    tcp_twist=np.zeros(6),
-                    wrench_tcp=np.zeros(6),
-                    gripper_width=gripper,
-                    mode="test",
-                )
-            )
+            pub.put(robot_state(time.time_ns(), tcp_pose=pose, gripper=gripper))
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()

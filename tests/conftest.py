@@ -103,3 +103,11 @@ def erase_demos(tmp_path_factory):
 
     mcap = record_demos(tmp_path_factory.mktemp("erase_mcap"))
     return mcap, convert_demos(mcap, tmp_path_factory.mktemp("erase_ds") / "erase_demos")
+
+
+@pytest.fixture(scope="module")
+def kin():
+    """The controller's pinocchio model of the FR3 (state: the last `update`), one per test module."""
+    from shared.kinematics import FR3Kinematics
+
+    return FR3Kinematics()

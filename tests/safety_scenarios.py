@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from fixtures.chunks import chunk_of_knots
 
 from services.controller.backends import SimInprocBackend
 from services.controller.core import EdgeController
@@ -32,17 +33,7 @@ def tcp(env) -> np.ndarray:
 
 def still_chunk(seq: int, obs_ns: int, pose: np.ndarray, k, d, gripper: float = 0.04):
     """A chunk whose reference rests at `pose` for its whole horizon, with constant k and d."""
-    knots = [pose] * (T_STEPS + 1)
-    return chunks.from_knots(
-        knots,
-        DT,
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        gripper=np.full(T_STEPS, gripper),
-        stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
-        displacement=np.tile(np.asarray(d, float), (T_STEPS, 1)),
-    )
+    return chunk_of_knots(seq, obs_ns, [pose] * (T_STEPS + 1), dt=DT, k=k, d=d, gripper=gripper)
 
 
 def make_rig(

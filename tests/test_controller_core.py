@@ -7,6 +7,7 @@ compensate it) and no friction: enough to check signs, convergence and continuit
 import numpy as np
 import pinocchio as pin
 import pytest
+from fixtures.chunks import chunk_of_twists
 
 from services.controller.core import EdgeController
 from shared import se3
@@ -35,19 +36,7 @@ class Plant:
 def make_chunk(seq, obs_ns, start, twist, k=(30, 30, 30, 500, 500, 500), d=(0, 0, 0, 0, 0, 0), T=25, moving=10):
     twists = np.zeros((T, 6))
     twists[:moving] = twist
-    poses = np.array([se3.matrix_to_pose(P) for P in se3.integrate_body_twists(start, twists, DT)])
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        T=T,
-        start_pose=se3.matrix_to_pose(start),
-        twists=twists,
-        poses=poses,
-        gripper=np.full(T, 0.04),
-        stiffness=np.tile(np.asarray(k, float), (T, 1)),
-        displacement=np.tile(np.asarray(d, float), (T, 1)),
-    )
+    return chunk_of_twists(seq, obs_ns, start, twists, dt=DT, k=k, d=d)
 
 
 def run(ctrl, plant, t0, n, on_tick=None):

@@ -21,8 +21,9 @@ from compvla_test_support import chunk_towards
 pytest.importorskip("pylibfranka")
 
 from services.controller import fr3  # noqa: E402
-from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess, column_major  # noqa: E402
+from services.controller.fr3 import Fr3LoopConfig, Fr3LoopProcess  # noqa: E402
 from shared import chunks  # noqa: E402
+from shared.fr3_loop import column_major  # noqa: E402
 
 DT = 0.1
 HOLD_S, MOVE_S, SETTLE_S, DIST = 0.5, 2.0, 1.0, 0.03
@@ -39,10 +40,10 @@ def test_fr3_backend_tracks_a_move_on_franky_sim(franky_sims):
     ready = loop.start(timeout_s=30.0)
     try:
         # pinocchio's FK and the robot's O_T_EE (column-major) agree.
-        assert ready["ee_disagreement_m"] < 1e-6
+        assert ready.ee_disagreement_m < 1e-6
         assert loop.poll(2.0) and loop.state is not None
-        t0 = loop.state["stamp_ns"]
-        P0 = loop.state["tcp"]
+        t0 = loop.state.stamp_ns
+        P0 = loop.state.tcp
         t_move = t0 + int(HOLD_S * 1e9)
 
         def desired(t_ns: int) -> np.ndarray:
@@ -53,9 +54,9 @@ def test_fr3_backend_tracks_a_move_on_franky_sim(franky_sims):
         seq = 0
         end_ns = t_move + int((MOVE_S + SETTLE_S) * 1e9)
         wall_deadline = time.monotonic() + 20.0
-        while loop.state["stamp_ns"] < end_ns and time.monotonic() < wall_deadline and loop.alive:
+        while loop.state.stamp_ns < end_ns and time.monotonic() < wall_deadline and loop.alive:
             state = loop.state
-            loop.offer_chunk(chunk_towards(seq, state["stamp_ns"], state["tcp"], desired))
+            loop.offer_chunk(chunk_towards(seq, state.stamp_ns, state.tcp, desired))
             seq += 1
             next_send = time.monotonic() + DT
             while time.monotonic() < next_send:
@@ -63,18 +64,18 @@ def test_fr3_backend_tracks_a_move_on_franky_sim(franky_sims):
         assert loop.alive, loop.ended
     finally:
         summary = loop.stop()
-    assert summary is not None and summary["fault"] is None, summary
-    assert not summary["faults"], summary["faults"]
-    t, tau, pos = summary["trace_t_ns"], summary["trace_tau"], summary["trace_pos"]
+    assert summary is not None and summary.fault is None, summary
+    assert not summary.status.law.faults, summary.status.law.faults
+    t, tau, pos = summary.trace.t_ns, summary.trace.tau, summary.trace.pos
     steps = np.abs(np.diff(np.vstack([np.zeros(7), tau]), axis=0)).max()
     assert steps <= 1.0 + 1e-9, steps
-    st = summary["stats"]
+    st = summary.status.stats
     err = np.array([np.linalg.norm(p - desired(int(ti))[:3, 3]) for ti, p in zip(t, pos, strict=True)])
     moving = (t >= t_move) & (t <= t_move + int(MOVE_S * 1e9))
     final = t >= end_ns - int(0.3 * 1e9)
     print(
         f"\nfr3 vs franky-sim: period p50 {st.period_p50_us:.0f} us p99 {st.period_p99_us:.0f} us, "
-        f"misses {st.deadline_misses}/{st.ticks}, late reads {summary['late_reads']}, "
+        f"misses {st.deadline_misses}/{st.ticks}, late reads {summary.status.late_reads}, "
         f"tick p99 {st.tick_p99_us:.0f} us; tracking error max {err[moving].max() * 1e3:.2f} mm "
         f"(mean {err[moving].mean() * 1e3:.2f} mm) during the move, final {err[final].max() * 1e3:.2f} mm, "
         f"moved {np.linalg.norm(pos[-1] - pos[0]) * 1e3:.1f} mm, max torque step {steps:.3f} Nm"

@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fixtures import gic_paper as paper
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -13,7 +14,6 @@ from services.controller import gic
 from shared import se3
 from shared.compliance import compliance_frame
 from shared.fr3 import HOME_Q
-from shared.kinematics import FR3Kinematics
 from shared.se3 import adjoint_apply, adjoint_inv_apply
 
 vec3 = arrays(np.float64, 3, elements=st.floats(-1.0, 1.0))
@@ -102,7 +102,8 @@ def test_stiffness_in_rotated_compliance_frames(direction, k, offset):
     T = T_REF.copy()
     T[:3, 3] += T_REF[:3, :3] @ offset
     F = wrench(fake_state(T), ref(T_REF, k=k, d=d))
-    X_e = gic.pose_error(T, np.block([[T_REF[:3, :3], (T_REF[:3, 3] + T_REF[:3, :3] @ d[3:])[:, None]], [0, 0, 0, 1]]))
+    T_v = np.block([[T_REF[:3, :3], (T_REF[:3, 3] + T_REF[:3, :3] @ d[3:])[:, None]], [0, 0, 0, 1]])
+    X_e = paper.pose_error(T, T_v)
     assert np.allclose(F[3:], -(R @ np.diag(k[3:]) @ R.T) @ X_e[3:], atol=1e-9)
     # eigen-structure: the displacement direction is an axis with stiffness k_p[0]
     K_p = R @ np.diag(k[3:]) @ R.T
@@ -139,7 +140,7 @@ def test_wrench_is_coordinate_free(wg, pg, w, p, wd, pd, V, V_d, k, dR, dp):
 def test_pose_error_is_the_papers_decoupled_error():
     T = pose([0.1, 0.2, -0.1], [0.5, 0.0, 0.2])
     T_v = pose([0.0, 0.25, 0.0], [0.45, 0.05, 0.25])
-    X_e = gic.pose_error(T, T_v)
+    X_e = paper.pose_error(T, T_v)
     assert np.allclose(se3.exp_so3(X_e[:3]), T_v[:3, :3].T @ T[:3, :3])
     assert np.allclose(T[:3, :3] @ X_e[3:], T[:3, 3] - T_v[:3, 3])
 
@@ -152,7 +153,7 @@ def test_virtual_target_twist_is_the_body_twist_of_the_moving_virtual_target():
     X_v0 = T_REF @ D
     X_v1 = T_REF @ se3.exp_se3(V_d * h) @ D
     numeric = se3.log_se3(se3.inverse(X_v0) @ X_v1) / h
-    assert np.allclose(gic.virtual_target_twist(V_d, d), numeric, atol=1e-6)
+    assert np.allclose(paper.virtual_target_twist(V_d, d), numeric, atol=1e-6)
 
 
 def test_twist_error_relative_to_the_virtual_target():
@@ -163,12 +164,12 @@ def test_twist_error_relative_to_the_virtual_target():
     T_v[:3, :3], T_v[:3, 3] = R_v, p_v
     T = pose([0.35, -0.1, 0.4], [0.42, 0.12, 0.28])
     V = np.array([0.0, 0.1, -0.2, 0.3, 0.0, 0.1])
-    via_virtual = gic.twist_error(V, gic.virtual_target_twist(V_d, d), T, T_v)
-    assert np.allclose(via_virtual, gic.twist_error(V, V_d, T, T_REF))
+    via_virtual = paper.twist_error(V, paper.virtual_target_twist(V_d, d), T, T_v)
+    assert np.allclose(via_virtual, paper.twist_error(V, V_d, T, T_REF))
     # A TCP rigidly attached to the moving reference (X = X_d G) has no twist error.
     G = se3.inverse(T_REF) @ T
     V_attached = adjoint_inv_apply(G[:3, :3], G[:3, 3], V_d)
-    assert np.allclose(gic.twist_error(V_attached, V_d, T, T_REF), 0.0, atol=1e-12)
+    assert np.allclose(paper.twist_error(V_attached, V_d, T, T_REF), 0.0, atol=1e-12)
     # damping opposes the velocity error: with no pose error, F = -C V_e
     F = wrench(fake_state(T_REF, V), ref(T_REF, np.zeros(6)))
     assert float(F @ V) < 0.0
@@ -200,11 +201,6 @@ def test_adjoint_action_matches_the_matrix():
         V = rng.normal(size=6)
         assert np.allclose(adjoint_apply(T[:3, :3], T[:3, 3], V), se3.adjoint(T) @ V)
         assert np.allclose(adjoint_inv_apply(T[:3, :3], T[:3, 3], V), se3.adjoint(se3.inverse(T)) @ V)
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return FR3Kinematics()
 
 
 def test_nullspace_torque_is_dynamically_consistent(kin):

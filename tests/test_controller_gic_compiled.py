@@ -20,7 +20,7 @@ import pytest
 
 pytest.importorskip("mujoco")
 
-from services.controller import gic_compiled
+from services.controller import gic_compiled, numba_cache
 from services.controller.gic import GICController, GICGains, law_params, spring_potential
 from services.controller.safety import SafetyLimits
 from shared.kinematics import FR3Kinematics
@@ -204,13 +204,13 @@ def test_cache_dir_falls_back_when_the_package_is_read_only(tmp_path, monkeypatc
     pkg.mkdir()
     home.mkdir()
     env = {"XDG_CACHE_HOME": str(home)}
-    assert gic_compiled.cache_dir(str(pkg), env) is None  # writable: numba's own __pycache__
-    assert gic_compiled.cache_dir(str(pkg), {"NUMBA_CACHE_DIR": "/x", **env}) is None
-    writable = gic_compiled._writable
-    monkeypatch.setattr(gic_compiled, "_writable", lambda p: not p.startswith(str(pkg)) and writable(p))
-    got = gic_compiled.cache_dir(str(pkg), env)
+    assert numba_cache.cache_dir(str(pkg), env) is None  # writable: numba's own __pycache__
+    assert numba_cache.cache_dir(str(pkg), {"NUMBA_CACHE_DIR": "/x", **env}) is None
+    writable = numba_cache._writable
+    monkeypatch.setattr(numba_cache, "_writable", lambda p: not p.startswith(str(pkg)) and writable(p))
+    got = numba_cache.cache_dir(str(pkg), env)
     assert got == os.path.join(str(home), "compvla", "numba") and os.path.isdir(got)
     # No writable home either (a service user): a per-user directory in the temp dir.
-    monkeypatch.setattr(gic_compiled, "_writable", lambda p: not p.startswith((str(pkg), str(home))) and writable(p))
-    got = gic_compiled.cache_dir(str(pkg), env)
+    monkeypatch.setattr(numba_cache, "_writable", lambda p: not p.startswith((str(pkg), str(home))) and writable(p))
+    got = numba_cache.cache_dir(str(pkg), env)
     assert got is not None and got.startswith(tempfile.gettempdir()) and os.access(got, os.W_OK)

@@ -12,11 +12,6 @@ from shared import se3
 from shared.kinematics import FR3Kinematics
 
 
-@pytest.fixture(scope="module")
-def kin():
-    return FR3Kinematics()
-
-
 def random_configurations(kin, n, seed=0):
     rng = np.random.default_rng(seed)
     margin = 0.2

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
+from fixtures.chunks import chunk_of_twists
 
 from services.controller.scheduler import ChunkScheduler
 from shared import se3
-from shared.messages import MotionChunk
 
 MS = 1_000_000
 DT = 0.1
@@ -17,22 +17,9 @@ T0[:3, 3] = [0.3, 0.0, 0.5]
 def make_chunk(seq, obs_ns, start=T0, twist=(0.0, 0.0, 0.2, 0.1, 0.0, 0.0), k0=200.0, k_step=10.0, T=25, d_z=0.01):
     twists = np.tile(np.asarray(twist, float), (T, 1))
     twists[:, 0] += 0.05 * np.sin(np.arange(T))  # not a single screw: segments differ
-    poses = np.array([se3.matrix_to_pose(P) for P in se3.integrate_body_twists(start, twists, DT)])
     k = np.array([[30, 30, 30, k0 + k_step * i, 500, 500] for i in range(T)], float)
     d = np.array([[0, 0, 0, 0, 0, d_z * (1 + i / T)] for i in range(T)], float)
-    return MotionChunk(
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        dt=DT,
-        T=T,
-        start_pose=se3.matrix_to_pose(start),
-        twists=twists,
-        poses=poses,
-        gripper=np.linspace(0.08, 0.0, T),
-        stiffness=k,
-        displacement=d,
-    )
+    return chunk_of_twists(seq, obs_ns, start, twists, dt=DT, k=k, d=d, gripper=np.linspace(0.08, 0.0, T))
 
 
 def pos_step(A, B):

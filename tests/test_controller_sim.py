@@ -14,12 +14,14 @@ import pytest
 
 pytest.importorskip("mujoco")
 
+from fixtures.chunks import chunk_of_knots  # noqa: E402
+
 from services.controller.backends import SimInprocBackend  # noqa: E402
 from services.controller.core import EdgeController  # noqa: E402
 from services.controller.loop import ControlLoop  # noqa: E402
 from services.sim.env import SimEnv  # noqa: E402
 from services.sim.tasks.erase import FACE_BELOW_TCP  # noqa: E402
-from shared import chunks, se3  # noqa: E402
+from shared import se3  # noqa: E402
 from shared.messages import MotionChunk  # noqa: E402
 
 DT = 0.1
@@ -40,16 +42,7 @@ def chunk_towards(seq, obs_ns, start, desired, t_obs, k=K_TRACK, d=None, gripper
     """
     knots = [start] + [desired(t_obs + (i + 1) * DT) for i in range(T_STEPS)]
     disp = np.zeros((T_STEPS, 6)) if d is None else np.array([d(t_obs + (i + 1) * DT) for i in range(T_STEPS)])
-    return chunks.from_knots(
-        knots,
-        DT,
-        seq=seq,
-        stamp_ns=obs_ns,
-        obs_stamp_ns=obs_ns,
-        gripper=np.full(T_STEPS, gripper),
-        stiffness=np.tile(np.asarray(k, float), (T_STEPS, 1)),
-        displacement=disp,
-    )
+    return chunk_of_knots(seq, obs_ns, knots, dt=DT, k=k, d=disp, gripper=gripper)
 
 
 class Rig:

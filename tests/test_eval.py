@@ -112,8 +112,8 @@ def test_replay_reproduces_the_demonstrations_and_position_control_does_markedly
 
 def test_replay_backend_chunks_follow_the_demonstration(demos):
     from services.policy.replay import ReplayBackend
-    from services.policy.serve import Observation
     from shared import se3
+    from shared.episode import Observation
 
     backend = ReplayBackend(demos)
     assert [d.seed for d in backend.demos] == [3, 4] and {d.task for d in backend.demos} == {"erase"}
@@ -121,7 +121,7 @@ def test_replay_backend_chunks_follow_the_demonstration(demos):
     assert backend.check_task("erase") is None
     demo = backend.select(3, "erase")  # the 4th evaluation episode replays demonstration 3 mod 2
     assert demo.index == 1 and demo.seed == 4
-    backend.start_episode("erase", "")
+    backend.start_episode("erase", "", demo)
 
     def obs(t_s: float) -> Observation:
         state = RobotState(
@@ -138,18 +138,18 @@ def test_replay_backend_chunks_follow_the_demonstration(demos):
         return Observation(state, {}, "", "erase", 0.0)
 
     first = backend.infer(obs(0.0))
-    np.testing.assert_allclose(first["start"], demo.poses[0], atol=1e-9)
+    np.testing.assert_allclose(first.start, demo.poses[0], atol=1e-9)
     later = backend.infer(obs(2.0))  # frame 20; step i of the chunk belongs to frame 21 + i
-    np.testing.assert_allclose(later["start"], demo.poses[20], atol=1e-9)
-    assert later["twists"].shape == (CHUNK_HORIZON, 6) and later["stiffness"].shape == (CHUNK_HORIZON, 6)
-    np.testing.assert_allclose(later["stiffness"][0], demo.stiffness[21], atol=1e-6)
-    np.testing.assert_allclose(later["displacement"][4], demo.displacement[25], atol=1e-6)
-    poses = se3.integrate_body_twists(later["start"], later["twists"], later["dt"])
+    np.testing.assert_allclose(later.start, demo.poses[20], atol=1e-9)
+    assert later.twists.shape == (CHUNK_HORIZON, 6) and later.stiffness.shape == (CHUNK_HORIZON, 6)
+    np.testing.assert_allclose(later.stiffness[0], demo.stiffness[21], atol=1e-6)
+    np.testing.assert_allclose(later.displacement[4], demo.displacement[25], atol=1e-6)
+    poses = se3.integrate_body_twists(later.start, later.twists, later.dt)
     np.testing.assert_allclose(poses[9], demo.poses[30], atol=1e-6)
     assert not backend.exhausted(10**12 + int(demo.duration_s * 1e9))
     assert backend.exhausted(10**12 + int((demo.duration_s + 1.5) * 1e9))
     end = backend.infer(obs(demo.duration_s + 5.0))  # past the end: hold the last pose
-    np.testing.assert_allclose(end["twists"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(end.twists, 0.0, atol=1e-9)
 
 
 def test_table_runs_the_grid_and_both_ablations(capsys):
@@ -237,8 +237,8 @@ def test_perturb_displaces_the_scene_and_replays_the_same_demonstration(demos):
     from services.policy.replay import ReplayBackend
 
     class Recording(ReplayBackend):
-        def start_episode(self, task, instruction):
-            super().start_episode(task, instruction)
+        def start_episode(self, task, instruction, selected=None):
+            super().start_episode(task, instruction, selected)
             self.made, self.first_ns = [], None
 
         def infer(self, obs):
@@ -269,10 +269,39 @@ def test_perturb_displaces_the_scene_and_replays_the_same_demonstration(demos):
     for (t_a, a), (t_b, b) in zip(made[False], made[True], strict=True):
         assert t_a == t_b
         for key in ("start", "twists", "stiffness", "displacement", "gripper"):
-            np.testing.assert_allclose(a[key], b[key], atol=1e-9)
+            np.testing.assert_allclose(getattr(a, key), getattr(b, key), atol=1e-9)
     run = RunResult("erase", "replay", "position", [plain, moved])
     modes = run.failure_modes
     assert list(modes) == list(FAILURE_MODES) and sum(modes.values()) == sum(not e.success for e in run.episodes)
+
+
+def test_pivot_a_fixed_stiffness_slips_the_fixture_where_the_demonstrated_compliance_pivots(tmp_path):
+    """Table 3's regime: a demonstration replayed where the box is 1.0 cm longer and the fixture
+    2 mm farther (the pivot's declared uncertainty, seed 2001's draw 1) pivots with its own k and
+    d (200 N/m along the face normal absorbs the offset) and slips the fixture's clamp with the
+    fixed K of (30 Nm/rad, 500 N/m), the predicted d kept."""
+    from demos_support import convert_demos, record_demos
+
+    from services.cli.eval import EpisodeRunner, failure_mode
+    from services.policy.replay import ReplayBackend
+    from services.sim.tasks.pivot import FIXTURE_HOLD_N
+
+    ds = convert_demos(record_demos(tmp_path / "mcap", task="pivot", seeds=(2001,), cameras=()), tmp_path / "ds")
+    runner = EpisodeRunner(ReplayBackend(ds), f"replay:{ds}", perturb=True)
+    peaks, results = {}, {}
+    for ablation in ("none", "fixed_k"):
+
+        def on_tick(env, loop, out, key=ablation):
+            peaks[key] = env.task.fixture_peak
+
+        results[ablation] = runner.run("pivot", 0, ablation, episode=1, on_tick=on_tick)
+    own, fixed = results["none"], results["fixed_k"]
+    was, now = own.perturbation["box_half_x"]
+    assert own.perturbation == fixed.perturbation and now > was
+    assert own.success, own.reason
+    assert peaks["none"] < FIXTURE_HOLD_N - 3.0
+    assert not fixed.success and fixed.reason == "pressed too hard: the fixture's clamp slipped"
+    assert failure_mode(fixed.reason, fixed.safety_stop, fixed.contact_kept) == "safety_stop"
 
 
 @pytest.mark.parametrize(
@@ -280,6 +309,7 @@ def test_perturb_displaces_the_scene_and_replays_the_same_demonstration(demos):
     [
         ("safety_stop: tcp force 61.0 N > 60 N", True, 1.0, "safety_stop"),
         ("pressed too hard", False, None, "safety_stop"),  # the task's own limit (cup dispense)
+        ("pressed too hard: the fixture's clamp slipped", False, 1.0, "safety_stop"),  # pivot
         ("replay ended: the demonstration is over", False, 0.1, "lost_contact"),
         ("timeout", False, 0.2, "lost_contact"),
         ("timeout", False, 0.9, "timeout"),

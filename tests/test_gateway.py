@@ -19,11 +19,12 @@ import numpy as np
 import pytest
 from compvla_test_support import free_port, script, wait_until
 from fastapi.testclient import TestClient
+from fixtures.messages import robot_state as fixture_state
 
 from services.gateway.app import Gateway, create_app
 from shared.codec import encode
 from shared.keys import Keys
-from shared.messages import CameraFrame, RobotState, ServiceHealth, TaskCommand, TaskStatus
+from shared.messages import CameraFrame, ServiceHealth, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
 
@@ -101,15 +102,7 @@ def stack(gateway_factory):
 
 
 def robot_state(force_z):
-    return RobotState(
-        stamp_ns=time.time_ns(),
-        q=np.zeros(7),
-        dq=np.zeros(7),
-        tau_measured=np.zeros(7),
-        tcp_pose=[0.4, 0, 0.3, 1, 0, 0, 0],
-        tcp_twist=np.zeros(6),
-        wrench_tcp=[0, 0, 0, 0, 0, force_z],
-    )
+    return fixture_state(time.time_ns(), tcp_pose=(0.4, 0, 0.3, 1, 0, 0, 0), wrench=(0, 0, 0, 0, 0, force_z))
 
 
 def test_start_follow_and_stop_a_task(stack):

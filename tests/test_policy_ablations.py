@@ -1,4 +1,4 @@
-"""Serve-time ablations (issue 6/7; paper Sec. 5.3): the pure functions on a backend's chunk arrays, and
+"""Serve-time ablations (issue 6/7; paper Sec. 5.3): the pure functions on a backend's PlannedChunk, and
 `compvla-policy serve --ablation` publishing chunks with the ablated compliance over zenoh."""
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from compvla_test_support import script, stream_states, wait_until
 
 from services.controller.safety import SafetyLimits
 from services.policy import ablations
-from services.policy.scripted import WipePlan
+from services.policy.plans import WipePlan
 from shared import se3
+from shared.episode import PlannedChunk
 from shared.messages import MotionChunk, SceneObjects
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
@@ -22,9 +23,9 @@ from shared.session import session_scope, settings_from_env
 DOWN = np.diag([1.0, -1.0, -1.0])
 
 
-def plan_output(t_s: float = 3.0) -> dict:
+def plan_output(t_s: float = 3.0) -> PlannedChunk:
     """The erase plan's chunk t_s into an episode over a level board (pressing: d > 0 along TCP z)."""
-    from services.policy.serve import Observation
+    from shared.episode import Observation
     from shared.messages import RobotState, SceneObjects
 
     def obs(t: float) -> Observation:
@@ -56,33 +57,36 @@ def plan_output(t_s: float = 3.0) -> dict:
 
 def test_each_ablation_replaces_only_the_compliance_channels():
     out = plan_output()
-    assert np.abs(out["displacement"]).max() > 0.01
-    frozen = {k: np.array(v, copy=True) for k, v in out.items()}
+    assert np.abs(out.displacement).max() > 0.01
+    frozen = {
+        k: np.array(getattr(out, k), copy=True) for k in ("start", "twists", "gripper", "stiffness", "displacement")
+    }
     none = ablations.apply("none", out)
-    np.testing.assert_array_equal(none["stiffness"], out["stiffness"])
-    np.testing.assert_array_equal(none["displacement"], out["displacement"])
+    np.testing.assert_array_equal(none.stiffness, out.stiffness)
+    np.testing.assert_array_equal(none.displacement, out.displacement)
 
     nv = ablations.apply("no_virtual", out)
-    np.testing.assert_array_equal(nv["stiffness"], out["stiffness"])
-    assert nv["displacement"].shape == (25, 6)
-    assert np.linalg.norm(nv["displacement"][:, 3:], axis=1).max() <= ablations.NO_VIRTUAL_NORM * (1 + 1e-9)
+    np.testing.assert_array_equal(nv.stiffness, out.stiffness)
+    assert nv.displacement.shape == (25, 6)
+    assert np.linalg.norm(nv.displacement[:, 3:], axis=1).max() <= ablations.NO_VIRTUAL_NORM * (1 + 1e-9)
 
     fk = ablations.apply("fixed_k", out)
-    np.testing.assert_array_equal(fk["stiffness"], np.tile([30.0, 30.0, 30.0, 500.0, 500.0, 500.0], (25, 1)))
-    np.testing.assert_array_equal(fk["displacement"], out["displacement"])
+    np.testing.assert_array_equal(fk.stiffness, np.tile([30.0, 30.0, 30.0, 500.0, 500.0, 500.0], (25, 1)))
+    np.testing.assert_array_equal(fk.displacement, out.displacement)
 
     pos = ablations.apply("position", out)
-    assert not pos["displacement"].any()
-    np.testing.assert_array_equal(pos["stiffness"], np.tile(ablations.POSITION_K, (25, 1)))
+    assert not pos.displacement.any()
+    np.testing.assert_array_equal(pos.stiffness, np.tile(ablations.POSITION_K, (25, 1)))
 
     fkf = ablations.apply("fixed_k_force", out)
-    np.testing.assert_array_equal(fkf["stiffness"], fk["stiffness"])
+    np.testing.assert_array_equal(fkf.stiffness, fk.stiffness)
     for res in (none, nv, fk, pos, fkf):
+        assert isinstance(res, PlannedChunk)
         for key in ("start", "twists", "gripper"):
-            np.testing.assert_array_equal(res[key], out[key])  # the motion is never touched
-        assert res["dt"] == out["dt"]
-    for key, value in frozen.items():  # and the backend's own dict is left as it was
-        np.testing.assert_array_equal(out[key], value)
+            np.testing.assert_array_equal(getattr(res, key), getattr(out, key))  # the motion is never touched
+        assert res.dt == out.dt
+    for key, value in frozen.items():  # and the backend's own chunk is left as it was
+        np.testing.assert_array_equal(getattr(out, key), value)
 
 
 def test_no_virtual_keeps_the_soft_axis_on_the_contact_normal_and_presses_with_nothing():
@@ -90,37 +94,36 @@ def test_no_virtual_keeps_the_soft_axis_on_the_contact_normal_and_presses_with_n
     only the displacement goes (issue 12 fix 5: zeroing d put the soft axis on TCP x)."""
     from shared.compliance import stiffness_and_damping
 
-    out = plan_output()
     # An oblique contact normal too, and a rotational d, so the frame is not a TCP axis by chance.
-    out["displacement"][:, 3:] = np.array([0.01, -0.02, 0.03])
-    out["displacement"][:, :3] = np.array([0.0, 0.2, 0.1])
+    oblique = np.tile([0.0, 0.2, 0.1, 0.01, -0.02, 0.03], (25, 1))
+    out = plan_output().replace(displacement=oblique)
     nv = ablations.apply("no_virtual", out)
     for i in (0, 12, 24):
-        k, d = out["stiffness"][i], out["displacement"][i]
-        K, _ = stiffness_and_damping(k, nv["displacement"][i])
+        k, d = out.stiffness[i], out.displacement[i]
+        K, _ = stiffness_and_damping(k, nv.displacement[i])
         n_p, n_r = d[3:] / np.linalg.norm(d[3:]), d[:3] / np.linalg.norm(d[:3])
         np.testing.assert_allclose(K[3:, 3:] @ n_p, k[3] * n_p, atol=1e-9)  # soft along the predicted normal
         np.testing.assert_allclose(K[:3, :3] @ n_r, k[0] * n_r, atol=1e-9)
         np.testing.assert_allclose(K, stiffness_and_damping(k, d)[0], atol=1e-9)  # the very same K
-        spring = K @ nv["displacement"][i]
+        spring = K @ nv.displacement[i]
         assert np.linalg.norm(spring[3:]) < 0.01 and np.linalg.norm(spring[:3]) < 0.001  # N, Nm: no pressing
     # Where nothing was predicted there is no direction: d stays zero.
-    free = dict(out, displacement=np.zeros((25, 6)))
-    assert not ablations.apply("no_virtual", free)["displacement"].any()
+    free = out.replace(displacement=np.zeros((25, 6)))
+    assert not ablations.apply("no_virtual", free).displacement.any()
 
 
 def test_fixed_k_keeps_d_and_fixed_k_force_keeps_the_force():
     out = plan_output()
-    k_soft = out["stiffness"][-1, 3]
-    d = out["displacement"][-1, 3:]
+    k_soft = out.stiffness[-1, 3]
+    d = out.displacement[-1, 3:]
     fk, fkf = ablations.apply("fixed_k", out), ablations.apply("fixed_k_force", out)
     force = k_soft * np.linalg.norm(d)
-    assert ablations.FIXED_K[3] * np.linalg.norm(fk["displacement"][-1, 3:]) == pytest.approx(
+    assert ablations.FIXED_K[3] * np.linalg.norm(fk.displacement[-1, 3:]) == pytest.approx(
         force * ablations.FIXED_K[3] / k_soft
     )  # the pressing force scales by k_fixed / k_predicted
-    assert ablations.FIXED_K[3] * np.linalg.norm(fkf["displacement"][-1, 3:]) == pytest.approx(force)
+    assert ablations.FIXED_K[3] * np.linalg.norm(fkf.displacement[-1, 3:]) == pytest.approx(force)
     np.testing.assert_allclose(
-        fkf["displacement"][-1, 3:] / np.linalg.norm(fkf["displacement"][-1, 3:]), d / np.linalg.norm(d)
+        fkf.displacement[-1, 3:] / np.linalg.norm(fkf.displacement[-1, 3:]), d / np.linalg.norm(d)
     )
 
 

@@ -260,6 +260,7 @@ def test_output_shapes(policy):
         "start_pose": (B, 7),
     }
     assert (out["stiffness"] >= 0).all()
+    assert not hasattr(policy, "last_reference")  # the reference poses are this call's, kept nowhere
     # The reference poses are the returned twists integrated from the current TCP pose.
     for b in range(B):
         start = se3.pose_to_matrix(out["start_pose"][b])

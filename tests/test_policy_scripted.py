@@ -1,4 +1,4 @@
-"""The scripted policies (services/policy/scripted.py) of pivot, cup_dispense and pick_place: they
+"""The scripted policies (services/policy/plans.py) of pivot, cup_dispense and pick_place: they
 plan from the RobotState and the SceneObjects only, keep k and d inside the controller's
 SafetyLimits, and the service refuses to plan without the scene objects with a clear reason."""
 
@@ -10,10 +10,11 @@ import time
 import numpy as np
 import pytest
 from compvla_test_support import script, wait_until
+from fixtures.messages import robot_state
 
 from services.controller.safety import SafetyLimits
 from services.policy.scripted import SCRIPTS, ScriptedBackend
-from services.policy.serve import Observation
+from shared.episode import Observation, PlannedChunk
 from shared.messages import MotionChunk, RobotState, SceneObjects, TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher, subscribe
 from shared.session import session_scope, settings_from_env
@@ -22,18 +23,8 @@ SCENE_TASKS = ("cup_dispense", "pick_place", "pivot")
 
 
 def state(stamp_ns: int, z: float = 0.2) -> RobotState:
-    z7 = np.zeros(7)
-    return RobotState(
-        stamp_ns=stamp_ns,
-        q=z7,
-        dq=z7,
-        tau_measured=z7,
-        tcp_pose=[0.55, 0.0, z, 0.0, 0.7071067811865476, 0.7071067811865476, 0.0],  # TCP down, hand x along base y
-        tcp_twist=np.zeros(6),
-        wrench_tcp=np.zeros(6),
-        gripper_width=0.0,
-        mode="test",
-    )
+    # TCP down, hand x along base y
+    return robot_state(stamp_ns, tcp_pose=(0.55, 0.0, z, 0.0, 0.7071067811865476, 0.7071067811865476, 0.0), gripper=0.0)
 
 
 def button_scene(stamp_ns: int) -> SceneObjects:
@@ -67,7 +58,7 @@ def test_an_episode_succeeds_with_k_and_d_inside_the_safety_limits(task):
     so the controller's safety layer never had to clamp k or d."""
     from services.cli.eval import EpisodeRunner
 
-    made: list[dict] = []
+    made: list[PlannedChunk] = []
 
     class Recording(ScriptedBackend):
         def infer(self, obs):
@@ -80,8 +71,8 @@ def test_an_episode_succeeds_with_k_and_d_inside_the_safety_limits(task):
     result = runner.run(task, seed=0)
     assert result.success, result
     L = SafetyLimits()
-    k = np.concatenate([c["stiffness"] for c in made])
-    d = np.concatenate([c["displacement"] for c in made])
+    k = np.concatenate([c.stiffness for c in made])
+    d = np.concatenate([c.displacement for c in made])
     assert (k >= L.k_min).all() and (k <= L.k_max).all()
     assert np.linalg.norm(d[:, 3:], axis=1).max() <= L.d_pos_max
     assert np.linalg.norm(d[:, :3], axis=1).max() <= L.d_rot_max
@@ -147,9 +138,9 @@ def test_pick_place_grasps_again_when_the_cube_did_not_come_up(monkeypatch):
     """The grasp is checked on the scene: a first grasp that closes beside the cube is noticed
     over the table (the cube is still on it) and the cube is approached again where it lies."""
     from services.cli.eval import EpisodeRunner
-    from services.policy import scripted
+    from services.policy import plans, scripted
 
-    class MissFirst(scripted.PickPlacePlan):
+    class MissFirst(plans.PickPlacePlan):
         def _plan_from(self, T, gripper, cube, t):
             if self.attempts == 0:  # the first grasp closes 6 cm beside the cube
                 cube = cube.copy()

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 from compvla_test_support import wait_until
+from fixtures.messages import robot_state as fixture_state
 
 from shared import se3
 from shared.codec import decode
@@ -31,17 +32,7 @@ INSTRUCTION = "erase the whiteboard"
 
 def robot_state(stamp_ns: int, i: int) -> RobotState:
     # TCP pointing down, moving slowly in x so that each state is distinct.
-    return RobotState(
-        stamp_ns=stamp_ns,
-        q=np.zeros(7),
-        dq=np.zeros(7),
-        tau_measured=np.zeros(7),
-        tcp_pose=[0.4 + 1e-4 * i, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0],
-        tcp_twist=np.zeros(6),
-        wrench_tcp=np.zeros(6),
-        gripper_width=0.04,
-        mode="test",
-    )
+    return fixture_state(stamp_ns, tcp_pose=(0.4 + 1e-4 * i, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0))
 
 
 class Observations:

@@ -259,9 +259,9 @@ def test_pi0_baseline_trains_with_the_wrapper_and_serves_stiff(dataset, tmp_path
             gripper_width = 0.04
 
     chunk = backend.infer(Obs)
-    assert chunk["twists"].shape == (25, 6) and np.isfinite(chunk["twists"]).all()
-    np.testing.assert_array_equal(chunk["stiffness"], np.tile(POSITION_K, (25, 1)))
-    np.testing.assert_array_equal(chunk["displacement"], np.zeros((25, 6)))
+    assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
+    np.testing.assert_array_equal(chunk.stiffness, np.tile(POSITION_K, (25, 1)))
+    np.testing.assert_array_equal(chunk.displacement, np.zeros((25, 6)))
 
 
 def test_a_converted_recording_trains_and_serves(erase_demos, tmp_path):
@@ -286,5 +286,5 @@ def test_a_converted_recording_trains_and_serves(erase_demos, tmp_path):
             gripper_width = 0.04
 
     chunk = backend.infer(Obs)
-    assert chunk["twists"].shape == (25, 6) and np.isfinite(chunk["twists"]).all()
-    assert (chunk["stiffness"] >= 0).all() and np.isfinite(chunk["displacement"]).all()
+    assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
+    assert (chunk.stiffness >= 0).all() and np.isfinite(chunk.displacement).all()

@@ -15,10 +15,9 @@ CKPT = ROOT / "checkpoints" / "compvla-small-erase"
 def test_shipped_erase_checkpoint_plans_chunks_the_safety_layer_accepts():
     from services.controller.safety import validate_chunk
     from services.policy.model_backend import load_model_backend
-    from services.policy.serve import Observation
     from services.sim.env import SimEnv
     from services.sim.model import SceneOptions
-    from shared import chunks
+    from shared.episode import Observation, PlannedChunk, to_motion_chunk
 
     backend = load_model_backend("compvla", str(CKPT), "cpu")
     assert backend.cameras == ("front", "wrist") and backend.camera_size == (64, 64)
@@ -26,20 +25,11 @@ def test_shipped_erase_checkpoint_plans_chunks_the_safety_layer_accepts():
     backend.start_episode("erase", env.task.instruction)
     state = env.state()
     obs = Observation(state, {c: env.render(c).data for c in backend.cameras}, env.task.instruction, "erase", 0.0)
-    out = backend.infer(obs)
-    for key in ("start", "twists", "stiffness", "displacement", "gripper"):
-        assert np.isfinite(np.asarray(out[key], dtype=float)).all(), key
-    chunk = chunks.from_twists(
-        np.asarray(out["start"], dtype=float),
-        out["twists"],
-        float(out["dt"]),
-        seq=0,
-        stamp_ns=state.stamp_ns,
-        obs_stamp_ns=state.stamp_ns,
-        gripper=out["gripper"],
-        stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
-        displacement=out["displacement"],
+    plan = backend.infer(obs)  # finite, stiffness >= 0: PlannedChunk checks it
+    assert isinstance(plan, PlannedChunk)
+    chunk = to_motion_chunk(
+        plan, seq=0, stamp_ns=state.stamp_ns, obs_stamp_ns=state.stamp_ns, task_id="", policy=backend.policy_name()
     )
     assert validate_chunk(chunk, state.stamp_ns) is None
     # planned from where the arm is (the reference's start is the observed TCP pose)
-    assert np.linalg.norm(np.asarray(out["start"])[:3, 3] - state.tcp_pose[:3]) < 0.02
+    assert np.linalg.norm(plan.start[:3, 3] - state.tcp_pose[:3]) < 0.02

@@ -7,7 +7,7 @@ import pytest
 from sim_scripts import ScriptedArm
 
 from services.sim.env import SimEnv
-from services.sim.tasks.pivot import BOX_HALF
+from services.sim.tasks.pivot import FIXTURE_HOLD_N, PivotTask
 
 
 def push(env, height, force, seconds=8.0, follow=True):
@@ -15,7 +15,7 @@ def push(env, height, force, seconds=8.0, follow=True):
     arm, task = ScriptedArm(env), env.task
     T0 = env.robot.tcp_pose()
     R, p = T0[:3, :3], T0[:3, 3].copy()
-    P, L, y = task.pivot_edge, 2 * BOX_HALF[0], task.box_y
+    P, L, y = task.pivot_edge, 2 * task.half[0], task.box_y
     r, phi0, off = math.hypot(L, height), math.atan2(height, L), 0.012
     start = np.array([P[0] + L + off + 0.01, y, P[1] + height])  # heights above the base plate
     arm.move(p, [start[0], y, p[2]], R, 0.5)
@@ -69,4 +69,25 @@ def test_seed_moves_the_scene():
     a, b, c = SimEnv("pivot", seed=1), SimEnv("pivot", seed=2), SimEnv("pivot", seed=1)
     assert a.task.lip_x != b.task.lip_x and a.task.lip_x == c.task.lip_x
     for e in (a, b, c):
+        e.close()
+
+
+def test_a_push_beyond_the_clamps_hold_slips_the_fixture(env):
+    env.reset("pivot", seed=1)
+    push(env, height=0.035, force=40.0)  # 20 N pivots it (22 N on the fixture), 30 N still (29 N)
+    st = env.status()
+    assert st.state == "failed" and st.reason == "pressed too hard: the fixture's clamp slipped"
+    assert env.task.fixture_peak > FIXTURE_HOLD_N
+
+
+def test_the_box_length_is_drawn_perturbed_and_built():
+    a, b = SimEnv("pivot", seed=1), SimEnv("pivot", seed=1, perturb=0)
+    lo, hi = PivotTask.randomisation["box_half_x"]
+    for e in (a, b):
+        assert lo <= e.task.half[0] <= hi
+        assert e.model.geom("pivot_box").size[0] == pytest.approx(e.task.half[0])
+        # The box's -x end rests on the fixture's face, whatever its length.
+        assert e.task.box_center0[0] - e.task.half[0] == pytest.approx(e.task.lip_x)
+    assert a.task.half[0] != b.task.half[0] and "box_half_x" in b.perturbation
+    for e in (a, b):
         e.close()

@@ -4,7 +4,7 @@ Exactly the product path: `compvla up` (the controller with the MuJoCo FR3 in it
 policy service, the gateway) and then `compvla run "erase the whiteboard" --task erase`
 through the gateway's REST API, followed to its outcome; then the stack is stopped. No trained
 checkpoint ships with the project, so the policy is the erase task's scripted operator
-(services/policy/scripted.py): from the observed TCP pose only, it lowers the eraser onto the
+(services/policy/plans.py): from the observed TCP pose only, it lowers the eraser onto the
 board, presses with a virtual displacement along the soft TCP z axis and wipes the letters.
 """
 

@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from shared.episode import PolicyBackend
 from shared.messages import CHUNK_DT_S
 
 # A new chunk every chunk step, as `compvla-policy serve`, counted in the loop's 1 kHz ticks.
@@ -186,7 +187,7 @@ class RunResult:
 
 def failure_mode(reason: str, safety_stop: bool, contact_kept: float | None) -> str:
     """The failure mode (FAILURE_MODES) of a failed episode from its reason and contact record."""
-    if safety_stop or reason.startswith("safety_stop") or reason == "pressed too hard":
+    if safety_stop or reason.startswith(("safety_stop", "pressed too hard")):
         return "safety_stop"
     if contact_kept is not None and contact_kept < KEPT_CONTACT:
         return "lost_contact"
@@ -201,23 +202,10 @@ def _num(x: float) -> float | None:
 
 # --- policies ---------------------------------------------------------------------------------
 
-POLICY_KINDS = ("scripted", "replay", "compvla", "pi0")
 
-
-def load_policy(spec: str, device: str | None = None):
-    """The policy backend of `spec`, or an EvalError saying what is wrong with it."""
-    kind, sep, path = spec.partition(":")
-    if kind not in POLICY_KINDS or (kind == "scripted") == bool(sep):
-        raise EvalError(
-            f"unknown policy spec {spec!r}: use scripted, replay:DATASET_DIR, compvla:CHECKPOINT_DIR "
-            "or pi0:CHECKPOINT_DIR"
-        )
-    if kind != "scripted":
-        if not path:
-            raise EvalError(f"policy spec {spec!r}: give the directory, {kind}:DIR")
-        if not Path(path).is_dir():
-            what = "dataset" if kind == "replay" else "checkpoint"
-            raise EvalError(f"policy {spec}: no such {what} directory {path!r}")
+def load_policy(spec: str, device: str | None = None) -> PolicyBackend:
+    """The policy backend of `spec` (services/policy/serve.py `load_backend`, the one spec parser),
+    or an EvalError saying what is wrong with it."""
     from services.policy.serve import load_backend
 
     try:
@@ -234,7 +222,9 @@ def load_policy(spec: str, device: str | None = None):
 class EpisodeRunner:
     """Runs episodes of one policy backend; the EdgeController (and its kinematics) is built once."""
 
-    def __init__(self, backend, spec: str, *, max_seconds: float | None = None, perturb: bool = False) -> None:
+    def __init__(
+        self, backend: PolicyBackend, spec: str, *, max_seconds: float | None = None, perturb: bool = False
+    ) -> None:
         from services.controller.core import EdgeController
 
         self.backend, self.spec = backend, spec
@@ -257,13 +247,12 @@ class EpisodeRunner:
         from services.controller.backends import SimInprocBackend
         from services.controller.loop import ControlLoop
         from services.policy import ablations
-        from services.policy.serve import Observation
         from services.sim.env import SimEnv
         from services.sim.model import SceneOptions
-        from shared import chunks
+        from shared.episode import Observation, to_motion_chunk
 
         backend, ctrl = self.backend, self.controller
-        demo = backend.select(episode, task) if hasattr(backend, "select") else None
+        demo = backend.select(episode, task)  # a replay's demonstration, with its scene seed
         demo_index = None
         if demo is not None:
             demo_index = demo.index
@@ -271,7 +260,7 @@ class EpisodeRunner:
                 seed = demo.seed
         # --perturb: the seed's scene (a replay's: its demonstration's) with the task's uncertain
         # parameters re-drawn, a different draw for every evaluation episode.
-        size = getattr(backend, "camera_size", None)  # a model's training images' (width, height)
+        size = backend.camera_size  # a model's training images' (width, height)
         env = SimEnv(
             task,
             seed,
@@ -284,9 +273,8 @@ class EpisodeRunner:
             ctrl.restart()
             loop = ControlLoop(SimInprocBackend(env=env), ctrl, clock="lockstep")
             instruction = env.task.instruction
-            backend.start_episode(task, instruction)
+            backend.start_episode(task, instruction, demo)
             limit = min(env.task.time_limit_s, self.max_seconds or math.inf)
-            exhausted = getattr(backend, "exhausted", None)
             reason, seq, peak, max_step = "", 0, 0.0, 0.0
             prev_tau = np.zeros(7)
             profile: list[list[float]] = []
@@ -300,7 +288,7 @@ class EpisodeRunner:
                     break
                 if loop.ticks % CHUNK_PERIOD_TICKS == 0:
                     state = env.state()
-                    if exhausted is not None and exhausted(state.stamp_ns):
+                    if backend.exhausted(state.stamp_ns):
                         reason = "replay ended: the demonstration is over"
                         break
                     images = {cam: env.render(cam).data for cam in backend.cameras}
@@ -309,19 +297,13 @@ class EpisodeRunner:
                         own = backend.infer(obs)
                         if _presses(own):
                             intent_until = loop.ticks + CHUNK_PERIOD_TICKS
-                        out = ablations.apply(ablation, own)
-                        chunk = chunks.from_twists(
-                            np.asarray(out["start"], dtype=float),
-                            out["twists"],
-                            float(out["dt"]),
+                        chunk = to_motion_chunk(
+                            ablations.apply(ablation, own),
                             seq=seq,
                             stamp_ns=state.stamp_ns,
                             obs_stamp_ns=state.stamp_ns,
                             task_id=f"eval-{episode}",
                             policy=backend.policy_name(),
-                            gripper=out["gripper"],
-                            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
-                            displacement=out["displacement"],
                         )
                     except Exception as exc:  # a policy error ends this episode, not the evaluation
                         reason = f"policy error: {type(exc).__name__}: {str(exc)[:300]}"
@@ -376,11 +358,11 @@ class EpisodeRunner:
             env.close()
 
 
-def _presses(out: dict) -> bool:
-    """Whether a chunk (before any ablation) means to press now: the spring k_1 |d_p| of its first
-    step (first compliance axis along d) is at least INTENT_N."""
-    k, d = np.asarray(out["stiffness"], dtype=float), np.asarray(out["displacement"], dtype=float)
-    return bool(len(k)) and float(k[0, 3]) * float(np.linalg.norm(d[0, 3:])) >= INTENT_N
+def _presses(plan) -> bool:
+    """Whether a planned chunk (before any ablation) means to press now: the spring k_1 |d_p| of
+    its first step (first compliance axis along d) is at least INTENT_N."""
+    k, d = plan.stiffness, plan.displacement
+    return float(k[0, 3]) * float(np.linalg.norm(d[0, 3:])) >= INTENT_N
 
 
 def _profile_row(env, out, wrench: np.ndarray, f_norm: float) -> list[float]:

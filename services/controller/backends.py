@@ -10,31 +10,21 @@ Torques are without gravity: the FR3 (and the sim, as the FR3 does) compensates 
   package imports without mujoco.
 - `SimZenohBackend` (`--backend sim`, simzenoh.py): the sim service over zenoh, lockstep through
   the `…/sim/step` query or realtime on `…/sim/command` + `…/sim/state`.
-- `Fr3Backend` (`--backend fr3`, fr3.py): pylibfranka torque control. Its bindings hold the GIL,
-  so it only runs inside the dedicated loop process (`fr3.Fr3LoopProcess`).
+- `FrankaBackend` (`--backend fr3`, shared/fr3_loop.py, with the law in fr3.py): pylibfranka torque
+  control. Its bindings hold the GIL, so it only runs inside the dedicated loop process
+  (`fr3.Fr3LoopProcess`), the one the teleoperation leader runs in too.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
 from shared import se3
+from shared.tickloop import JointReading  # the one loop's reading, re-exported for the backends
 
 BACKENDS = ("sim-inproc", "sim", "fr3")
-
-
-@dataclass(slots=True)
-class JointReading:
-    """One read of the robot: joint state at `t_ns` (the backend's clock, integer ns)."""
-
-    t_ns: int
-    q: np.ndarray  # (7,) rad
-    dq: np.ndarray  # (7,) rad/s
-    wrench: np.ndarray | None = None  # (6,) compensated F/T wrench in the TCP frame, when a sensor exists
-    coriolis: np.ndarray | None = None  # (7,) C(q, dq) dq from the robot's own model, when it has one
 
 
 class Backend(Protocol):
@@ -119,8 +109,8 @@ class SimInprocBackend:
 def make_backend(name: str, **kwargs) -> Backend:
     """The backend called `name` (see BACKENDS).
 
-    sim: kwargs session, keys, clock (simzenoh.SimZenohBackend). fr3: kwargs robot_ip (fr3.Fr3Backend;
-    call it only inside the loop process, see fr3.Fr3LoopProcess).
+    sim: kwargs session, keys, clock (simzenoh.SimZenohBackend). fr3: kwargs robot_ip
+    (shared.fr3_loop.FrankaBackend; call it only inside the loop process, see fr3.Fr3LoopProcess).
     """
     if name == "sim-inproc":
         return SimInprocBackend(**kwargs)
@@ -129,7 +119,7 @@ def make_backend(name: str, **kwargs) -> Backend:
 
         return SimZenohBackend(**kwargs)
     if name == "fr3":
-        from .fr3 import Fr3Backend
+        from shared.fr3_loop import FrankaBackend
 
-        return Fr3Backend(**kwargs)
+        return FrankaBackend(**kwargs)
     raise ValueError(f"unknown backend {name!r}; valid backends: {', '.join(BACKENDS)}")

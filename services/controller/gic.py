@@ -80,9 +80,10 @@ def law_errors(T, V_b, T_d, V_d, d) -> tuple[np.ndarray, np.ndarray]:
     T, T_d: current and reference TCP poses (4x4); V_b, V_d, d: 6-vectors. Both errors come out
     of one relative transform E = X^-1 X_d:
     - X_e = [Log(R_v^T R); R^T (p - p_v)] is minus the decoupled Log of G = X^-1 X_v = E D
-      (Log(R^T) = -Log(R)), see `pose_error`;
-    - V_e = V_b - Ad_E V_d, see `twist_error` (relative to the virtual target, through
-      Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_E V_d).
+      (Log(R^T) = -Log(R));
+    - V_e = V_b - Ad_E V_d, the paper's V_b - Ad_{X^-1 X_v} V_v relative to the virtual target
+      (V_v = Ad_{D^-1} V_d for a slowly varying d), since Ad_{X^-1 X_v} Ad_{D^-1} = Ad_E.
+    The paper's separate forms are the tests' oracle (tests/fixtures/gic_paper.py).
     """
     E = se3.inverse(np.asarray(T, dtype=float)) @ np.asarray(T_d, dtype=float)
     G = E @ displacement_transform(d)
@@ -91,41 +92,11 @@ def law_errors(T, V_b, T_d, V_d, d) -> tuple[np.ndarray, np.ndarray]:
     return X_e, V_e
 
 
-_NO_DISPLACEMENT = np.zeros(6)
 _NO_TWIST = np.zeros(6)
 
 
 def _norm3(v, i: int = 0) -> float:
     return math.sqrt(v[i] * v[i] + v[i + 1] * v[i + 1] + v[i + 2] * v[i + 2])
-
-
-def pose_error(T: np.ndarray, T_v: np.ndarray) -> np.ndarray:
-    """Decoupled TCP-frame pose error X_e = [Log(R_v^T R); R^T (p - p_v)].
-
-    R is the current TCP rotation, so p_e is expressed in the current TCP frame like the wrench
-    that J_b^T maps; it depends only on X_v^-1 X, which makes the law coordinate-free.
-    """
-    return law_errors(T, _NO_TWIST, T_v, _NO_TWIST, _NO_DISPLACEMENT)[0]
-
-
-def virtual_target_twist(V_d: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Body twist V_v of the virtual target X_v = X_d D for a slowly varying d: Ad_{D^-1} V_d.
-
-    d is interpolated linearly between knots 0.1 s apart and smoothed by the safety layer, so
-    its rate is neglected (differentiating it would only inject the knots' corners).
-    """
-    return se3.adjoint_inv_apply(se3.exp_so3(d[:3]), d[3:6], V_d)
-
-
-def twist_error(V_b: np.ndarray, V_v: np.ndarray, T: np.ndarray, T_v: np.ndarray) -> np.ndarray:
-    """V_e = V_b - Ad_{X^-1 X_v} V_v: Eq. (se3-error) of the paper, relative to the virtual target.
-
-    V_v is the virtual target's body twist (`virtual_target_twist`); the adjoint carries it from
-    the virtual target's frame into the current TCP frame, where V_b lives. Because
-    X_v = X_d D, Ad_{X^-1 X_v} Ad_{D^-1} V_d = Ad_{X^-1 X_d} V_d: the same error comes out of
-    twist_error(V_b, V_d, T, T_d), which `law_errors` uses (one adjoint instead of two).
-    """
-    return law_errors(T, V_b, T_v, V_v, _NO_DISPLACEMENT)[1]
 
 
 def task_wrench(k, d, X_e, V_e, c=None) -> np.ndarray:
@@ -160,7 +131,7 @@ def spring_potential(T, T_d, k, d, error_bound: tuple[float, float] | None = Non
     return spring_energy(k, d, X_e)
 
 
-def law_params(error_bound=None, force_bound=None, gains: GICGains | None = None, dt: float = 1e-3) -> np.ndarray:
+def law_params(error_bound=None, force_bound=None, gains: GICGains | None = None) -> np.ndarray:
     """The constant `params` vector of the compiled law (`gic_compiled.P_*`)."""
     g = gains or GICGains()
     p = np.zeros(gic_compiled.N_PARAMS)
@@ -175,7 +146,10 @@ def law_params(error_bound=None, force_bound=None, gains: GICGains | None = None
     p[gic_compiled.P_SINGULAR_DAMPING] = g.singular_damping
     p[gic_compiled.P_POSTURE_K] = g.posture_stiffness
     p[gic_compiled.P_POSTURE_D] = g.posture_damping
-    p[gic_compiled.P_TWIST_FILTER_A] = dt / (g.twist_filter_s + dt) if g.twist_filter_s > 0.0 else -1.0
+    p[gic_compiled.P_TWIST_FILTER_S] = g.twist_filter_s
+    p[gic_compiled.P_CORIOLIS] = 1.0 if g.coriolis else 0.0
+    p[gic_compiled.P_FEEDFORWARD] = 1.0 if g.feedforward else 0.0
+    p[gic_compiled.P_FEEDFORWARD_TAU] = g.feedforward_tau_s
     return p
 
 
@@ -332,8 +306,8 @@ class GICController:
         self._A_d = np.zeros(6)  # low-passed dV_d/dt (feed-forward)
         self._V_f: np.ndarray | None = None  # low-passed V_d (the damper's reference twist), oracle
         self._filter = np.zeros(7)  # the compiled law's: [started, V_f]
-        self._dt = 1e-3
-        self._params = law_params(error_bound, force_bound, self.gains, self._dt)
+        self._feedforward = np.zeros(13)  # the compiled tick's: [started, V_d of the last tick, A_d]
+        self._params = law_params(error_bound, force_bound, self.gains)
 
     def _press_within_bound(self, T, T_d, k, d, X_e) -> tuple[np.ndarray, bool]:
         """X_e with d shortened (per space, along its own direction) so that the spring's moment and
@@ -422,9 +396,6 @@ class GICController:
         return tau, F, diag
 
     def _compiled(self, state: ArmState, reference: ReferenceLike, dt: float):
-        if dt != self._dt:  # the twist filter's coefficient depends on the tick
-            self._dt = dt
-            self._params = law_params(self.error_bound, self.force_bound, self.gains, dt)
         out = np.empty(gic_compiled.OUT_SIZE)  # fresh per tick: the outputs below are views of it
         d = reference.displacement
         dissipation, bounded, pressed = gic_compiled.gic_tick(
@@ -440,6 +411,7 @@ class GICController:
             state.dq,
             self.posture,
             self._params,
+            dt,
             self._filter,
             out,
         )

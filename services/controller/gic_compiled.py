@@ -13,58 +13,14 @@ from numba's on-disk cache, when this module is imported, never at a service's f
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 
 import numba
 import numpy as np
 
+from .numba_cache import entry
+from .numba_cache import jit as _jit
+from .se3_compiled import exp_so3, log_so3, relative
 
-def cache_dir(package_dir: str, env=os.environ) -> str | None:
-    """Where numba should cache the compiled law: None for its default (a __pycache__ beside this
-    file), else a directory this user can write.
-
-    numba itself falls back to a user-wide directory when the package is read-only (an installed
-    wheel, another user's checkout), and raises at import when that is not writable either (a
-    service user without a home). NUMBA_CACHE_DIR, when set, is left to numba."""
-    if env.get("NUMBA_CACHE_DIR"):
-        return None
-    in_tree = os.path.join(package_dir, "__pycache__")
-    if _writable(in_tree if os.path.isdir(in_tree) else package_dir):
-        return None
-    user = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    for path in (
-        os.path.join(user, "compvla", "numba"),
-        os.path.join(tempfile.gettempdir(), f"compvla-numba-{os.getuid()}"),
-    ):
-        try:
-            os.makedirs(path, exist_ok=True)
-        except OSError:
-            continue
-        if _writable(path):
-            return path
-    return None
-
-
-def _writable(path: str) -> bool:
-    try:
-        with tempfile.TemporaryFile(dir=path):
-            return True
-    except OSError:
-        return False
-
-
-_dir = cache_dir(os.path.dirname(os.path.abspath(__file__)))
-if _dir is not None:
-    numba.config.CACHE_DIR = _dir  # read when the decorators below set up their caches
-
-# The GIL stays held (no nogil): released mid-tick it would pass to the thread that prepares
-# chunks, and the loop would wait for it back (see `loop.ControlLoop.offer_chunk`).
-_jit = numba.njit(cache=True)
-
-# Below this angle the closed forms lose precision and Taylor series take over (as in shared.se3).
-_SMALL_ANGLE = 1e-6
-_NEAR_PI = 1e-3
 DIRECTION_EPS = 1e-9  # shared.compliance.DIRECTION_EPS
 
 # Layout of `gic_tick`'s output buffer: the offsets of tau (7), F (6), X_e (6), V_e (6), c (6),
@@ -72,58 +28,10 @@ DIRECTION_EPS = 1e-9  # shared.compliance.DIRECTION_EPS
 O_TAU, O_F, O_X_E, O_V_E, O_C, O_TAU_TASK, O_TAU_NULL, O_LAMBDA, OUT_SIZE = 0, 7, 13, 19, 25, 31, 38, 45, 81
 # `params`, fixed per controller: error bound, force bound, damping form and the posture gains.
 (P_HAS_ERROR_BOUND, P_POS_MAX, P_ROT_MAX, P_HAS_FORCE_BOUND, P_MOMENT_MAX, P_FORCE_MAX, P_CRITICAL, P_XI) = range(8)
-(P_SINGULAR_DAMPING, P_POSTURE_K, P_POSTURE_D, P_TWIST_FILTER_A) = range(8, 12)
-N_PARAMS = 12
-
-
-@_jit
-def exp_so3(x, y, z, R):
-    """R = Exp(w) for w = (x, y, z), Rodrigues' formula (`se3.exp_so3`), into the 3x3 R."""
-    theta = math.sqrt(x * x + y * y + z * z)
-    if theta < _SMALL_ANGLE:
-        t2 = theta * theta
-        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
-    else:
-        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
-    bx, by, bz = b * x, b * y, b * z
-    bxy, bxz, byz = bx * y, bx * z, by * z
-    ax, ay, az = a * x, a * y, a * z
-    R[0, 0], R[0, 1], R[0, 2] = 1.0 - by * y - bz * z, bxy - az, bxz + ay
-    R[1, 0], R[1, 1], R[1, 2] = bxy + az, 1.0 - bx * x - bz * z, byz - ax
-    R[2, 0], R[2, 1], R[2, 2] = bxz - ay, byz + ax, 1.0 - bx * x - by * y
-
-
-@_jit
-def log_so3(G):
-    """Log of the rotation in G's top-left 3x3 as three floats (`se3.log_so3`)."""
-    r00, r01, r02 = G[0, 0], G[0, 1], G[0, 2]
-    r10, r11, r12 = G[1, 0], G[1, 1], G[1, 2]
-    r20, r21, r22 = G[2, 0], G[2, 1], G[2, 2]
-    cos_theta = min(1.0, max(-1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
-    sx, sy, sz = r21 - r12, r02 - r20, r10 - r01
-    sin_theta = 0.5 * math.sqrt(sx * sx + sy * sy + sz * sz)
-    theta = math.atan2(sin_theta, cos_theta)
-    if theta < _SMALL_ANGLE:
-        f = 0.5 * (1.0 + theta * theta / 6.0)
-        return f * sx, f * sy, f * sz
-    if math.pi - theta > _NEAR_PI:
-        f = 0.5 * theta / sin_theta
-        return f * sx, f * sy, f * sz
-    # Near pi: the axis from R + R^T = 2 cos(t) I + 2 (1 - cos(t)) n n^T, its sign from the skew part.
-    den = 2.0 * (1.0 - cos_theta)
-    B = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            B[i, j] = (G[i, j] + G[j, i] - (2.0 * cos_theta if i == j else 0.0)) / den
-    i = 0
-    for j in (1, 2):
-        if B[j, j] > B[i, i]:
-            i = j
-    s = math.sqrt(max(B[i, i], 1e-300))
-    n0, n1, n2 = B[0, i] / s, B[1, i] / s, B[2, i] / s
-    if n0 * sx + n1 * sy + n2 * sz < 0.0:
-        n0, n1, n2 = -n0, -n1, -n2
-    return theta * n0, theta * n1, theta * n2
+(P_SINGULAR_DAMPING, P_POSTURE_K, P_POSTURE_D, P_TWIST_FILTER_S) = range(8, 12)
+# The terms `gic_tick`'s callers add (GICController.compute_torque, tick_compiled.edge_tick).
+(P_CORIOLIS, P_FEEDFORWARD, P_FEEDFORWARD_TAU) = range(12, 15)
+N_PARAMS = 15
 
 
 @_jit
@@ -172,11 +80,7 @@ def law_errors(T, V_b, T_d, V_d, d, X_e, V_e):
     """X_e and V_e (`gic.law_errors`) into the 6-vectors X_e, V_e: from E = X^-1 X_d,
     X_e = -[Log(R_G); p_G] for G = E D = X^-1 X_v and V_e = V_b - Ad_E V_d."""
     E = np.empty((3, 4))
-    dx, dy, dz = T_d[0, 3] - T[0, 3], T_d[1, 3] - T[1, 3], T_d[2, 3] - T[2, 3]
-    for i in range(3):
-        for j in range(3):
-            E[i, j] = T[0, i] * T_d[0, j] + T[1, i] * T_d[1, j] + T[2, i] * T_d[2, j]
-        E[i, 3] = T[0, i] * dx + T[1, i] * dy + T[2, i] * dz
+    relative(T, T_d, E)
     # G = E D with D = (Exp(d_R), d_p).
     G = np.empty((3, 4))
     px, py, pz = d[3], d[4], d[5]
@@ -414,13 +318,15 @@ _A1 = numba.types.Array(numba.float64, 1, "A", readonly=True)
 _OUT1 = numba.types.Array(numba.float64, 1, "A")
 
 
-@numba.njit(numba.float64(_A2, _A2, _A1, _A1, _A1), cache=True)
-def spring_potential(T, T_d, k, d, params):
-    """1/2 X_e^T K X_e (J) at the pose T for the reference T_d, k, d, with the law's error bound
-    (`gic.spring_potential`): what the energy tank meters."""
+@_jit
+def _check_stiffness(k):
     for i in range(6):
         if k[i] < 0.0:
             raise ValueError("stiffness must be non-negative")
+
+
+@_jit
+def _spring_potential(T, T_d, k, d, params):
     X = np.empty(6)
     _pose_error_bounded(T, T_d, d, params, X)
     zero = np.zeros(6)
@@ -432,30 +338,26 @@ def spring_potential(T, T_d, k, d, params):
     return 0.5 * s
 
 
-@numba.njit(
-    numba.types.Tuple((numba.float64, numba.boolean, numba.boolean))(
-        _A2, _A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1, _OUT1, numba.float64[::1]
-    ),
-    cache=True,
-)
-def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, V_f, out):
-    """One tick of `GICController.compute_torque` without its Python-side terms (Coriolis,
-    feed-forward): tau = J^T F + N tau0 and the diagnostics into `out` (layout above);
-    returns (dissipation V_e^T C V_e, error bound hit, d shortened by the force bound).
+@entry(numba.float64(_A2, _A2, _A1, _A1, _A1))
+def spring_potential(T, T_d, k, d, params):
+    """1/2 X_e^T K X_e (J) at the pose T for the reference T_d, k, d, with the law's error bound
+    (`gic.spring_potential`): what the energy tank meters."""
+    _check_stiffness(k)
+    return _spring_potential(T, T_d, k, d, params)
 
-    V_f (7): the twist low-pass's state, V_f[0] = 0 before the first tick, V_f[1:] the filtered V_d."""
-    for i in range(6):
-        if k[i] < 0.0:
-            raise ValueError("stiffness must be non-negative")
-    a = params[P_TWIST_FILTER_A]
+
+@_jit
+def _gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, dt, V_f, out):
+    tau_s = params[P_TWIST_FILTER_S]
     V_r = np.empty(6)  # the reference twist the damper compares against
-    if a < 0.0:  # no filter
+    if not tau_s > 0.0:  # no filter
         V_r[:] = V_d
     elif V_f[0] == 0.0:
         V_f[0] = 1.0
         V_f[1:] = V_d
         V_r[:] = V_d
     else:
+        a = dt / (tau_s + dt)
         for i in range(6):
             V_f[1 + i] = V_f[1 + i] + a * (V_d[i] - V_f[1 + i])
         V_r[:] = V_f[1:]
@@ -490,3 +392,19 @@ def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, V_f, out):
     for j in range(7):
         tau[j] = tau_task[j] + tau_null[j]
     return dissipation, bounded, pressed
+
+
+@entry(
+    numba.types.Tuple((numba.float64, numba.boolean, numba.boolean))(
+        _A2, _A1, _A2, _A1, _A1, _A1, _A2, _A2, _A1, _A1, _A1, _A1, numba.float64, _OUT1, numba.float64[::1]
+    ),
+)
+def gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, dt, V_f, out):
+    """One tick of `GICController.compute_torque` without its Python-side terms (Coriolis,
+    feed-forward): tau = J^T F + N tau0 and the diagnostics into `out` (layout above);
+    returns (dissipation V_e^T C V_e, error bound hit, d shortened by the force bound).
+
+    dt: the tick (s), for the twist low-pass; V_f (7): its state, V_f[0] = 0 before the first
+    tick, V_f[1:] the filtered V_d."""
+    _check_stiffness(k)
+    return _gic_tick(T, V_b, T_d, V_d, k, d, J, Minv, q, dq, posture, params, dt, V_f, out)

@@ -32,6 +32,9 @@ backend reports) latch until `reset`. A faulted controller stops commanding moti
 at the rate limit, to pure joint damping -D dq, which brings a moving arm to rest and is zero
 torque at rest (the robot compensates gravity). It does not hold a Cartesian pose, because a
 fault means the state or the reference is not to be trusted.
+
+The loop runs all of this per tick compiled (`tick_compiled.edge_tick`, on `SafetyLayer.state`);
+the methods here are the readable forms it is tested against and what names a fault.
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from shared import se3
 from shared.fr3 import DQ_MAX, Q_MAX_DATASHEET, Q_MIN_DATASHEET, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
 
+from . import tick_compiled as tc
 from .gic import law_params
 from .gic_compiled import spring_potential
 from .scheduler import Reference
@@ -208,6 +212,34 @@ def check_motion(chunk: MotionChunk, limits: SafetyLimits) -> str | None:
     return None
 
 
+def _vector(offset: int, flag: int | None, n: int, doc: str) -> property:
+    """An attribute over state[offset:offset + n]: a copy as a list (an array when flag is None),
+    None while state[flag] is 0; assigning None clears the flag."""
+
+    def get(self):
+        if flag is None:
+            return self.state[offset : offset + n].copy()
+        return self.state[offset : offset + n].tolist() if self.state[flag] else None
+
+    def set(self, value) -> None:
+        if flag is not None:
+            self.state[flag] = 0.0 if value is None else 1.0
+        if value is not None:
+            self.state[offset : offset + n] = value
+
+    return property(get, set, doc=doc)
+
+
+def _scalar(offset: int) -> property:
+    def get(self) -> float:
+        return float(self.state[offset])
+
+    def set(self, value: float) -> None:
+        self.state[offset] = value
+
+    return property(get, set)
+
+
 _BLOCK = {0: np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]), 3: np.array([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])}
 
 
@@ -233,24 +265,119 @@ class SafetyLayer:
         self._cos_rot_max = math.cos(L.tracking_rot_max)
         self._k_min = np.asarray(L.k_min, dtype=float).tolist()
         self._k_max = np.asarray(L.k_max, dtype=float).tolist()
+        self.limit_array = self._limit_array()
+        # The state, in the arrays the compiled tick (`tick_compiled.edge_tick`) updates in place;
+        # the attributes below read and write them (floats; integer ns in state_ns).
+        self.state = np.zeros(tc.N_SAFETY)
+        self.state_ns = np.zeros(tc.N_SAFETY_NS, dtype=np.int64)
         self.mode = "idle"
         self.clamps: Counter[str] = Counter()
         self.faults: list[str] = []
-        self.tau = np.zeros(7)  # last commanded torque
-        self.hold_reference: Reference | None = None
-        self._k: list[float] | None = None  # filtered stiffness
-        self._d: list[float] | None = None  # filtered displacement
-        self._gripper = 0.0
-        self._t_ns: int | None = None
         self._dt = self.limits.dt_nominal
-        self._ramp_start_ns = 0
-        self._ramp_from = np.zeros(7)
-        self._k_out: list[float] | None = None  # (k, d) the law got last tick (after the tank)
-        self._d_out: list[float] | None = None
         self._error_bound = (L.target_pos_max, L.target_rot_max)
         self._law_params = law_params(self._error_bound)  # the compiled spring_potential's bound
         self.energy_j = min(L.tank_initial_j, L.tank_max_j)  # the tank's level
         self.energy_drawn_j = 0.0  # what (k, d) changes put into the spring since the start (J)
+
+    def _limit_array(self) -> np.ndarray:
+        """The limits as `tick_compiled`'s LM_* layout."""
+        L, a = self.limits, np.zeros(tc.N_LIMITS)
+        for offset, value in (
+            (tc.LM_K_MIN, L.k_min),
+            (tc.LM_K_MAX, L.k_max),
+            (tc.LM_D_ROT_MAX, L.d_rot_max),
+            (tc.LM_D_POS_MAX, L.d_pos_max),
+            (tc.LM_MOMENT_MAX, L.moment_max),
+            (tc.LM_FORCE_MAX, L.force_max),
+            (tc.LM_GRIPPER_MIN, L.gripper_min),
+            (tc.LM_GRIPPER_MAX, L.gripper_max),
+            (tc.LM_TAU_MAX, L.tau_max),
+            (tc.LM_INV_TAU_MAX, self._inv_tau_max),
+            (tc.LM_TAU_RATE, L.tau_rate),
+            (tc.LM_DT_NOMINAL, L.dt_nominal),
+            (tc.LM_DT_MAX, L.dt_max),
+            (tc.LM_STIFFNESS_TAU, L.stiffness_tau_s),
+            (tc.LM_HOLD_K, L.hold_stiffness),
+            (tc.LM_HOLD_RAMP, L.hold_ramp_s),
+            (tc.LM_TRACKING_POS_MAX, L.tracking_pos_max),
+            (tc.LM_COS_ROT_MAX, self._cos_rot_max),
+            (tc.LM_Q_MID, self._q_mid),
+            (tc.LM_Q_HALF, self._q_half),
+            (tc.LM_DQ_MAX, L.dq_max),
+            (tc.LM_FAULT_DAMPING, L.fault_damping),
+            (tc.LM_TCP_SPEED_MAX, L.tcp_speed_max),
+            (tc.LM_TCP_ROT_SPEED_MAX, L.tcp_rot_speed_max),
+            (tc.LM_SPEED_SOFT, L.tcp_speed_soft),
+            (tc.LM_SPEED_DAMPING, L.speed_damping),
+            (tc.LM_ROT_SPEED_DAMPING, L.rot_speed_damping),
+            (tc.LM_DRIFT_SPEED_MAX, L.drift_speed_max),
+            (tc.LM_DRIFT_ROT_SPEED_MAX, L.drift_rot_speed_max),
+            (tc.LM_DRIFT_DAMPING, L.drift_damping),
+            (tc.LM_DRIFT_ROT_DAMPING, L.drift_rot_damping),
+            (tc.LM_INJECT_TAU, L.inject_tau_s),
+            (tc.LM_DRIFT_D_FULL, L.drift_d_full),
+            (tc.LM_ENERGY_TANK, 1.0 if L.energy_tank else 0.0),
+            (tc.LM_TANK_MAX, L.tank_max_j),
+        ):
+            value = np.atleast_1d(np.asarray(value, dtype=float))
+            a[offset : offset + len(value)] = value
+        a.flags.writeable = False
+        return a
+
+    # -- the state's attributes, over `state` / `state_ns` --------------------------------------
+
+    tau = _vector(tc.SF_TAU, None, 7, "last commanded torque (Nm)")
+    _ramp_from = _vector(tc.SF_RAMP_FROM, None, 7, "the command a hold ramps in from")
+    _k = _vector(tc.SF_K, tc.SF_HAS_K, 6, "filtered stiffness (list), None before the first reference")
+    _d = _vector(tc.SF_D, tc.SF_HAS_K, 6, "filtered displacement (list)")
+    _k_out = _vector(tc.SF_K_OUT, tc.SF_HAS_OUT, 6, "k the law got last tick, after the tank (list)")
+    _d_out = _vector(tc.SF_D_OUT, tc.SF_HAS_OUT, 6, "d the law got last tick, after the tank (list)")
+    _gripper = _scalar(tc.SF_GRIPPER)
+    _dt = _scalar(tc.SF_DT)
+    energy_j = _scalar(tc.SF_ENERGY)
+    energy_drawn_j = _scalar(tc.SF_DRAWN)
+
+    @property
+    def mode(self) -> str:
+        return tc.MODES[int(self.state[tc.SF_MODE])]
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        self.state[tc.SF_MODE] = tc.MODES.index(value)
+
+    @property
+    def _t_ns(self) -> int | None:
+        return int(self.state_ns[tc.SN_T]) if self.state_ns[tc.SN_HAS_T] else None
+
+    @_t_ns.setter
+    def _t_ns(self, t_ns: int) -> None:
+        self.state_ns[tc.SN_HAS_T], self.state_ns[tc.SN_T] = 1, t_ns
+
+    @property
+    def _ramp_start_ns(self) -> int:
+        return int(self.state_ns[tc.SN_RAMP_START])
+
+    @_ramp_start_ns.setter
+    def _ramp_start_ns(self, t_ns: int) -> None:
+        self.state_ns[tc.SN_RAMP_START] = t_ns
+
+    @property
+    def hold_reference(self) -> Reference | None:
+        """The pose held (the TCP where the hold began) with the hold stiffness, None when not holding."""
+        s = self.state
+        if not s[tc.SF_HAS_HOLD]:
+            return None
+        pose = s[tc.SF_HOLD_POSE : tc.SF_HOLD_POSE + 16].reshape(4, 4).copy()
+        k = self.limits.hold_stiffness.copy()
+        return Reference(pose, np.zeros(6), k, np.zeros(6), float(s[tc.SF_HOLD_GRIPPER]))
+
+    @hold_reference.setter
+    def hold_reference(self, ref: Reference | None) -> None:
+        s = self.state
+        s[tc.SF_HAS_HOLD] = 0.0 if ref is None else 1.0
+        if ref is not None:
+            s[tc.SF_HOLD_POSE : tc.SF_HOLD_POSE + 16] = np.asarray(ref.pose, dtype=float).reshape(16)
+            s[tc.SF_HOLD_GRIPPER] = ref.gripper
 
     @property
     def faulted(self) -> bool:
@@ -275,11 +402,13 @@ class SafetyLayer:
         """Latch a fault (also for errors the backend reports, e.g. a robot reflex)."""
         if reason not in self.faults:
             self.faults.append(reason)
+        self.state[tc.SF_FAULTED] = 1.0
         self.mode = "fault"
 
     def reset(self) -> None:
         """Clear latched faults; the next tick with no chunk re-enters hold from the last command."""
         self.faults.clear()
+        self.state[tc.SF_FAULTED] = 0.0
         self.mode = "idle"
         self.hold_reference = None
 

@@ -1,8 +1,7 @@
-"""Serve-time ablations of the paper (Sec. 5.3), as pure functions on a backend's chunk arrays.
+"""Serve-time ablations of the paper (Sec. 5.3), as pure functions on a backend's planned chunk.
 
-A backend's `infer` returns a dict with ``start`` (4x4), ``twists`` (T, 6), ``gripper`` (T,),
-``stiffness`` (T, 6), ``displacement`` (T, 6) and ``dt``; an ablation returns a new dict of
-the same shape with the compliance channels replaced (the motion is never touched):
+A backend's `infer` returns a `shared.episode.PlannedChunk`; an ablation returns a new one with
+the compliance channels (stiffness, displacement) replaced (the motion is never touched):
 
 - ``none``: the policy's own k and d.
 - ``no_virtual``: no virtual displacement ("Comp w/o virtual", Table 2): the predicted
@@ -36,12 +35,11 @@ numpy only: `compvla-policy serve --policy scripted` stays light.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from shared import limits
 from shared.compliance import DIRECTION_EPS
+from shared.episode import PlannedChunk
 
 ABLATIONS = ("none", "no_virtual", "position", "fixed_k", "fixed_k_force")
 FIXED_K = np.array(limits.FIXED_K)  # Nm/rad, N/m: the paper's Fixed K
@@ -56,18 +54,12 @@ def check(name: str) -> str:
     return name
 
 
-def _with(out: dict[str, Any], *, stiffness=None, zero_displacement: bool = False) -> dict[str, Any]:
-    res = dict(out)
-    horizon = len(np.asarray(out["twists"]))
-    if stiffness is not None:
-        res["stiffness"] = np.tile(np.asarray(stiffness, dtype=float), (horizon, 1))
-    if zero_displacement:
-        res["displacement"] = np.zeros((horizon, 6))
-    return res
+def _uniform(plan: PlannedChunk, k) -> np.ndarray:
+    return np.tile(np.asarray(k, dtype=float), (plan.horizon, 1))
 
 
-def none(out: dict[str, Any]) -> dict[str, Any]:
-    return dict(out)
+def none(plan: PlannedChunk) -> PlannedChunk:
+    return plan
 
 
 def _per_space(d: np.ndarray, scale) -> np.ndarray:
@@ -79,31 +71,27 @@ def _per_space(d: np.ndarray, scale) -> np.ndarray:
     return res
 
 
-def no_virtual(out: dict[str, Any]) -> dict[str, Any]:
-    d = np.asarray(out["displacement"], dtype=float)
-
+def no_virtual(plan: PlannedChunk) -> PlannedChunk:
     def to_direction(block, norm):
         # Directions kept, lengths NO_VIRTUAL_NORM; a (near) zero d has no direction: stays 0.
         return np.where(norm > NO_VIRTUAL_NORM, NO_VIRTUAL_NORM / np.maximum(norm, 1e-300), 0.0)
 
-    return {**out, "displacement": _per_space(d, to_direction)}
+    return plan.replace(displacement=_per_space(plan.displacement, to_direction))
 
 
-def fixed_k(out: dict[str, Any]) -> dict[str, Any]:
-    return _with(out, stiffness=FIXED_K)
+def fixed_k(plan: PlannedChunk) -> PlannedChunk:
+    return plan.replace(stiffness=_uniform(plan, FIXED_K))
 
 
-def fixed_k_force(out: dict[str, Any]) -> dict[str, Any]:
-    k = np.asarray(out["stiffness"], dtype=float)
-    d = np.asarray(out["displacement"], dtype=float)
+def fixed_k_force(plan: PlannedChunk) -> PlannedChunk:
+    k = plan.stiffness
     # The spring along d is k_1 |d| (first compliance axis along d): keep it under the fixed k_1.
-    res = _with(out, stiffness=FIXED_K)
-    res["displacement"] = _per_space(d, lambda block, norm: k[:, block.start : block.start + 1] / FIXED_K[block.start])
-    return res
+    d = _per_space(plan.displacement, lambda block, norm: k[:, block.start : block.start + 1] / FIXED_K[block.start])
+    return plan.replace(stiffness=_uniform(plan, FIXED_K), displacement=d)
 
 
-def position(out: dict[str, Any]) -> dict[str, Any]:
-    return _with(out, stiffness=POSITION_K, zero_displacement=True)
+def position(plan: PlannedChunk) -> PlannedChunk:
+    return plan.replace(stiffness=_uniform(plan, POSITION_K), displacement=np.zeros((plan.horizon, 6)))
 
 
 _FUNCS = {
@@ -115,6 +103,6 @@ _FUNCS = {
 }
 
 
-def apply(name: str, out: dict[str, Any]) -> dict[str, Any]:
-    """The chunk arrays `out` under ablation `name` (a new dict; `out` is left as it is)."""
-    return _FUNCS[check(name)](out)
+def apply(name: str, plan: PlannedChunk) -> PlannedChunk:
+    """`plan` under ablation `name` (a new chunk where it changes; `plan` is left as it is)."""
+    return _FUNCS[check(name)](plan)

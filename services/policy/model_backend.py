@@ -28,6 +28,7 @@ import torch
 
 from shared import dataset as ds
 from shared import se3
+from shared.episode import BackendBase, Observation, PlannedChunk
 
 log = logging.getLogger("compvla.policy")
 
@@ -54,7 +55,10 @@ def pick_device(device: str | None) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-class CompVLABackend:
+class CompVLABackend(BackendBase):
+    """A language-conditioned policy: any task with an instruction, from the cameras it was
+    trained with, rendered at `camera_size`; no scene objects."""
+
     needs_instruction = True
     kind = "compvla"
     variant = "compvla"  # CompVLAConfig.variant of the checkpoints this spec serves
@@ -103,10 +107,7 @@ class CompVLABackend:
         self.name = self.kind
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
-    def check_task(self, task: str) -> str | None:
-        return None  # a language-conditioned policy takes any task with an instruction
-
-    def start_episode(self, task: str, instruction: str) -> None:
+    def start_episode(self, task: str, instruction: str, selected=None) -> None:
         self.policy.reset()
 
     def policy_name(self) -> str:
@@ -135,16 +136,16 @@ class CompVLABackend:
             self._run(images, state, "warm up")
 
     @torch.inference_mode()
-    def infer(self, obs) -> dict:
+    def infer(self, obs: Observation) -> PlannedChunk:
         out = self._run(obs.images, _state(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
-        return {
-            "start": se3.pose_to_matrix(obs.state.tcp_pose),
-            "twists": out["twists"][0],
-            "gripper": out["gripper"][0],
-            "stiffness": out["stiffness"][0],
-            "displacement": out["displacement"][0],
-            "dt": self.config.chunk_dt,
-        }
+        return PlannedChunk(
+            start=se3.pose_to_matrix(obs.state.tcp_pose),
+            twists=out["twists"][0],
+            dt=self.config.chunk_dt,
+            gripper=out["gripper"][0],
+            stiffness=out["stiffness"][0],
+            displacement=out["displacement"][0],
+        )
 
 
 class Pi0Backend(CompVLABackend):

@@ -10,10 +10,11 @@ scripted operator: an absolute reference, so tracking lag does not accumulate); 
 frames are interpolated along the screw between them, k and d linearly. After the last frame
 it holds the last pose, k and d.
 
-Which demonstration: `select(i, task)` picks the task's demonstration i mod N (N: those of the
-task; all of them when the metadata names no task) for the i-th evaluation episode and returns
-it with its scene (the ``seed`` and ``task`` of `shared.dataset.EPISODES_META`), so the sim is
-reset to the scene the demonstration was recorded in. Served over zenoh (`compvla-policy serve
+Which demonstration: `select(i, task)` gives the task's demonstration i mod N (N: those of the
+task; all of them when the metadata names no task) for the i-th evaluation episode, with its
+scene (the ``seed`` and ``task`` of `shared.dataset.EPISODES_META`), so the sim is reset to the
+scene the demonstration was recorded in; `start_episode(task, instruction, selected=demo)`
+replays it. Served over zenoh (`compvla-policy serve
 --policy replay:DIR`), each started episode takes the next demonstration of its task; start
 the task with that demonstration's seed (`compvla-policy serve` logs it).
 
@@ -42,6 +43,7 @@ from shared.dataset import (
     pose_from_state,
     read_episodes_meta,
 )
+from shared.episode import BackendBase, Observation, PlannedChunk
 from shared.messages import CHUNK_HORIZON
 
 log = logging.getLogger("compvla.policy")
@@ -154,19 +156,16 @@ def load_demonstrations(path: str | Path) -> list[Demonstration]:
     return demos
 
 
-class ReplayBackend:
-    """The serve backend of `--policy replay:DATASET` (the interface of ScriptedBackend)."""
+class ReplayBackend(BackendBase):
+    """The serve backend of `--policy replay:DATASET`: the demonstration is the plan (no cameras,
+    no instruction, no scene objects)."""
 
-    device = "cpu"
-    cameras: tuple[str, ...] = ()  # the demonstration is the plan: no images needed
-    needs_instruction = False
+    name = "replay"
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.demos = load_demonstrations(path)
-        self.name = "replay"
         self._task = ""
-        self._selected: int | None = None
         self._next: dict[str, int] = {}  # task -> how many episodes of it were started (serve mode)
         self.demo: Demonstration | None = None
         self._t0_ns: int | None = None
@@ -177,11 +176,10 @@ class ReplayBackend:
 
     def select(self, episode: int, task: str = "") -> Demonstration:
         """The demonstration the `episode`-th evaluation episode of `task` replays (its demonstration
-        number `episode` mod N, N those of the task), taken by the next `start_episode`; reset the
-        sim to its `seed`."""
+        number `episode` mod N, N those of the task), for `start_episode(..., selected=)`; reset
+        the sim to its `seed`."""
         candidates = self._of_task(task) or self.demos
-        self._selected = self.demos.index(candidates[episode % len(candidates)])
-        return self.demos[self._selected]
+        return candidates[episode % len(candidates)]
 
     # -- the backend interface ---------------------------------------------------------------
     def check_task(self, task: str) -> str | None:
@@ -190,9 +188,10 @@ class ReplayBackend:
             return f"replay:{self.path} has no demonstration of task {task or '(none)'!r} (it has: {have})"
         return None
 
-    def start_episode(self, task: str, instruction: str) -> None:
-        if self._selected is not None:
-            self.demo, self._selected = self.demos[self._selected], None
+    def start_episode(self, task: str, instruction: str, selected: Demonstration | None = None) -> None:
+        """Replays `selected` (from `select`), else the task's next demonstration (serve mode)."""
+        if selected is not None:
+            self.demo = selected
         else:
             candidates = self._of_task(task) or self.demos
             n = self._next.get(task, 0)
@@ -204,19 +203,16 @@ class ReplayBackend:
             )
         self._task, self._t0_ns = task, None
 
-    def warmup(self) -> None:
-        return None
-
     def policy_name(self) -> str:
         return f"replay:{self.path.name}" + (f"/{self.demo.index}" if self.demo is not None else "")
 
-    def exhausted(self, t_ns: int) -> bool:
+    def exhausted(self, stamp_ns: int) -> bool:
         """True once the demonstration is over (plus SETTLE_S): nothing more will happen."""
         if self.demo is None or self._t0_ns is None:
             return False
-        return (t_ns - self._t0_ns) / 1e9 > self.demo.duration_s + SETTLE_S
+        return (stamp_ns - self._t0_ns) / 1e9 > self.demo.duration_s + SETTLE_S
 
-    def infer(self, obs) -> dict[str, np.ndarray]:
+    def infer(self, obs: Observation) -> PlannedChunk:
         if self.demo is None:
             self.start_episode(obs.task, obs.instruction)
         if self._t0_ns is None:
@@ -225,11 +221,11 @@ class ReplayBackend:
         demo = self.demo
         knots = [demo.pose(t + i * DT) for i in range(CHUNK_HORIZON + 1)]
         values = [demo.values(t + i * DT) for i in range(1, CHUNK_HORIZON + 1)]
-        return {
-            "start": knots[0],
-            "twists": chunks.twists_through(knots, DT),
-            "gripper": np.array([v[2] for v in values]),
-            "stiffness": np.stack([v[0] for v in values]),
-            "displacement": np.stack([v[1] for v in values]),
-            "dt": DT,
-        }
+        return PlannedChunk(
+            start=knots[0],
+            twists=chunks.twists_through(knots, DT),
+            dt=DT,
+            gripper=np.array([v[2] for v in values]),
+            stiffness=np.stack([v[0] for v in values]),
+            displacement=np.stack([v[1] for v in values]),
+        )

@@ -20,18 +20,21 @@ Threads (zenoh callbacks only store the newest message, never compute):
 Refusals (no chunk is published, the reason goes into TaskStatus.reason and the health detail):
 no RobotState yet, a stale one (older than `max_age_s`, default 0.5 s), a required camera
 missing or stale, no instruction for a model that needs one, no (or stale) SceneObjects
-(…/scene/objects) for a backend that `needs_scene` ("no scene objects yet"), an unsupported
+(…/scene/objects) for a task the backend `needs_scene` for ("no scene objects yet"), an unsupported
 task, an inference error or an invalid chunk. Observation age is measured against `clock`: `wall`
 (time.time_ns(); hosts synchronised by NTP/PTP) or `robot` (the robot's clock advanced by
 the local time since its latest RobotState arrived: for a simulator stamping sim time, like
 ROS's use_sim_time; a state stream that stops is then stale by its arrival time).
 
-Backends (`load_backend`): `scripted` (services/policy/scripted.py, no torch), `compvla:DIR`
-(services/policy/model_backend.py, a saved CompVLAPolicy with its processors), `pi0:DIR` (the
-pi0 baseline of the same backbone, executed by stiff position control), `replay:DATASET`
-(services/policy/replay.py, a converted demonstration replayed). torch is imported only for
-model specs. An ablation (`--ablation`, services/policy/ablations.py: no_virtual, fixed_k,
-position) rewrites every inference's k and d before the chunk is built.
+Backends (`load_backend`, the one parser of a policy spec, `compvla eval`'s too): `scripted`
+(services/policy/scripted.py, no torch), `compvla:DIR` (services/policy/model_backend.py, a saved
+CompVLAPolicy with its processors), `pi0:DIR` (the pi0 baseline of the same backbone, executed by
+stiff position control), `replay:DATASET` (services/policy/replay.py, a converted demonstration
+replayed). torch is imported only for model specs. Each is a `shared.episode.PolicyBackend`: its
+`infer` returns a `PlannedChunk`, which `shared.episode.to_motion_chunk` turns into the MotionChunk.
+An ablation (`--ablation`, services/policy/ablations.py: no_virtual, fixed_k, position) rewrites
+every inference's k and d before the chunk is built. The start handshake (an episode runs from the
+scene's acknowledgement on, on states stamped after it) is `shared.episode.EpisodeStart`.
 """
 
 from __future__ import annotations
@@ -39,13 +42,21 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import OrderedDict, deque
+from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from shared import chunks
+from shared.episode import (
+    Acknowledgements,
+    EpisodeStart,
+    Observation,
+    PlannedChunk,
+    PolicyBackend,
+    to_motion_chunk,
+)
 from shared.messages import (
     CHUNK_DT_S,
     TASK_ACK_TIMEOUT_S,
@@ -67,58 +78,44 @@ RETRY_S = 0.05  # after a refusal, look again this soon
 CLOCKS = ("wall", "robot")
 
 
-# --- what a backend sees and returns ---------------------------------------------------------
+# --- the backends ---------------------------------------------------------------------------
+
+__all__ = ["Observation", "PolicyBackend", "PolicyServer", "load_backend", "parse_spec", "serve"]
+POLICY_KINDS = ("scripted", "replay", "compvla", "pi0")
 
 
-@dataclass
-class Observation:
-    state: RobotState
-    images: dict[str, np.ndarray]  # camera name -> (H, W, 3) uint8
-    instruction: str
-    task: str
-    age_s: float  # of the RobotState, at the snapshot
-    scene: SceneObjects | None = None  # newest …/scene/objects, for a backend that needs_scene
-
-
-class PolicyBackend(Protocol):
-    name: str
-    device: str
-    cameras: tuple[str, ...]  # camera names the policy needs (…/camera/<name>)
-    needs_instruction: bool
-    # Optional `needs_scene`: a bool, or a function of the task: the server then subscribes
-    # …/scene/objects and refuses to plan until SceneObjects arrived (Observation.scene).
-
-    def check_task(self, task: str) -> str | None: ...  # a reason when the task is not supported
-
-    def start_episode(self, task: str, instruction: str) -> None: ...
-
-    def warmup(self) -> None: ...
-
-    def policy_name(self) -> str: ...
-
-    def infer(self, obs: Observation) -> dict[str, Any]:
-        """start (4x4), twists (T, 6), gripper (T,), stiffness (T, 6), displacement (T, 6), dt."""
-        ...
+def parse_spec(spec: str) -> tuple[str, str]:
+    """(kind, directory) of a policy spec, or a ValueError saying what is wrong with it."""
+    kind, sep, path = spec.partition(":")
+    if kind not in POLICY_KINDS or (kind == "scripted") == bool(sep):
+        raise ValueError(
+            f"unknown policy spec {spec!r}: use scripted, replay:DATASET_DIR, compvla:CHECKPOINT_DIR "
+            "or pi0:CHECKPOINT_DIR"
+        )
+    if kind != "scripted":
+        if not path:
+            raise ValueError(f"policy spec {spec!r}: give the directory, {kind}:DIR")
+        if not Path(path).is_dir():
+            what = "dataset" if kind == "replay" else "checkpoint"
+            raise ValueError(f"policy {spec}: no such {what} directory {path!r}")
+    return kind, path
 
 
 def load_backend(spec: str, device: str | None = None) -> PolicyBackend:
-    """`scripted`, `replay:DATASET`, `compvla:DIR` or `pi0:DIR` (the pi0 baseline, model_backend.py)."""
-    kind, _, path = spec.partition(":")
-    if kind == "scripted" and not path:
+    """`scripted`, `replay:DATASET`, `compvla:DIR` or `pi0:DIR` (the pi0 baseline, model_backend.py);
+    a ValueError for a bad spec or directory, an ImportError for a model spec without torch."""
+    kind, path = parse_spec(spec)
+    if kind == "scripted":
         from .scripted import ScriptedBackend
 
         return ScriptedBackend()
-    if kind == "replay" and path:
+    if kind == "replay":
         from .replay import ReplayBackend
 
         return ReplayBackend(path)
-    if kind in ("compvla", "pi0") and path:
-        from .model_backend import load_model_backend
+    from .model_backend import load_model_backend
 
-        return load_model_backend(kind, path, device)
-    raise ValueError(
-        f"unknown policy spec {spec!r}: use scripted, replay:DATASET_DIR, compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR"
-    )
+    return load_model_backend(kind, path, device)
 
 
 # --- the newest observations -----------------------------------------------------------------
@@ -154,13 +151,13 @@ class Episode:
     # A task started by a TaskCommand runs only once the scene's owner (sim or controller) has
     # acknowledged it by reporting it running: before that its start may never have reached a
     # controller (one restarting), and states from before the reset would plan from where the
-    # last episode ended. Unacknowledged after TASK_ACK_TIMEOUT_S, the episode fails.
-    ready: bool = True
+    # last episode ended. Unacknowledged after TASK_ACK_TIMEOUT_S, the episode fails. States and
+    # scene objects stamped before the acknowledgement (sim clock, the RobotState's) come from
+    # before the reset, whatever order they arrive in (the acknowledgement can overtake the
+    # start, and the start the last pre-reset state): `EpisodeStart.fresh`. Without a task id
+    # (--task on the command line) it runs at once, from any state.
+    start: EpisodeStart = field(default_factory=lambda: EpisodeStart("", 0))
     started: float = field(default_factory=time.monotonic)
-    # The stamp of the scene's acknowledgement (sim clock, the RobotState's): states and scene
-    # objects stamped before it come from before the reset, whatever order they arrive in (the
-    # acknowledgement can overtake the start, and the start the last pre-reset state). 0: any.
-    since_ns: int = 0
 
 
 @dataclass
@@ -207,9 +204,8 @@ class PolicyServer:
         self._scene: SceneObjects | None = None  # newest …/scene/objects (only when the backend needs it)
         self._task_instructions: dict[str, str] = {}  # task -> instruction seen in others' TaskStatus
         self._seq = 0
-        # task id -> stamp of the first `running` the scene reported for it (the sim's own clock;
-        # 0 from an acknowledger without a scene to reset), newest 16
-        self._acked: OrderedDict[str, int] = OrderedDict()
+        # task id -> stamp of the first `running` the scene reported for it, newest 16
+        self._acked = Acknowledgements(keep=16)
         self._last_logged_reason = None
         s = rt.session
         self.chunk_pub = MessagePublisher(s, self.keys.policy_chunk, first_put_wait_s=1.0, stop_event=rt.stop_event)
@@ -218,9 +214,9 @@ class PolicyServer:
             subscribe(s, self.keys.robot_state, RobotState, self._on_state),
             subscribe(s, self.keys.task_command, TaskCommand, self._on_command),
             subscribe(s, self.keys.task_status, TaskStatus, self._on_task_status),
+            # kept for the tasks the backend `needs_scene` for (which the next start may name)
+            subscribe(s, self.keys.scene_objects, SceneObjects, self._on_scene),
         ]
-        if getattr(backend, "needs_scene", False):
-            self._subs.append(subscribe(s, self.keys.scene_objects, SceneObjects, self._on_scene))
         self._camera_sub = (
             WorkerSubscriber(s, self.keys.cameras, CameraFrame, self._on_frame, capacity=4 * len(backend.cameras))
             if backend.cameras
@@ -242,9 +238,8 @@ class PolicyServer:
 
     def _on_command(self, cmd: TaskCommand, _sample) -> None:
         if cmd.command == "start":
-            ready = not cmd.task_id or cmd.task_id in self._acked
-            since = self._acked.get(cmd.task_id, 0) if cmd.task_id else 0
-            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, ready=ready, since_ns=since))
+            start = EpisodeStart.begin(cmd.task_id, self._acked)
+            self.start_episode(Episode(cmd.task_id, cmd.task, cmd.instruction, start=start))
         elif cmd.command == "stop" and cmd.task_id and (ep := self.episode) is not None and ep.task_id != cmd.task_id:
             return  # a stop for another (an earlier, failed) task: the running episode goes on
         else:
@@ -256,16 +251,9 @@ class PolicyServer:
         if st.task and st.instruction:
             self._task_instructions[st.task] = st.instruction
         ep = self.episode
-        if st.task_id and st.state == "running" and st.task_id not in self._acked:
-            # An acknowledgement may overtake its start (another key). Only a sim resets a scene:
-            # its stamp is on the RobotState's clock (an FR3 acknowledger stamps the wall clock).
-            self._acked[st.task_id] = st.stamp_ns if st.source == "sim" else 0
-            while len(self._acked) > 16:
-                self._acked.popitem(last=False)
-        if ep is not None and not ep.ready and st.task_id == ep.task_id and st.state == "running":
-            ep.since_ns = self._acked.get(st.task_id, 0)
+        self._acked.note(st)  # an acknowledgement may overtake its start (another key)
+        if ep is not None and st.task_id == ep.task_id and st.state == "running" and ep.start.acknowledge(self._acked):
             self._state = self._scene = None  # only states (and scenes) from after the reset from now on
-            ep.ready = True
         if ep is not None and st.state in ("succeeded", "failed", "stopped") and st.task in ("", ep.task):
             if not ep.task_id or st.task_id in ("", ep.task_id):
                 self.end_episode("idle", f"episode ended: {st.state} ({st.source or 'task'})")
@@ -282,7 +270,7 @@ class PolicyServer:
             self.backend.start_episode(ep.task, ep.instruction)
             self.episode = ep
             # Always published: it is the policy's acknowledgement of this task id.
-            waiting = "" if ep.ready else f"waiting for the scene to start task {ep.task_id}"
+            waiting = "" if ep.start.acknowledged else f"waiting for the scene to start task {ep.task_id}"
             self._set_status("running", waiting, ep, force=True)
         log.info("episode", extra={"task": ep.task, "task_id": ep.task_id, "instruction": ep.instruction})
 
@@ -337,7 +325,7 @@ class PolicyServer:
         if state is None:
             return None, f"incomplete observation: no RobotState received on {self.keys.robot_state}"
         msg, arrival = state
-        if msg.stamp_ns < ep.since_ns:
+        if not ep.start.fresh(msg):
             return None, f"incomplete observation: no RobotState yet from after the scene's reset for task {ep.task_id}"
         now_ns = self._now_ns(state)
         since_arrival = time.monotonic() - arrival
@@ -367,35 +355,26 @@ class PolicyServer:
         if self.backend.needs_instruction and not instruction:
             return None, f"no instruction for task {ep.task!r}: give one in the TaskCommand or --instruction"
         scene = self._scene
-        if self._needs_scene(ep.task):
+        if self.backend.needs_scene(ep.task):
             if scene is None:
                 return None, f"incomplete observation: no scene objects yet on {self.keys.scene_objects}"
-            if scene.stamp_ns < ep.since_ns:
+            if not ep.start.fresh(scene):
                 return None, f"incomplete observation: no scene objects yet from after the reset for task {ep.task_id}"
             scene_age = (now_ns - scene.stamp_ns) / 1e9
             if scene_age > self.max_age_s:
                 return None, f"stale observation: scene objects are {scene_age:.2f} s old ({limit})"
         return Observation(msg, images, instruction, ep.task, age, scene), ""
 
-    def _needs_scene(self, task: str) -> bool:
-        needs = getattr(self.backend, "needs_scene", False)
-        return bool(needs(task) if callable(needs) else needs)
-
     # -- inference ------------------------------------------------------------------------------
-    def build_chunk(self, out: dict[str, Any], obs: Observation, ep: Episode) -> MotionChunk:
+    def build_chunk(self, plan: PlannedChunk, obs: Observation, ep: Episode) -> MotionChunk:
         self._seq += 1
-        return chunks.from_twists(
-            np.asarray(out["start"], dtype=float),
-            out["twists"],
-            float(out["dt"]),
+        return to_motion_chunk(
+            plan,
             seq=self._seq - 1,
             stamp_ns=self._now_ns(self._state),
             obs_stamp_ns=obs.state.stamp_ns,
             task_id=ep.task_id,
             policy=self.backend.policy_name(),
-            gripper=out["gripper"],
-            stiffness=np.clip(np.asarray(out["stiffness"], dtype=float), 0.0, None),
-            displacement=out["displacement"],
         )
 
     def step(self) -> bool:
@@ -403,17 +382,18 @@ class PolicyServer:
         ep = self.episode
         if ep is None:
             return False
-        if not ep.ready and time.monotonic() - ep.started > self.ack_timeout_s:
+        if not ep.start.acknowledged and time.monotonic() - ep.started > self.ack_timeout_s:
             reason = f"not acknowledged: no controller started task {ep.task_id} within {self.ack_timeout_s:g} s"
             log.warning("task not acknowledged", extra={"task_id": ep.task_id})
             self.end_episode("failed", reason, ep)
             return False
-        obs, reason = self.snapshot(ep) if ep.ready else (None, f"waiting for the scene to start task {ep.task_id}")
+        waiting = f"waiting for the scene to start task {ep.task_id}"
+        obs, reason = self.snapshot(ep) if ep.start.acknowledged else (None, waiting)
         if obs is not None:
             t0 = time.perf_counter()
             try:
-                out = ablations.apply(self.ablation, self.backend.infer(obs))
-                chunk = self.build_chunk(out, obs, ep)
+                plan = ablations.apply(self.ablation, self.backend.infer(obs))
+                chunk = self.build_chunk(plan, obs, ep)
             except Exception as exc:  # a model error must not take the service down
                 log.exception("inference failed")
                 reason = f"inference failed: {type(exc).__name__}: {str(exc)[:300]}"
@@ -520,20 +500,10 @@ class PolicyServer:
         self.status_pub.close()
 
 
-def serve(
-    spec: str,
-    rt: ServiceRuntime,
-    *,
-    device: str | None = None,
-    max_age_s: float = 0.5,
-    period_s: float = CHUNK_DT_S,
-    clock: str = "wall",
-    task: str = "",
-    instruction: str = "",
-    ablation: str = "none",
-) -> None:
-    """Load the backend, warm it up, then serve until the runtime stops (`ablation`: services/policy/ablations.py)."""
-    ablations.check(ablation)
+def serve(spec: str, rt: ServiceRuntime, *, device: str | None = None, **options: Any) -> None:
+    """Load the backend, warm it up, then serve until the runtime stops. `options` are the
+    PolicyServer's (max_age_s, period_s, clock, task, instruction, ablation: services/policy/ablations.py)."""
+    ablations.check(options.get("ablation", "none"))
     rt.set_health("starting", policy=spec, phase="loading")
     backend = load_backend(spec, device)
     rt.set_health("starting", policy=backend.name, device=backend.device, phase="warmup")
@@ -541,16 +511,7 @@ def serve(
     backend.warmup()
     warmup_ms = (time.perf_counter() - t0) * 1e3
     log.info("ready", extra={"policy": backend.name, "device": backend.device, "warmup_ms": round(warmup_ms, 1)})
-    server = PolicyServer(
-        backend,
-        rt,
-        max_age_s=max_age_s,
-        period_s=period_s,
-        clock=clock,
-        task=task,
-        instruction=instruction,
-        ablation=ablation,
-    )
+    server = PolicyServer(backend, rt, **options)
     try:
         server.run(warmup_ms)
     finally:

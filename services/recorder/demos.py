@@ -23,12 +23,13 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from shared import se3
+from shared.episode import Acknowledgements, EpisodeStart
 from shared.keys import Keys
 from shared.messages import RobotState, SceneObjects, TaskCommand, TaskStatus, TeleopTarget
 from shared.pubsub import MessagePublisher, subscribe
@@ -120,26 +121,68 @@ def progress_line(i: int, n: int, r: DemoResult, results: list[DemoResult]) -> s
 
 @dataclass
 class _Latest:
-    """What the operator sees: the newest RobotState, TaskStatus and SceneObjects."""
+    """What the operator sees: the newest RobotState, TaskStatus and SceneObjects, and the
+    follower's acknowledgements of task starts (shared.episode, the policy server's handshake)."""
 
     state: RobotState | None = None
     status: TaskStatus | None = None
     scene: SceneObjects | None = None
+    acks: Acknowledgements = field(default_factory=Acknowledgements)
 
     def subscribe(self, session, keys: Keys) -> list:
         """Keep them from `session` (a zenoh session, or the lockstep recorder's bus)."""
 
-        def keep(field: str):
-            return lambda msg, _sample: setattr(self, field, msg)
+        def keep(name: str):
+            return lambda msg, _sample: setattr(self, name, msg)
+
+        def keep_status(msg: TaskStatus, _sample) -> None:
+            self.acks.note(msg)
+            self.status = msg
 
         return [
             subscribe(session, keys.robot_state, RobotState, keep("state")),
-            subscribe(session, keys.task_status, TaskStatus, keep("status")),
+            subscribe(session, keys.task_status, TaskStatus, keep_status),
             subscribe(session, keys.scene_objects, SceneObjects, keep("scene")),
         ]
 
+    def begin(self, task_id: str) -> EpisodeStart:
+        """The handshake of a start about to be sent: only an acknowledgement from now on counts."""
+        self.acks.forget(task_id)
+        return EpisodeStart.begin(task_id, self.acks)
+
     def clear(self) -> None:
         self.state = self.status = self.scene = None
+
+    def outcome(self, task_id: str) -> tuple[str, float, str]:
+        """(state, metric, reason) of the episode by the newest status; "stopped" when the operator
+        finished before the sim decided, "unknown" without a status of it."""
+        st = self.status
+        if st is None or st.task_id != task_id:
+            return "unknown", 0.0, ""
+        return ("stopped" if st.state == "running" else st.state), st.metric, st.reason
+
+
+@dataclass
+class _Ending:
+    """When the operator stops (both paths): once the sim decided the episode. After a success it
+    goes on AFTER_SUCCESS_S, as a person does: a replay of the recording then has slack, not its
+    last instant only."""
+
+    task_id: str
+    decided_at: float | None = None  # operator time at which the sim decided
+
+    def over(self, st: TaskStatus | None, t: float) -> bool:
+        if st is None or st.task_id != self.task_id or st.state == "running":
+            return False
+        self.decided_at = t if self.decided_at is None else self.decided_at
+        return st.state != "succeeded" or t - self.decided_at >= AFTER_SUCCESS_S
+
+
+def teleop_target(stamp_ns: int, seq: int, task: str, pose, gripper: float) -> TeleopTarget:
+    """The scripted operator's leader target: `pose` a 4x4 TCP pose."""
+    return TeleopTarget(
+        stamp_ns=stamp_ns, seq=seq, source=f"scripted:{task}", pose=se3.matrix_to_pose(pose), gripper=gripper
+    )
 
 
 def controller_command(task: str, cameras: str, camera_hz: float) -> list[str]:
@@ -185,26 +228,21 @@ class DemoRunner:
 
     def run_episode(self, seed: int, stop: threading.Event, max_s: float = 90.0) -> DemoResult:
         task_id = task_id_of(self.task, seed)
+        start = self.latest.begin(task_id)
         self.commands.put(
             TaskCommand(stamp_ns=time.time_ns(), command="start", task=self.task, task_id=task_id, seed=seed)
         )
         t_start = time.monotonic()
-        # The scene is reset when the follower's task status carries this episode's id.
-        while not stop.is_set():
-            st = self.latest.status
-            if st is not None and st.task_id == task_id and st.state == "running":
-                break
-            if st is not None and st.task_id == task_id and st.state == "failed":
-                return DemoResult(seed, "failed", 0.0, st.reason, 0.0)
+        # The scene is reset when the follower's task status reports this episode's id running;
+        # the episode starts from the first state and scene stamped at or after that.
+        while not stop.is_set() and not start.acknowledge(self.latest.acks):
+            refused = start.refusal(self.latest.status)
+            if refused is not None:
+                return DemoResult(seed, "failed", 0.0, refused, 0.0)
             if time.monotonic() - t_start > 15.0:
                 raise TimeoutError(f"the follower did not start episode {task_id}")
             time.sleep(0.01)
-        reset_ns = self.latest.status.stamp_ns
-
-        def fresh(msg) -> bool:
-            return msg is not None and msg.stamp_ns >= reset_ns
-
-        while not stop.is_set() and not (fresh(self.latest.state) and fresh(self.latest.scene)):
+        while not stop.is_set() and not start.ready(self.latest.state, self.latest.scene):
             if time.monotonic() - t_start > 20.0:
                 raise TimeoutError(f"no robot state and scene of episode {task_id} from the follower")
             time.sleep(0.005)
@@ -214,16 +252,11 @@ class DemoRunner:
         # machine) gets the same demonstration, only slower.
         period = 1.0 / TARGET_HZ
         next_t = time.monotonic()
-        decided_at: float | None = None
+        ending = _Ending(task_id)
         while not stop.is_set():
             t = (self.latest.state.stamp_ns - first.stamp_ns) * 1e-9
-            st = self.latest.status
-            if st is not None and st.task_id == task_id and st.state != "running":
-                # The sim decided the episode. After a success the operator goes on a moment, as a
-                # person does: a replay of the recording then has slack, not its last instant only.
-                decided_at = t if decided_at is None else decided_at
-                if st.state != "succeeded" or t - decided_at >= AFTER_SUCCESS_S:
-                    break
+            if ending.over(self.latest.status, t):
+                break
             state = self.latest.state
             T = operator.target(t, state, self.latest.scene)
             if T is None or t > max_s:
@@ -240,25 +273,12 @@ class DemoRunner:
                     },
                 )
             self.seq += 1
-            self.targets.put(
-                TeleopTarget(
-                    stamp_ns=time.time_ns(),
-                    seq=self.seq,
-                    source=f"scripted:{self.task}",
-                    pose=se3.matrix_to_pose(T),
-                    gripper=operator.gripper,
-                )
-            )
+            self.targets.put(teleop_target(time.time_ns(), self.seq, self.task, T, operator.gripper))
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))
         time.sleep(0.3)  # the last state and status of the episode reach the recorder
-        st = self.latest.status
+        state, metric, reason = self.latest.outcome(task_id)
         self.commands.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id=task_id))
-        state = st.state if st is not None and st.task_id == task_id else "unknown"
-        if state == "running":
-            state = "stopped"  # the operator finished before the sim decided
-        metric = st.metric if st is not None and st.task_id == task_id else 0.0
-        reason = st.reason if st is not None and st.task_id == task_id else ""
         return DemoResult(seed, state, metric, reason, time.monotonic() - t_start)
 
     def close(self) -> None:

@@ -31,10 +31,13 @@ making it heavy to guide. The command is checked finite, clamped per joint (20 N
 with no follower wrench for 100 ms (measured on arrival: the follower's stamps are on its own
 clock) it is dropped at once and the rate limit ramps the torque out.
 
-pylibfranka's bindings do not release the GIL, so the loop has its own process ("spawn"). The
-loop writes its newest pose into shared memory (a sequence lock: no pickling, no feeder thread
-in the loop's process); follower wrenches go into it through a multiprocessing queue that the loop
-drains with get_nowait once per tick; status comes back at 10 Hz. With `--leader-gripper` a third
+The loop runs in a process of its own (pylibfranka's bindings do not release the GIL), the one
+FR3 loop process the controller's follower runs in too (`shared.fr3_loop`: connection, robot
+clock, late reads, statistics, stop ramp, shutdown, typed messages); `LeaderLoop` gives it the
+haptic law. The loop writes its newest pose into shared memory (a sequence lock: no pickling, no
+feeder thread in the loop's process); follower wrenches (`FollowerWrench`) go into it through a
+multiprocessing queue that the loop drains without waiting once per tick, after the write;
+`LoopStatus` with a `LeaderStatus` comes back at 10 Hz. With `--leader-gripper` a third
 small process reads the leader's Franka hand (Gripper.read_once blocks for its next state, GIL
 held) and its width is published as the target's gripper width; otherwise `--gripper-width`.
 
@@ -59,20 +62,19 @@ import logging
 import math
 import multiprocessing as mp
 import os
-import queue
 import signal
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from shared import chunks, se3
-from shared.loopqueue import drain, put_latest, put_or_drop, wait_ready
+from shared.fr3_loop import LoopMessage, LoopProcess, RobotLoopBody
+from shared.tickloop import Command, TickLoop
 
 log = logging.getLogger("compvla.teleop")
-STATUS_EVERY = 100  # ticks: 10 Hz
-STOP_RAMP_TICKS = 100  # at most 100 Nm of torque to ramp out at 1 Nm per tick
 HAND_PATHS = ("line", "circle")
 
 
@@ -188,11 +190,6 @@ class LeaderTorque:
         self.tau = self.tau + step
         return self.tau
 
-    def ramp_out(self) -> np.ndarray:
-        """One rate-limited step towards zero torque (shutdown)."""
-        self.tau = self.tau - np.clip(self.tau, -self.gains.tau_step, self.gains.tau_step)
-        return self.tau
-
 
 # --- the emulated hand (tests and demos only) -----------------------------------------------------
 @dataclass(frozen=True)
@@ -286,7 +283,7 @@ class PoseSlot:
         return None
 
 
-# --- the loop process -------------------------------------------------------------------------------
+# --- the loop process (shared.fr3_loop, with the haptic law) ------------------------------------------
 @dataclass
 class LeaderLoopConfig:
     leader_ip: str
@@ -296,142 +293,99 @@ class LeaderLoopConfig:
     max_ticks: int | None = None
 
 
-def _put(q, item, counter: list[int]) -> None:
-    if not put_or_drop(q, item):
-        counter[0] += 1
+@dataclass(slots=True, eq=False)
+class FollowerWrench(LoopMessage):
+    """The follower's newest contact wrench and TCP orientation, stamped on arrival (monotonic clock:
+    the follower's stamps are on its own clock)."""
+
+    t_rx_ns: int
+    wrench: np.ndarray  # (6,) RobotState.wrench_tcp: the follower's TCP frame, (torque, force)
+    tcp_quat: np.ndarray  # (4,) the follower's TCP orientation (w, x, y, z)
+    ARRAYS: ClassVar = {"wrench": (6,), "tcp_quat": (4,)}
+    FIELDS: ClassVar = {"t_rx_ns": int}
 
 
-def _pct(a: np.ndarray, p: float) -> float:
-    return float(np.percentile(a, p)) if len(a) else 0.0
+@dataclass(slots=True, eq=False)
+class LeaderStatus(LoopMessage):
+    """The haptic law's part of the 10 Hz status (LoopStatus.law)."""
+
+    wrenches: int  # follower wrenches taken
+    wrench_age_ms: float
+    haptic_force_n: float
+    haptic_moment_nm: float
+    tau: np.ndarray
+    clamps: dict
+    hand_error_m: float
+    ARRAYS: ClassVar = {"tau": (7,)}
+    FIELDS: ClassVar = {
+        "wrenches": int,
+        "wrench_age_ms": float,
+        "haptic_force_n": float,
+        "haptic_moment_nm": float,
+        "clamps": dict,
+        "hand_error_m": float,
+    }
 
 
-def leader_loop_main(cfg: LeaderLoopConfig, slot: PoseSlot, wrenches, telemetry, stop) -> None:
-    """Body of the loop process: connect, 1 kHz haptic torque control until stopped or faulted."""
-    stopping = [False]
+class LeaderLoop(RobotLoopBody):
+    """The haptic law in the FR3 loop: per tick the leader's TCP (pinocchio), `LeaderTorque`, and its
+    pose into the shared-memory slot; follower wrenches are taken after the write."""
 
-    def on_signal(*_):
-        stopping[0] = True
+    who = "leader"
+    stop_ramp_ticks = 100  # at most 100 Nm of torque to ramp out at 1 Nm per tick
+    coriolis = False  # a haptic device: no Coriolis compensation, no dynamic model
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
-    dropped = [0]
-    parent = os.getppid()
-    try:
-        import pylibfranka as pf
+    def __init__(self, cfg: LeaderLoopConfig, slot: PoseSlot) -> None:
+        super().__init__(cfg.leader_ip, cfg.enforce_realtime, cfg.max_ticks)
+        self.cfg, self.slot = cfg, slot
 
+    def build(self, backend) -> TickLoop:
         from shared.kinematics import FR3Kinematics
 
-        config = pf.RealtimeConfig.kEnforce if cfg.enforce_realtime else pf.RealtimeConfig.kIgnore
-        robot = pf.Robot(cfg.leader_ip, config)
-        state = robot.read_once()
-        kin = FR3Kinematics()
-    except Exception as exc:
-        _put(telemetry, ("ended", {"fault": f"leader: cannot connect to {cfg.leader_ip}: {exc}"}), dropped)
-        return
-    time0_ms = int(round(state.time.to_sec() * 1000.0))
-    wall0_ns = time.time_ns()
-    kin.update(np.array(state.q), np.zeros(7))
-    O_T_EE = np.asarray(state.O_T_EE, dtype=float).reshape((4, 4), order="F")  # column-major
-    disagreement = float(np.linalg.norm(kin.T[:3, 3] - O_T_EE[:3, 3]))
-    law = LeaderTorque(cfg.gains)
-    hand = None
-    if cfg.hand_path:
-        hand = EmulatedHand(HandPath(cfg.hand_path), kin.T, state.time.to_sec())
-    window = 1000
-    periods = np.zeros(window)
-    computes = np.zeros(window)
-    ticks, late_reads, wrenches_in, max_step = 0, 0, 0, 0.0
-    last_start = None
-    last_tau = np.zeros(7)
-    fault = None
+        cfg = self.cfg
+        self.kinematics = FR3Kinematics()
+        self.torque = LeaderTorque(cfg.gains)
+        self.hand = None
+        if cfg.hand_path:
+            T0 = self.kinematics.forward(np.array(backend.state.q))
+            self.hand = EmulatedHand(HandPath(cfg.hand_path), T0, backend.now_ns() * 1e-9)
+        self.wrenches_in = 0
+        return TickLoop(backend, self._step, clock="realtime")
 
-    def status(stamp_ns: int) -> dict:
-        n = min(ticks, window)
-        return {
-            "stamp_ns": stamp_ns,
-            "ticks": ticks,
-            "period_p50_us": _pct(periods[:n], 50) / 1e3,
-            "period_p99_us": _pct(periods[:n], 99) / 1e3,
-            "compute_p50_us": _pct(computes[:n], 50) / 1e3,
-            "compute_p99_us": _pct(computes[:n], 99) / 1e3,
-            "late_reads": late_reads,
-            "wrenches": wrenches_in,
-            "wrench_age_ms": min(law.wrench_age_s(time.monotonic_ns()) * 1e3, 1e9),
-            "haptic_force_n": float(np.linalg.norm(law.rendered[3:])),
-            "haptic_moment_nm": float(np.linalg.norm(law.rendered[:3])),
-            "tau": law.tau.copy(),
-            "max_tau_step": max_step,
-            "clamps": dict(law.clamps),
-            "hand_error_m": hand.error_m if hand is not None else 0.0,
-            "telemetry_dropped": dropped[0],
-        }
+    def _step(self, reading) -> Command:
+        kin = self.kinematics.update(reading.q, reading.dq)
+        extra = None
+        if self.hand is not None:
+            extra = kin.J.T @ self.hand.wrench(kin.T, kin.V, reading.t_ns * 1e-9)
+        # The wrenches are stamped on arrival with the monotonic clock: age them on it too.
+        return Command(self.torque.step(kin.J, kin.T[:3, :3], kin.dq, time.monotonic_ns(), extra))
 
-    try:
-        ctl = robot.start_torque_control()
-        _put(telemetry, ("ready", {"ee_disagreement_m": disagreement, "q": np.array(state.q)}), dropped)
-        stamp_ns = wall0_ns
-        while not stopping[0]:
-            state, duration = ctl.readOnce()
-            start = time.perf_counter_ns()
-            if duration.to_sec() > 1.5e-3:
-                late_reads += 1
-            t_s = state.time.to_sec()
-            stamp_ns = wall0_ns + (int(round(t_s * 1000.0)) - time0_ms) * 1_000_000
-            kin.update(state.q, state.dq)
-            now = time.monotonic_ns()
-            while True:
-                try:
-                    t_rx, w, quat = wrenches.get_nowait()
-                except queue.Empty:
-                    break
-                except (OSError, ValueError, EOFError):  # the parent is gone
-                    stopping[0] = True
-                    break
-                if law.set_wrench(w, se3.quat_to_rot(np.asarray(quat)), t_rx):
-                    wrenches_in += 1
-            extra = None
-            if hand is not None:
-                extra = kin.J.T @ hand.wrench(kin.T, kin.V, t_s)
-            tau = law.step(kin.J, kin.T[:3, :3], kin.dq, now, extra)
-            ctl.writeOnce(pf.Torques(tau.tolist()))
-            slot.write(ticks, stamp_ns, se3.matrix_to_pose(kin.T))
-            d = float(np.abs(tau - last_tau).max())
-            max_step = d if d > max_step else max_step
-            last_tau = tau
-            end = time.perf_counter_ns()
-            i = ticks % window
-            computes[i] = end - start
-            if last_start is not None:
-                periods[i] = start - last_start
-            last_start = start
-            ticks += 1
-            if ticks % STATUS_EVERY == 0:
-                _put(telemetry, ("status", status(stamp_ns)), dropped)
-                if stop.is_set() or os.getppid() != parent:
-                    stopping[0] = True
-            if cfg.max_ticks is not None and ticks >= cfg.max_ticks:
-                break
-        # Ramp the torque to zero at the rate limit, then end the motion.
-        for _ in range(STOP_RAMP_TICKS):
-            if not law.tau.any():
-                break
-            ctl.readOnce()
-            ctl.writeOnce(pf.Torques(law.ramp_out().tolist()))
-        ctl.readOnce()
-        last = pf.Torques([0.0] * 7)
-        last.motion_finished = True
-        ctl.writeOnce(last)
-    except Exception as exc:  # libfranka: reflex, network; the motion is over
-        fault = f"leader: {type(exc).__name__}: {exc}"
-    finally:
-        summary = status(stamp_ns if ticks else wall0_ns)
-        summary["fault"] = fault
-        summary["final_tau"] = law.tau.copy()
-        robot = None
-        try:
-            telemetry.put(("ended", summary), timeout=5.0)
-        except Exception:
-            pass
+    def take(self, items: list) -> None:
+        law = self.torque
+        for item in items:
+            if not isinstance(item, FollowerWrench):
+                law.clamps["bad_wrench"] += 1
+            elif law.set_wrench(item.wrench, se3.quat_to_rot(item.tcp_quat), item.t_rx_ns):
+                self.wrenches_in += 1
+
+    def telemetry(self, loop, reading, out) -> None:
+        # seq = the tick's index (the count before it), stamp = the robot clock.
+        self.slot.write(loop.ticks - 1, reading.t_ns, se3.matrix_to_pose(self.kinematics.T))
+
+    def law_status(self) -> LeaderStatus:
+        law = self.torque
+        return LeaderStatus(
+            wrenches=self.wrenches_in,
+            wrench_age_ms=min(law.wrench_age_s(time.monotonic_ns()) * 1e3, 1e9),
+            haptic_force_n=float(np.linalg.norm(law.rendered[3:])),
+            haptic_moment_nm=float(np.linalg.norm(law.rendered[:3])),
+            tau=law.tau.copy(),
+            clamps=dict(law.clamps),
+            hand_error_m=self.hand.error_m if self.hand is not None else 0.0,
+        )
+
+    def ramp_rate(self) -> float:
+        return self.cfg.gains.tau_step  # to zero torque: the robot compensates gravity
 
 
 def gripper_main(ip: str, width, stop) -> None:
@@ -449,85 +403,36 @@ def gripper_main(ip: str, width, stop) -> None:
         width.value = -1.0
 
 
-class LeaderLoopProcess:
-    """Parent-side handle: start the loop, feed follower wrenches, read the pose and the status."""
+class LeaderLoopProcess(LoopProcess):
+    """Service-side handle: start the loop, feed follower wrenches, read the pose and the status."""
+
+    process_name = "compvla-leader-loop"
+    what = "the leader's loop process"
+    inputs_max = 8
+    telemetry_max = 64
 
     def __init__(self, cfg: LeaderLoopConfig, read_gripper: bool = False) -> None:
         self.cfg = cfg
-        ctx = mp.get_context("spawn")
         self.slot = PoseSlot()
-        self.wrenches = ctx.Queue(maxsize=8)
-        self.telemetry = ctx.Queue(maxsize=64)
-        self._stop = ctx.Event()
-        self.proc = ctx.Process(
-            target=leader_loop_main,
-            args=(cfg, self.slot, self.wrenches, self.telemetry, self._stop),
-            name="compvla-leader-loop",
-            daemon=True,
-        )
-        self.gripper_width = ctx.RawValue("d", -1.0)
-        self.gripper_proc = (
-            ctx.Process(
-                target=gripper_main,
-                args=(cfg.leader_ip, self.gripper_width, self._stop),
-                name="compvla-leader-gripper",
-                daemon=True,
+        super().__init__(LeaderLoop(cfg, self.slot))
+        self.gripper_width = self.ctx.RawValue("d", -1.0)
+        if read_gripper:
+            self.companions.append(
+                self.ctx.Process(
+                    target=gripper_main,
+                    args=(cfg.leader_ip, self.gripper_width, self._stop),
+                    name="compvla-leader-gripper",
+                    daemon=True,
+                )
             )
-            if read_gripper
-            else None
-        )
-        self.ready: dict | None = None
-        self.status: dict | None = None
-        self.ended: dict | None = None
-        self.wrenches_dropped = 0
-
-    def start(self, timeout_s: float = 30.0) -> dict:
-        self.proc.start()
-        if self.gripper_proc is not None:
-            self.gripper_proc.start()
-        return wait_ready(self, timeout_s, "the leader's loop process")
 
     def offer_wrench(self, wrench_tcp: np.ndarray, tcp_quat: np.ndarray) -> None:
         """The follower's wrench and TCP orientation, stamped on arrival; never blocks (drops the oldest)."""
-        item = (time.monotonic_ns(), np.asarray(wrench_tcp, dtype=float), np.asarray(tcp_quat, dtype=float))
-        self.wrenches_dropped += put_latest(self.wrenches, item)
-
-    def poll(self, timeout_s: float = 0.0) -> list[tuple[str, dict]]:
-        out = drain(self.telemetry, timeout_s)
-        for kind, body in out:
-            setattr(self, kind, body)
-        return out
+        self.offer(FollowerWrench(time.monotonic_ns(), wrench_tcp, tcp_quat))
 
     def gripper(self) -> float | None:
         w = self.gripper_width.value
         return min(max(w, 0.0), 0.08) if w >= 0.0 else None
-
-    @property
-    def alive(self) -> bool:
-        return self.proc.is_alive() and self.ended is None
-
-    def stop(self, timeout_s: float = 10.0) -> dict | None:
-        """Stop the loop cleanly (torque ramps to zero, the motion ends); returns its summary."""
-        self._stop.set()
-        for p in (self.proc, self.gripper_proc):
-            if p is not None and p.pid is not None and p.is_alive():
-                os.kill(p.pid, signal.SIGTERM)
-        deadline = time.monotonic() + timeout_s
-        while self.ended is None and time.monotonic() < deadline and (self.proc.is_alive() or not self._empty()):
-            self.poll(0.1)
-        for p in (self.proc, self.gripper_proc):
-            if p is not None and p.pid is not None:
-                p.join(max(0.1, deadline - time.monotonic()))
-                if p.is_alive():
-                    p.kill()
-                    p.join(2.0)
-        return self.ended
-
-    def _empty(self) -> bool:
-        try:
-            return self.telemetry.empty()
-        except (OSError, ValueError):
-            return True
 
 
 # --- the service (parent process) -------------------------------------------------------------------
@@ -583,7 +488,7 @@ class TeleopService:
                 "haptic_gain": self.cfg.gains.alpha,
                 "rate_hz": round(1.0 / self.period_s),
                 "emulated_hand": self.cfg.hand_path or "off",
-                "ee_disagreement_m": info["ee_disagreement_m"],
+                "ee_disagreement_m": info.ee_disagreement_m,
             },
         )
         if self.cfg.hand_path:
@@ -615,14 +520,14 @@ class TeleopService:
                     break
             if now >= next_health:
                 next_health = now + 1.0
-                st = self.proc.status or {}
+                st = self.proc.status
                 self.rt.set_health(
                     "ok",
                     published=published,
                     follower_states=self.states_in,
-                    wrench_age_ms=round(float(st.get("wrench_age_ms", -1.0)), 1),
-                    haptic_force_n=round(float(st.get("haptic_force_n", 0.0)), 2),
-                    period_p99_us=round(float(st.get("period_p99_us", 0.0)), 1),
+                    wrench_age_ms=round(st.law.wrench_age_ms, 1) if st else -1.0,
+                    haptic_force_n=round(st.law.haptic_force_n, 2) if st else 0.0,
+                    period_p99_us=round(st.stats.period_p99_us, 1) if st else 0.0,
                     follower=self.follower_reason[:200],
                 )
             next_t += self.period_s
@@ -631,23 +536,24 @@ class TeleopService:
                 time.sleep(delay)
             elif delay < -20 * self.period_s:
                 next_t = time.monotonic()  # far behind: drop the lost time, no burst
-        summary = self.proc.stop()
-        if summary is None:
+        ended = self.proc.stop()
+        if ended is None or ended.status is None:
             self.rt.set_health("error", fault="the leader's loop process died")
             log.error("the leader's loop process died")
             return 1
-        fault = summary.get("fault")
+        fault = ended.fault
+        status, stats = ended.status, ended.status.stats
         extra = {
             "published": published,
-            "ticks": summary.get("ticks", 0),
-            "period_p50_us": round(summary.get("period_p50_us", 0.0), 1),
-            "period_p99_us": round(summary.get("period_p99_us", 0.0), 1),
-            "compute_p50_us": round(summary.get("compute_p50_us", 0.0), 1),
-            "compute_p99_us": round(summary.get("compute_p99_us", 0.0), 1),
-            "late_reads": summary.get("late_reads", 0),
-            "max_tau_step": round(summary.get("max_tau_step", 0.0), 4),
-            "final_tau_max": float(np.abs(summary.get("final_tau", np.zeros(7))).max()),
-            "clamps": summary.get("clamps", {}),
+            "ticks": stats.ticks,
+            "period_p50_us": round(stats.period_p50_us, 1),
+            "period_p99_us": round(stats.period_p99_us, 1),
+            "compute_p50_us": round(stats.tick_p50_us, 1),
+            "compute_p99_us": round(stats.tick_p99_us, 1),
+            "late_reads": status.late_reads,
+            "max_tau_step": round(status.max_tau_step, 4),
+            "final_tau_max": float(np.abs(ended.final_tau).max()) if ended.final_tau is not None else 0.0,
+            "clamps": status.law.clamps,
         }
         if fault:
             self.rt.set_health("error", fault=str(fault)[:200])

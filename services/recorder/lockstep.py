@@ -15,7 +15,7 @@ one process, stepped tick by tick, as fast as the CPU allows:
   subscribers within the same call. The follower and the operator subscribe through
   `shared.pubsub` as they do over zenoh.
 - The operator (operators.py) sees the newest RobotState and SceneObjects and answers at 200 Hz
-  of sim time with the realtime path's episode logic (`demos.TARGET_HZ`, `AFTER_SUCCESS_S`); its
+  of sim time with the realtime path's episode logic (`demos.TARGET_HZ`, `demos._Ending`); its
   target reaches the follower at the next tick, 1 ms later, about what loopback zenoh takes.
   Neither path models more latency than that.
 
@@ -39,13 +39,12 @@ from pathlib import Path
 
 import numpy as np
 
-from shared import se3
 from shared.keys import Keys
-from shared.messages import TaskCommand, TaskStatus, TeleopTarget
+from shared.messages import TaskCommand, TaskStatus
 from shared.pubsub import MessagePublisher
 
 from .capture import EpisodeWriter, episode_name, outcome_metadata, start_metadata
-from .demos import AFTER_SUCCESS_S, TARGET_HZ, DemoResult, _Latest
+from .demos import TARGET_HZ, DemoResult, _Ending, _Latest, task_id_of, teleop_target
 from .operators import OPERATORS, make_operator
 
 log = logging.getLogger("compvla.recorder.lockstep")
@@ -228,7 +227,7 @@ class LockstepDemos:
     def run_episode(self, seed: int, max_s: float = 90.0) -> DemoResult:
         """One demonstration of scene seed `seed`, recorded into its own MCAP file; an exception
         (Ctrl-C included) leaves that file partial."""
-        task_id = f"demo-{self.task}-{seed}"
+        task_id = task_id_of(self.task, seed)
         wall0 = time.perf_counter()
         # The start is stamped on the wall clock, from which the reset's sim clock then starts:
         # the file's log times only go forward.
@@ -237,52 +236,43 @@ class LockstepDemos:
         # What the operator saw of the last episode is gone: its stamps (sim time from the last
         # reset, ahead of the wall clock when faster than real time) can be later than this reset's.
         self.latest.clear()
+        start = self.latest.begin(task_id)  # the realtime path's handshake (shared.episode)
         try:
             self._log_ns = cmd.stamp_ns
             self.commands.put(cmd)
             self._log_ns = None
             self._apply_commands()
             st = self.latest.status
-            if st is None or st.task_id != task_id or st.state != "running":
+            if not start.acknowledge(self.latest.acks):  # the bus delivers at once: now or never
                 reason = st.reason if st is not None and st.task_id == task_id else "the follower did not start it"
                 self._finish(st)
                 return DemoResult(seed, "failed", 0.0, reason, 0.0, wall_s=time.perf_counter() - wall0)
             # The bus delivers in order: everything from here on is of the new scene.
-            while self.latest.state is None or self.latest.scene is None:
+            while not start.ready(self.latest.state, self.latest.scene):
                 self._tick()
                 if self.env.time_s > 20.0:
                     raise RuntimeError(f"no robot state and scene of episode {task_id} from the follower")
             first = self.latest.state
             operator = make_operator(self.task, first, np.random.default_rng(seed), self.latest.scene)
             every = max(1, int(round(1.0 / (TARGET_HZ * self.loop.period_ns * 1e-9))))
-            decided_at: float | None = None
+            ending = _Ending(task_id)
             while True:
                 state = self.latest.state
                 # The operator's clock is the robot's, as in the realtime path: the newest state's stamp.
                 t = (state.stamp_ns - first.stamp_ns) * 1e-9
-                st = self.latest.status
-                if st.task_id == task_id and st.state != "running":
-                    decided_at = t if decided_at is None else decided_at
-                    if st.state != "succeeded" or t - decided_at >= AFTER_SUCCESS_S:
-                        break
+                if ending.over(self.latest.status, t):
+                    break
                 T = operator.target(t, state, self.latest.scene)
                 if T is None or t > max_s:
                     break
                 self.seq += 1
-                self.targets.put(
-                    TeleopTarget(
-                        stamp_ns=self.env.stamp_ns,
-                        seq=self.seq,
-                        source=f"scripted:{self.task}",
-                        pose=se3.matrix_to_pose(T),
-                        gripper=operator.gripper,
-                    )
-                )
+                self.targets.put(teleop_target(self.env.stamp_ns, self.seq, self.task, T, operator.gripper))
                 for _ in range(every):
                     self._tick()
             for _ in range(TAIL_TICKS):
                 self._tick()
             st = self.latest.status
+            state, metric, reason = self.latest.outcome(task_id)  # before the stop changes it
             # The recorder ends the episode on the stop command, before it would record it.
             self._finish(st)
             self.commands.put(TaskCommand(stamp_ns=self.env.stamp_ns, command="stop", task_id=task_id))
@@ -292,15 +282,11 @@ class LockstepDemos:
                 self._writer.abort()
                 self._writer = None
             raise
-        mine = st is not None and st.task_id == task_id
-        state = st.state if mine else "unknown"
-        if state == "running":
-            state = "stopped"  # the operator finished before the sim decided
         return DemoResult(
             seed,
             state,
-            st.metric if mine else 0.0,
-            st.reason if mine else "",
+            metric,
+            reason,
             time.perf_counter() - wall0,
             sim_s=self.env.time_s,
             wall_s=time.perf_counter() - wall0,

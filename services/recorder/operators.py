@@ -9,31 +9,20 @@ that overshoot into force), with the overshoot regulated on the felt force.
 
 Each operator is seeded: force, speed and path vary from demonstration to demonstration, so
 a batch of demonstrations covers a range of the task rather than one trajectory.
+
+Each operator composes the motion primitives of `shared.motion`, as the scripted policies'
+plans (services/policy/plans.py) do: a waypoint approach, a guarded descent felt for the touch,
+a press regulated along one axis, a wipe along the seen surface, a release.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from shared import chunks, se3
+from shared import chunks, motion, se3
 from shared.messages import RobotState, SceneObjects
 
-
-class Board:
-    """The board's top plane as the operator sees it (…/scene/objects: a noisy estimate)."""
-
-    def __init__(self, scene: SceneObjects | None) -> None:
-        if scene is None or "board" not in scene.names:
-            raise ValueError("erase: the operator needs to see the board (…/scene/objects)")
-        T = scene.pose("board")
-        half = scene.sizes[scene.names.index("board")]
-        self.R = T[:3, :3]
-        self.normal = self.R[:, 2]
-        self.top = T[:3, 3] + self.normal * float(half[2])
-
-    def z(self, x: float, y: float) -> float:
-        n, t = self.normal, self.top
-        return float(t[2] - (n[0] * (x - t[0]) + n[1] * (y - t[1])) / n[2])
+WHO = "the operator"  # who needs the scene, in the errors
 
 
 class EraseOperator:
@@ -56,128 +45,67 @@ class EraseOperator:
     SLOW_ABOVE = 0.02  # m above the expected surface: slow down
     REACH_BELOW = 0.03  # m below the expected surface: no board there
     FACE = 0.01  # m: the eraser's face below the TCP (the tool the operator holds)
+    PRESS_S = 0.6  # s: the force ramps in over this, then the wipe
     FORCE_GAIN = 0.004  # m of overshoot per N of force error per second
     MAX_OVERSHOOT = 0.03  # m past the surface
+    LIFT_M, LIFT_S = 0.05, 1.0  # up off the board at the end
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
         self.T0 = np.array(T0, dtype=float)
-        self.board = Board(scene)
-        self.R = self.board.R @ self.T0[:3, :3]  # tilted with the board it sees
-        self.force = float(rng.uniform(11.0, 15.0))  # N: firm, inside the wiping band (4-30 N)
-        self.sweep_m = float(0.24 + rng.uniform(0.0, 0.02))
-        self.sweep_s = float(rng.uniform(6.0, 8.0))
-        self.wobble_m = float(rng.uniform(0.0, 0.004))  # a hand does not wipe in a straight line
-        self.wobble_hz = float(rng.uniform(0.3, 0.8))
+        self.board = motion.Plane.top_of(scene, "board", self.task, WHO, offset=self.FACE)  # TCP height, face on it
+        self.flat = self.board.R @ self.T0[:3, :3]  # tilted with the board it sees
+        force = float(rng.uniform(11.0, 15.0))  # N: firm, inside the wiping band (4-30 N)
+        sweep_m, sweep_s = float(0.24 + rng.uniform(0.0, 0.02)), float(rng.uniform(6.0, 8.0))
+        wobble_m, wobble_hz = float(rng.uniform(0.0, 0.004)), float(rng.uniform(0.3, 0.8))  # not a straight line
         self.gripper = 0.04
+        e = self.expected = self.board.z(*self.T0[:2, 3])  # the seen surface under the start
+        self.descent = motion.Descent(
+            self.T0[2, 3], e + self.SLOW_ABOVE, e - self.REACH_BELOW, self.DESCENT_SPEED, self.TOUCH_SPEED
+        )
+        self.touch = motion.Touch(self.CONTACT_N, self.CONTACT_STATES)
+        self.press = motion.Press(force, gain=self.FORCE_GAIN, hi=self.MAX_OVERSHOOT, ramp_s=self.PRESS_S)  # overshoot
+        self.wipe = motion.Wipe(
+            self.board, self.T0[:2, 3], sweep_m, sweep_s, settle_s=self.PRESS_S, wobble_m=wobble_m, wobble_hz=wobble_hz
+        )
+        self.clock = motion.Clock(max_step=0.02)  # a stalled operator resumes where it was
         self.phase = "descend"
         self.z = self.T0[2, 3]
         self.offset = 0.0  # m: where the touch was against the expected surface
-        self.overshoot = 0.0
-        self._t_phase = 0.0
-        self._t_last = 0.0
-        self._last_stamp = -1
-        self._touching = 0  # consecutive states with a felt force above CONTACT_N
-
-    def _surface(self, x: float, y: float) -> float:
-        """TCP height with the eraser face on the seen board at (x, y)."""
-        return self.board.z(x, y) + self.FACE
+        self._t_lift = 0.0
 
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
         """The leader's TCP target (4x4) at t seconds into the episode, or None when done."""
-        # A stalled operator resumes where it was: no leap of the target after a pause.
-        dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
+        dt = self.clock.step(t)
         felt = float(state.wrench_tcp[5])  # force along TCP z (pointing into the board)
-        if state.stamp_ns != self._last_stamp:  # a new state: count how long the touch lasts
-            self._last_stamp = state.stamp_ns
-            self._touching = self._touching + 1 if felt > self.CONTACT_N else 0
-        T = self.T0.copy()
-        T[:3, :3] = se3.interpolate_pose(self.T0, _with_rotation(self.T0, self.R), chunks.smoothstep(t / self.ALIGN_S))[
-            :3, :3
-        ]
-        x, y = T[0, 3], T[1, 3]
+        touching = self.touch.update(state, felt)
+        T = motion.with_rotation(self.T0, motion.turn(self.T0[:3, :3], self.flat, motion.ramp(t, self.ALIGN_S)))
         if self.phase == "descend":
-            expected = self._surface(x, y)
-            near = self.z < expected + self.SLOW_ABOVE  # slow down where the board should be
             if t > self.ALIGN_S * 0.5:
-                self.z -= (self.TOUCH_SPEED if near else self.DESCENT_SPEED) * dt
+                self.z = self.descent.step(self.z, dt)  # slowing down where the board should be
             # A touch is a force that lasts (a jolt of the hand is not), and not below the reach.
-            if self._touching >= self.CONTACT_STATES or self.z < expected - self.REACH_BELOW:
-                contact = float(state.tcp_pose[2]) if self._touching else self.z
-                self.offset = contact - expected
-                self.phase, self._t_phase = "wipe", t
-        elif self.phase == "wipe" and self.overshoot >= self.MAX_OVERSHOOT - 1e-4 and felt < 0.3:
-            self.phase, self.overshoot = "descend", 0.0  # pressed through to the limit and felt nothing: no board
-            self.z, self._touching = self._surface(x, y) + self.offset - self.MAX_OVERSHOOT, 0
+            if touching or self.descent.reached(self.z):
+                contact = float(state.tcp_pose[2]) if self.touch.count else self.z
+                self.offset = contact - self.expected
+                self.phase, self.press.start, self.wipe.start = "wipe", t, t
+        elif self.phase == "wipe" and self.press.push >= self.MAX_OVERSHOOT - 1e-4 and felt < 0.3:
+            self.phase, self.press.push = "descend", 0.0  # pressed through to the limit and felt nothing: no board
+            self.z = self.expected + self.offset - self.MAX_OVERSHOOT
+            self.touch.reset()
         if self.phase in ("wipe", "lift"):
-            s = (t - self._t_phase) / 0.6  # the force ramps in over 0.6 s
-            goal = self.force * chunks.smoothstep(s)
             if self.phase == "wipe":
-                step = self.FORCE_GAIN * (goal - felt) * dt
-                self.overshoot = float(np.clip(self.overshoot + step, 0.0, self.MAX_OVERSHOOT))
-            u = (t - self._t_phase - 0.6) / self.sweep_s
-            T[0, 3] += self.sweep_m * chunks.smoothstep(u)
-            T[1, 3] += self.wobble_m * np.sin(2 * np.pi * self.wobble_hz * max(0.0, t - self._t_phase))
-            self.z = self._surface(T[0, 3], T[1, 3]) + self.offset - self.overshoot  # along the seen slope
-            if self.phase == "wipe" and u >= 1.0:
+                self.press.update(felt, t, dt)
+            T[0, 3], T[1, 3] = self.wipe.xy(t)
+            self.z = self.wipe.z(t) + self.offset - self.press.push  # along the seen slope
+            if self.phase == "wipe" and self.wipe.done(t):
                 self.phase, self._t_lift = "lift", t
             if self.phase == "lift":
-                lift = chunks.smoothstep((t - self._t_lift) / 1.0)
-                self.overshoot *= 1.0 - lift
-                self.z = self._surface(T[0, 3], T[1, 3]) + self.offset - self.overshoot + 0.05 * lift
+                lift = motion.ramp(t, self.LIFT_S, self._t_lift)
+                self.press.push *= 1.0 - lift
+                self.z = self.wipe.z(t) + self.offset - self.press.push + self.LIFT_M * lift
                 if lift >= 1.0:
                     return None
         T[2, 3] = self.z
         return T
-
-
-def _with_rotation(T: np.ndarray, R: np.ndarray) -> np.ndarray:
-    out = np.array(T, dtype=float)
-    out[:3, :3] = R
-    return out
-
-
-class Touch:
-    """Feeling for a contact: a felt force above `newtons` over `states` consecutive states."""
-
-    def __init__(self, newtons: float = 1.5, states: int = 3) -> None:
-        self.newtons, self.states = newtons, states
-        self._stamp, self._count = -1, 0
-
-    def update(self, state: RobotState, felt: float) -> bool:
-        if state.stamp_ns != self._stamp:
-            self._stamp = state.stamp_ns
-            self._count = self._count + 1 if felt > self.newtons else 0
-        return self._count >= self.states
-
-
-class Waypoints:
-    """A sequence of (duration, pose, gripper) segments, each a smooth geodesic move from the last."""
-
-    def __init__(self, T0: np.ndarray, gripper0: float) -> None:
-        self.segments: list[tuple[float, float, np.ndarray, np.ndarray, float]] = []
-        self._end, self._T, self._g = 0.0, np.array(T0, dtype=float), gripper0
-
-    def add(self, seconds: float, T: np.ndarray | None = None, gripper: float | None = None) -> Waypoints:
-        T = self._T if T is None else np.array(T, dtype=float)
-        self.segments.append((self._end, self._end + seconds, self._T, T, self._g if gripper is None else gripper))
-        self._end, self._T = self._end + seconds, T
-        self._g = self._g if gripper is None else gripper
-        return self
-
-    @property
-    def duration(self) -> float:
-        return self._end
-
-    def at(self, t: float) -> tuple[np.ndarray, float] | None:
-        for start, end, A, B, g in self.segments:
-            if t <= end:
-                return se3.interpolate_pose(A, B, chunks.smoothstep((t - start) / (end - start))), g
-        return None
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class CupDispenseOperator:
@@ -189,52 +117,56 @@ class CupDispenseOperator:
     """
 
     task = "cup_dispense"
+    ALIGN_S = 0.5  # s: over the button first
+    FAST, SLOW = 0.025, 0.008  # m/s: down, slowly after the first SLOW_AFTER
+    SLOW_AFTER = 0.025  # m: the fingertips start 4-5 cm above the button
+    REACH = 0.09  # m: no deeper than this without a touch
     DEPTH = 0.015  # m: the middle of the band
     DEPTH_GAIN = 3.0  # 1/s: overshoot grows by this times the depth error per second
+    MAX_OVERSHOOT = 0.05  # m
     FORCE_LIMIT = 24.0  # N: never press harder (the task fails above 30 N)
+    HOLD_S = 12.0  # s pressed
+    LIFT_M, LIFT_S = 0.04, 1.0
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
-        if scene is None or "dispenser_button" not in scene.names:
-            raise ValueError("cup_dispense: the operator needs to see the dispenser button (…/scene/objects)")
         self.T0 = np.array(T0, dtype=float)
-        button = scene.pose("dispenser_button")
+        button, _ = motion.scene_object(scene, "dispenser_button", self.task, WHO)
         self.xy = button[:2, 3] + rng.uniform(-0.002, 0.002, 2)
-        self.depth_goal = float(self.DEPTH + rng.uniform(-0.0015, 0.0015))
-        self.ramp_s = float(rng.uniform(1.2, 2.0))
+        depth_goal = float(self.DEPTH + rng.uniform(-0.0015, 0.0015))
+        ramp_s = float(rng.uniform(1.2, 2.0))
         self.gripper = 0.0  # closed fingertips press like one
-        self.phase, self.touch = "align", Touch()
-        self.z, self.contact_z, self.overshoot = self.T0[2, 3], 0.0, 0.0
-        self._t_last = self._t_phase = 0.0
+        z0 = self.T0[2, 3]
+        self.descent = motion.Descent(z0, z0 - self.SLOW_AFTER, z0 - self.REACH, self.FAST, self.SLOW)
+        self.touch = motion.Touch()
+        self.press = motion.Press(
+            depth_goal, gain=self.DEPTH_GAIN, hi=self.MAX_OVERSHOOT, ramp_s=ramp_s, force_limit=self.FORCE_LIMIT
+        )
+        self.clock = motion.Clock(max_step=0.02)
+        self.phase, self.z, self.contact_z = "align", z0, 0.0
+        self._t_lift = 0.0
 
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
-        dt, self._t_last = min(max(0.0, t - self._t_last), 0.02), t
+        dt = self.clock.step(t)
         felt = float(state.wrench_tcp[5])
         touching = self.touch.update(state, felt)
-        T = self.T0.copy()
-        s_align = chunks.smoothstep(t / 0.5)
-        T[:2, 3] = (1 - s_align) * self.T0[:2, 3] + s_align * self.xy
-        if self.phase == "align" and t >= 0.5:
+        xy = motion.blend(self.T0[:2, 3], self.xy, motion.ramp(t, self.ALIGN_S))
+        if self.phase == "align" and t >= self.ALIGN_S:
             self.phase = "descend"
         elif self.phase == "descend":
-            near = self.T0[2, 3] - self.z > 0.025  # the fingertips start 4-5 cm above the button
-            self.z -= (0.008 if near else 0.025) * dt
-            if touching or self.T0[2, 3] - self.z > 0.09:
-                self.contact_z, self.phase, self._t_phase = float(state.tcp_pose[2]), "press", t
+            self.z = self.descent.step(self.z, dt)
+            if touching or self.descent.reached(self.z):
+                self.contact_z, self.phase, self.press.start = float(state.tcp_pose[2]), "press", t
         elif self.phase == "press":
-            goal = self.depth_goal * chunks.smoothstep((t - self._t_phase) / self.ramp_s)
-            depth = self.contact_z - float(state.tcp_pose[2])
-            if felt < self.FORCE_LIMIT or depth > goal:
-                self.overshoot = float(np.clip(self.overshoot + self.DEPTH_GAIN * (goal - depth) * dt, 0.0, 0.05))
-            self.z = self.contact_z - goal - self.overshoot
-            if t - self._t_phase > 12.0:
-                self.phase, self._t_phase = "lift", t
+            self.press.update(self.contact_z - float(state.tcp_pose[2]), t, dt, felt)  # on the depth
+            self.z = self.contact_z - self.press.goal_at(t) - self.press.push
+            if t - self.press.start > self.HOLD_S:
+                self.phase, self._t_lift = "lift", t
         elif self.phase == "lift":
-            s = chunks.smoothstep((t - self._t_phase) / 1.0)
-            self.z = self.contact_z + 0.04 * s
+            s = motion.ramp(t, self.LIFT_S, self._t_lift)
+            self.z = self.contact_z + self.LIFT_M * s
             if s >= 1.0:
                 return None
-        T[2, 3] = self.z
-        return T
+        return motion.pose(self.T0[:3, :3], [xy[0], xy[1], self.z])
 
 
 class PickPlaceOperator:
@@ -243,53 +175,53 @@ class PickPlaceOperator:
     operator sees (…/scene/objects)."""
 
     task = "pick_place"
+    HOVER = 0.1  # m above the table
+    OPEN, CLOSED = 0.08, 0.0
+    # A smoothstep move peaks at 1.5x its mean speed: at most PEAK_SPEED (the follower refuses
+    # targets that run away from its reference, which moves at most 0.25 m/s).
     PEAK_SPEED = 0.2  # m/s
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
-        if scene is None or not {"cube", "target"} <= set(scene.names):
-            raise ValueError("pick_place: the operator needs to see the cube and the target (…/scene/objects)")
         self.T0 = np.array(T0, dtype=float)
-        cube, target = scene.pose("cube"), scene.pose("target")
-        half = float(scene.sizes[scene.names.index("cube")][2])
-        yaw = float(np.arctan2(cube[1, 0], cube[0, 0]))
-        yaw = (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4  # the cube is 90-degree symmetric
-        R = _rot_z(yaw) @ self.T0[:3, :3]
-        hover = 0.1
+        cube, half = motion.scene_object(scene, "cube", self.task, WHO)
+        target, _ = motion.scene_object(scene, "target", self.task, WHO)
+        half = float(half[2])
+        R = motion.facing(cube, self.T0[:3, :3])
 
-        def pose(xy, z, rot=R):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = rot, [xy[0], xy[1], z]
-            return T
+        def at(xy, z):
+            return motion.pose(R, [xy[0], xy[1], z])
 
         c, g = cube[:2, 3], target[:2, 3] + rng.uniform(-0.015, 0.015, 2)
         table = float(cube[2, 3]) - half
+        hover = table + self.HOVER
         speed = float(rng.uniform(0.8, 1.2))  # operators differ in pace
-
-        def travel(a, b, seconds: float) -> float:
-            # A smoothstep move peaks at 1.5x its mean speed: at most PEAK_SPEED (the follower
-            # refuses targets that run away from its reference, which moves at most 0.25 m/s).
-            return max(seconds, 1.5 * float(np.linalg.norm(np.asarray(b) - np.asarray(a))) / self.PEAK_SPEED)
-
+        to_cube = motion.move_seconds(self.T0[:2, 3], c, 1.0 * speed, self.PEAK_SPEED)
+        to_target = motion.move_seconds(c, g, 1.5 * speed, self.PEAK_SPEED)
+        # The last 3 cm down slowly, as a hand does near the table.
         self.plan = (
-            Waypoints(self.T0, 0.08)
-            .add(travel(self.T0[:2, 3], c, 1.0 * speed), pose(c, table + hover))
-            .add(0.8 * speed, pose(c, table + half + 0.03))
-            .add(1.0, pose(c, table + half))  # the last 3 cm slowly, as a hand does near the table
-            .add(0.8, gripper=0.0)
-            .add(1.0 * speed, pose(c, table + hover))
-            .add(travel(c, g, 1.5 * speed), pose(g, table + hover))
-            .add(0.6 * speed, pose(g, table + half + 0.03))
-            .add(0.8, pose(g, table + half + 0.005))
-            .add(0.6, gripper=0.08)
-            .add(0.8 * speed, pose(g, table + hover))
+            motion.Waypoints(self.T0, self.OPEN)
+            .approach(
+                at(c, table + half), over_z=hover, via=at(c, table + half + 0.03), seconds=(to_cube, 0.8 * speed, 1.0)
+            )
+            .grip(0.8, self.CLOSED)
+            .retreat(hover, 1.0 * speed, phase="lift")
+            .approach(
+                at(g, table + half + 0.005),
+                over_z=hover,
+                via=at(g, table + half + 0.03),
+                seconds=(to_target, 0.6 * speed, 0.8),
+            )
+            .release(0.6, self.OPEN, up_z=hover, up_s=0.8 * speed)
         )
-        self.gripper = 0.08
+        self.gripper = self.OPEN
+        self.phase = "approach"
 
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
-        at = self.plan.at(t)
-        if at is None:
+        seg = self.plan.segment(t)
+        if seg is None:
             return None
-        T, self.gripper = at
+        T, self.gripper = self.plan.at(t)
+        self.phase = seg.phase
         return T
 
 
@@ -303,55 +235,49 @@ class PivotOperator:
     FINGER_OFFSET = 0.012  # m from the TCP to the closed fingers' pushing face
     FOLLOWER_K = 800.0  # N/m: what leading the follower by 1 mm is worth
     ARRIVED_M = 0.004  # m: the follower is at the start of the push
+    CLEAR_M = 0.06  # m off the face where the fingers come down beside the box
     WAIT_S = 3.0  # s: at most this long
+    TILT = np.radians(95.0)  # the face turned this far: the box stands on its end
 
     def __init__(self, T0: np.ndarray, rng: np.random.Generator, scene: SceneObjects | None = None) -> None:
-        if scene is None or not {"pivot_box", "pivot_lip"} <= set(scene.names):
-            raise ValueError("pivot: the operator needs to see the box and the fixture (…/scene/objects)")
         self.T0 = np.array(T0, dtype=float)
-        box, lip = scene.pose("pivot_box"), scene.pose("pivot_lip")
-        lip_size = scene.sizes[scene.names.index("pivot_lip")]
-        self.length = 2.0 * float(scene.sizes[scene.names.index("pivot_box")][0])
-        self.edge = np.array([lip[0, 3] + lip_size[0], lip[2, 3] - lip_size[2]])  # lip's +x face, on the table
-        self.y = float(box[1, 3])
+        box, box_half = motion.scene_object(scene, "pivot_box", self.task, WHO)
+        lip, lip_half = motion.scene_object(scene, "pivot_lip", self.task, WHO)
         self.force = float(rng.uniform(10.0, 14.0))  # N: a firm push (the box weighs up to 0.35 kg)
         self.push_s = float(rng.uniform(7.0, 9.0))
         self.height = self.HEIGHT + float(rng.uniform(-0.003, 0.003))
         self.gripper = 0.0
-        r, phi0 = np.hypot(self.length, self.height), np.arctan2(self.height, self.length)
-        self._r, self._phi0 = r, phi0
-        start = self._tcp_at(0.0, lead=-0.01)
-        above = start.copy()
-        above[2, 3] = self.T0[2, 3]
-        self.approach = Waypoints(self.T0, 0.0).add(0.6, above).add(1.0, start)
+        # The box turns about the lip's +x face, on the table.
+        edge_x, edge_z = lip[0, 3] + lip_half[0], lip[2, 3] - lip_half[2]
+        self.face = motion.HingedFace(edge_x, edge_z, float(box[1, 3]), 2.0 * float(box_half[0]), self.height)
+        # Down well clear of the face, then in to it: a replay in a scene whose box is longer than
+        # the one demonstrated must meet the face, not land on the box's top.
+        start, clear = self._tcp_at(0.0, lead=-0.01), self._tcp_at(0.0, lead=-self.CLEAR_M)
+        self.approach = motion.Waypoints(self.T0).approach(
+            start, over_z=self.T0[2, 3], via=clear, seconds=(0.6, 0.8, 0.6)
+        )
         self._t_push: float | None = None
+        self.phase = "approach"
 
     def _tcp_at(self, th: float, lead: float) -> np.ndarray:
         """The TCP for the face turned by th, `lead` m past the face along its inward normal."""
-        normal = np.array([np.cos(th), 0.0, np.sin(th)])
-        contact = np.array(
-            [self.edge[0] + self._r * np.cos(self._phi0 + th), self.y, self.edge[1] + self._r * np.sin(self._phi0 + th)]
-        )
-        T = self.T0.copy()
-        T[:3, 3] = contact + normal * (self.FINGER_OFFSET - lead)
-        return T
+        return self.face.tcp(self.T0[:3, :3], th, self.FINGER_OFFSET - lead)
 
     def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
-        if t <= self.approach.duration:
+        if t <= self.approach.end:
             return self.approach.at(t)[0]
         if self._t_push is None:
             # Push only once the follower is down beside the face (a lagging arm would ride over the box).
-            start = self.approach.at(self.approach.duration)[0]
+            start = self.approach.last[0]
             arrived = np.linalg.norm(np.asarray(state.tcp_pose[:3]) - start[:3, 3]) < self.ARRIVED_M
-            if not arrived and t < self.approach.duration + self.WAIT_S:
+            if not arrived and t < self.approach.end + self.WAIT_S:
                 return start
-            self._t_push = t
+            self._t_push, self.phase = t, "push"
         u = (t - self._t_push) / self.push_s
         if u > 1.15:
             return None
-        th = np.radians(95.0) * min(1.0, u * 1.1)
         lead = 0.004 + self.force / self.FOLLOWER_K * chunks.smoothstep(u * 8.0)  # the force ramps in
-        return self._tcp_at(th, lead)
+        return self._tcp_at(self.TILT * min(1.0, u * 1.1), lead)
 
 
 OPERATORS = {

@@ -804,9 +804,13 @@ class CompVLAPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise=None, **kwargs) -> Tensor:
-        """Packed normalised action chunk (B, T, 26) = (twist, gripper, k, d, q) for the
-        postprocessor. The reference poses of the last call are in `self.last_reference` (empty
-        for the pi0 baseline, which integrates no condition: `predict_motion_chunk` does)."""
+        """Packed normalised action chunk (B, T, 26) = (twist, gripper, k, d, q) for the postprocessor."""
+        return self._sample_chunk(batch, noise)[0]
+
+    def _sample_chunk(self, batch: dict[str, Tensor], noise=None) -> tuple[Tensor, dict]:
+        """The packed normalised action chunk and the reference poses its compliance was conditioned
+        on ({"poses", "start"}; empty for the pi0 baseline, which integrates no condition:
+        `predict_motion_chunk` does), both of this call: nothing is kept between calls."""
         self.eval()
         c = self.config
         images, img_masks, lang_tokens, lang_masks, state = self._inputs(batch)
@@ -814,10 +818,10 @@ class CompVLAPolicy(PreTrainedPolicy):
         if not self.model.has_compliance:
             noise_a = noise[0] if isinstance(noise, (tuple, list)) else noise
             actions, _, _ = self.model.sample_actions(images, img_masks, lang_tokens, lang_masks, state, noise_a)
-            self.last_reference = {}
-            return torch.cat(
+            packed = torch.cat(
                 [actions[..., :m], self.stiff_compliance(actions), actions[..., m : m + c.aux_joint_dim]], dim=-1
             )
+            return packed, {}
         reference = {}
 
         def condition_fn(actions):
@@ -829,10 +833,10 @@ class CompVLAPolicy(PreTrainedPolicy):
         actions, compliance, _ = self.model.sample_chunk(
             images, img_masks, lang_tokens, lang_masks, state, condition_fn, noise_a=noise_a, noise_c=noise_c
         )
-        self.last_reference = reference
-        return torch.cat(
+        packed = torch.cat(
             [actions[..., :m], compliance[..., : c.compliance_dim], actions[..., m : m + c.aux_joint_dim]], dim=-1
         )
+        return packed, reference
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -850,12 +854,12 @@ class CompVLAPolicy(PreTrainedPolicy):
         unnormalised by `postprocessor` (the policy's own statistics when None, the same numbers);
         the auxiliary joint angles are dropped. The pi0 baseline's stiffness and displacement are
         exactly `POSITION_K` and zero."""
-        normalised = self.predict_action_chunk(batch, noise=noise)
+        normalised, reference = self._sample_chunk(batch, noise)
         action = postprocessor(normalised) if postprocessor is not None else self.action_stats.unnormalize(normalised)
         parts = unpack_action(action.float().cpu().double().numpy())
         k, d = parts["stiffness"], parts["displacement"]
         if self.model.has_compliance:
-            poses, starts = self.last_reference["poses"], self.last_reference["start"]
+            poses, starts = reference["poses"], reference["start"]
         else:
             poses, starts = self.reference_poses(batch[OBS_STATE], normalised[..., MOTION])
             k, d = np.broadcast_to(POSITION_K, k.shape), np.zeros_like(d)
