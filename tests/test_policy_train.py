@@ -109,6 +109,15 @@ def test_tiny_model_overfits_recorded_demonstrations_through_lerobot_train(erase
     assert "Start offline training" in log and "End of training" in log
     history = losses(log)
     assert len(history) == 10 and history[-1] < 0.5 * history[0], history
+    # The wrapper recorded lerobot's tracker lines into RUN/loss.csv and drew RUN/loss.png.
+    from services.policy.loss_curve import read_rows, rows_from_log
+
+    rows = read_rows(out / "loss.csv")
+    assert [int(r["step"]) for r in rows] == list(range(40, 401, 40))
+    assert np.allclose([r["loss"] for r in rows], history, atol=6e-4)  # the log prints 3 decimals
+    assert all(r["loss_compliance"] > 0 for r in rows)
+    assert [r["step"] for r in rows_from_log(log)] == [r["step"] for r in rows]
+    assert (out / "loss.png").read_bytes()[:4] == b"\x89PNG"
 
     ckpt = out.joinpath(*CHECKPOINT)
     for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "train_config.json"):
@@ -288,3 +297,27 @@ def test_a_converted_recording_trains_and_serves(erase_demos, tmp_path):
     chunk = backend.infer(Obs)
     assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
     assert (chunk.stiffness >= 0).all() and np.isfinite(chunk.displacement).all()
+
+
+def test_loss_curve_from_a_saved_log_and_its_errors(tmp_path):
+    from services.policy.cli import main
+    from services.policy.loss_curve import LossCurveError, rows_from_log
+
+    def line(step, loss):
+        tracker = f"step:{step} smpl:3K ep:35 epch:0.09 loss:{loss} lr:1.0e-04 loss_action:1.5"
+        return f"INFO 2026-12-17 09:12:45 ot_train.py:641 {tracker}"
+
+    # lerobot prints the step abbreviated from 1000 on ("1K" for 1000-1499): the interval fills it in.
+    steps = ["200", "400", "600", "800", "1K", "1K", "1K", "2K"]
+    log = "\r".join(["Training: 3%|", *(line(s, 40.0 - i) for i, s in enumerate(steps))])
+    rows = rows_from_log(log)
+    assert [int(r["step"]) for r in rows] == [200, 400, 600, 800, 1000, 1200, 1400, 1600]
+    assert rows[4]["loss"] == 36.0 and rows[4]["loss_action"] == 1.5 and rows[4]["lr"] == 1e-4
+    with pytest.raises(LossCurveError, match="exactly"):
+        rows_from_log(line("1K", 3.0))
+    saved = tmp_path / "train.log"
+    saved.write_text(log)
+    assert main(["loss-curve", str(tmp_path), "--log", str(saved)]) == 0
+    assert (tmp_path / "loss.png").read_bytes()[:4] == b"\x89PNG"
+    assert main(["loss-curve", str(tmp_path / "none")]) == 2  # no loss.csv: a clear error, no traceback
+    assert main(["loss-curve", str(tmp_path), "--log", str(tmp_path / "missing.log")]) == 2

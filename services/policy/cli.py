@@ -5,6 +5,7 @@
     compvla-policy serve --policy pi0:CHECKPOINT_DIR  (the pi0 baseline, executed by stiff position control)
     compvla-policy serve --policy replay:DATASET_DIR [--ablation none|no_virtual|position|fixed_k]
     compvla-policy train --dataset DATASET_DIR --out RUN_DIR [--preset paper|small|tiny] [--baseline pi0] ...
+    compvla-policy loss-curve RUN_DIR [--log TRAIN_LOG] [--out PNG]
 
 The server itself is `services/policy/serve.py`, training is lerobot-train (`services/policy/train.py`);
 torch is imported only for model specs and training.
@@ -81,6 +82,17 @@ def build_parser() -> argparse.ArgumentParser:
         "through unchanged, after the wrapper's own: they win.",
     )
     add_train_arguments(t)
+    from .loss_curve import __doc__ as curve_doc
+
+    c = sub.add_parser(
+        "loss-curve",
+        help="draw a training run's loss curve (RUN/loss.png)",
+        description=curve_doc,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    c.add_argument("run", metavar="RUN_DIR", help="the run directory of compvla-policy train (its --out)")
+    c.add_argument("--log", metavar="FILE", default=None, help="rebuild the rows from this saved lerobot-train log")
+    c.add_argument("--out", metavar="PNG", default=None, help="where to draw it (default: RUN_DIR/loss.png)")
     return p
 
 
@@ -95,6 +107,17 @@ def main(argv: list[str] | None = None) -> int:
         except (TrainError, FileExistsError, FileNotFoundError) as exc:
             print(f"compvla-policy train: {exc}", file=sys.stderr)
             return 2
+    if args.command == "loss-curve":
+        from .loss_curve import LossCurveError, draw_run
+
+        if extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        try:
+            print(f"compvla-policy loss-curve: {draw_run(args.run, args.log, args.out)}")
+        except LossCurveError as exc:
+            print(f"compvla-policy loss-curve: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     log = setup_logging("policy", args.log_level, args.log_format)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import re
 import shlex
@@ -256,12 +257,21 @@ def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
 
     import services.policy.compvla  # noqa: F401  (registers --policy.type=compvla)
 
+    from .loss_curve import CSV_NAME, LossCurveError, LossRecorder, draw_run
+
+    recorder = LossRecorder(out / CSV_NAME)
+    logging.getLogger().addHandler(recorder)
     argv = sys.argv
     sys.argv = ["lerobot-train", *opts]
     try:
         lerobot_train.main()
     finally:
         sys.argv = argv
+        logging.getLogger().removeHandler(recorder)
+    try:
+        print(f"compvla-policy train: loss curve {draw_run(out)}", flush=True)
+    except LossCurveError as exc:  # a run shorter than one log interval
+        print(f"compvla-policy train: no loss curve ({exc})", flush=True)
     ckpt = out / CHECKPOINT
     try:
         kind = "pi0" if json.loads((ckpt / "config.json").read_text()).get("variant") == "pi0" else "compvla"
