@@ -321,3 +321,32 @@ def test_loss_curve_from_a_saved_log_and_its_errors(tmp_path):
     assert (tmp_path / "loss.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["loss-curve", str(tmp_path / "none")]) == 2  # no loss.csv: a clear error, no traceback
     assert main(["loss-curve", str(tmp_path), "--log", str(tmp_path / "missing.log")]) == 2
+
+
+def test_loss_recorder_survives_lerobot_init_logging(tmp_path):
+    """lerobot-train clears the root logger's handlers at start: the recorder still sees its
+    tracker lines (and nothing else)."""
+    import logging
+
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+    from lerobot.utils.utils import init_logging
+
+    from services.policy.loss_curve import LossRecorder, read_rows
+
+    root = logging.getLogger()
+    saved = root.handlers[:], root.level
+    recorder = LossRecorder(tmp_path / "run" / "loss.csv")
+    root.addFilter(recorder)
+    try:
+        init_logging()
+        meters = {"loss": AverageMeter("loss", ":.3f"), "lr": AverageMeter("lr", ":0.1e")}
+        tracker = MetricsTracker(16, 1600, 10, meters, initial_step=1200)
+        tracker.loss, tracker.lr = 5.25, 3e-4
+        logging.info("Start offline training")
+        logging.info(tracker)
+    finally:
+        root.removeFilter(recorder)
+        root.handlers[:], _ = saved
+        root.setLevel(saved[1])
+    rows = read_rows(tmp_path / "run" / "loss.csv")
+    assert [(r["step"], r["loss"], r["lr"], r["epoch"]) for r in rows] == [(1200, 5.25, 3e-4, 12.0)]

@@ -1,5 +1,8 @@
-"""The checkpoint shipped in checkpoints/ loads from a fresh clone and plans finite chunks that the
-safety layer accepts, from a sim observation of its task at its training image size."""
+"""The checkpoints shipped in checkpoints/ load from a fresh clone and plan finite chunks that the
+safety layer accepts, from a sim observation of each task they were trained on, at their
+training image size; the multi-task one plans by its instruction."""
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -9,27 +12,56 @@ pytest.importorskip("lerobot")
 
 from compvla_test_support import ROOT  # noqa: E402
 
-CKPT = ROOT / "checkpoints" / "compvla-small-erase"
+TASKS = ("erase", "pivot", "cup_dispense", "pick_place")
+SHIPPED = {"compvla-small-erase": ("erase",), "compvla-small": TASKS}
 
 
-def test_shipped_erase_checkpoint_plans_chunks_the_safety_layer_accepts():
-    from services.controller.safety import validate_chunk
-    from services.policy.model_backend import load_model_backend
+def observe(backend, task: str, seed: int = 0):
     from services.sim.env import SimEnv
     from services.sim.model import SceneOptions
-    from shared.episode import Observation, PlannedChunk, to_motion_chunk
+    from shared.episode import Observation
 
-    backend = load_model_backend("compvla", str(CKPT), "cpu")
-    assert backend.cameras == ("front", "wrist") and backend.camera_size == (64, 64)
-    env = SimEnv("erase", 0, cameras=backend.cameras, options=SceneOptions(width=64, height=64))
-    backend.start_episode("erase", env.task.instruction)
+    w, h = backend.camera_size
+    env = SimEnv(task, seed, cameras=backend.cameras, options=SceneOptions(width=w, height=h))
     state = env.state()
-    obs = Observation(state, {c: env.render(c).data for c in backend.cameras}, env.task.instruction, "erase", 0.0)
-    plan = backend.infer(obs)  # finite, stiffness >= 0: PlannedChunk checks it
-    assert isinstance(plan, PlannedChunk)
-    chunk = to_motion_chunk(
-        plan, seq=0, stamp_ns=state.stamp_ns, obs_stamp_ns=state.stamp_ns, task_id="", policy=backend.policy_name()
-    )
-    assert validate_chunk(chunk, state.stamp_ns) is None
-    # planned from where the arm is (the reference's start is the observed TCP pose)
-    assert np.linalg.norm(plan.start[:3, 3] - state.tcp_pose[:3]) < 0.02
+    images = {c: env.render(c).data for c in backend.cameras}
+    return Observation(state, images, env.task.instruction, task, 0.0)
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_checkpoint_plans_chunks_the_safety_layer_accepts(name):
+    from services.controller.safety import validate_chunk
+    from services.policy.model_backend import load_model_backend
+    from shared.episode import PlannedChunk, to_motion_chunk
+
+    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / name), "cpu")
+    assert backend.cameras == ("front", "wrist") and backend.camera_size == (64, 64)
+    for task in SHIPPED[name]:
+        obs = observe(backend, task)
+        backend.start_episode(task, obs.instruction)
+        plan = backend.infer(obs)  # finite, stiffness >= 0: PlannedChunk checks it
+        assert isinstance(plan, PlannedChunk)
+        stamp = obs.state.stamp_ns
+        chunk = to_motion_chunk(
+            plan, seq=0, stamp_ns=stamp, obs_stamp_ns=stamp, task_id="", policy=backend.policy_name()
+        )
+        assert validate_chunk(chunk, stamp) is None, task
+        # planned from where the arm is (the reference's start is the observed TCP pose)
+        assert np.linalg.norm(plan.start[:3, 3] - obs.state.tcp_pose[:3]) < 0.02, task
+
+
+def test_the_multitask_checkpoint_plans_by_its_instruction():
+    import torch
+
+    from services.policy.model_backend import load_model_backend
+
+    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / "compvla-small"), "cpu")
+    obs = observe(backend, "erase")
+    plans = {}
+    for task, instruction in (("erase", obs.instruction), ("pivot", observe(backend, "pivot").instruction)):
+        backend.start_episode(task, instruction)
+        torch.manual_seed(0)  # the same flow noise: only the instruction differs
+        plans[task] = backend.infer(dataclasses.replace(obs, instruction=instruction, task=task))
+    a, b = plans["erase"], plans["pivot"]
+    moved = np.abs(a.twists - b.twists).max()
+    assert moved > 1e-3 or np.abs(a.stiffness - b.stiffness).max() > 1.0, moved

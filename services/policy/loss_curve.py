@@ -23,18 +23,24 @@ class LossCurveError(ValueError):
     """A run or log without loss rows to draw."""
 
 
-class LossRecorder(logging.Handler):
+class LossRecorder(logging.Filter):
     """Appends a row to `path` for each log record whose message is lerobot's MetricsTracker
-    (`logging.info(train_tracker)` in lerobot-train); every other record is ignored."""
+    (`logging.info(train_tracker)` in lerobot-train); every record passes on unchanged.
+
+    A filter on the root logger, not a handler: lerobot-train's `init_logging` clears the root
+    logger's handlers when it starts, and its tracker lines are logged on the root logger."""
 
     def __init__(self, path: str | Path):
-        super().__init__(logging.INFO)
+        super().__init__()
         self.path = Path(path)
 
-    def emit(self, record: logging.LogRecord) -> None:
+    def filter(self, record: logging.LogRecord) -> bool:
         to_dict = getattr(record.msg, "to_dict", None)
-        if to_dict is None:
-            return
+        if to_dict is not None:
+            self._record(to_dict)
+        return True
+
+    def _record(self, to_dict) -> None:
         try:
             values = to_dict()
             row = {"step": int(values["steps"]), "epoch": float(values["epochs"])}
@@ -51,8 +57,8 @@ class LossRecorder(logging.Handler):
                 if new:
                     w.writeheader()
                 w.writerow(row)
-        except OSError:
-            self.handleError(record)  # a full disk costs the curve, not the training
+        except OSError as exc:  # a full disk costs the curve, not the training
+            logging.getLogger(__name__).warning("loss curve: cannot write %s: %s", self.path, exc)
 
 
 def read_rows(path: str | Path) -> list[dict[str, float]]:

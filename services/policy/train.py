@@ -260,14 +260,14 @@ def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
     from .loss_curve import CSV_NAME, LossCurveError, LossRecorder, draw_run
 
     recorder = LossRecorder(out / CSV_NAME)
-    logging.getLogger().addHandler(recorder)
+    logging.getLogger().addFilter(recorder)
     argv = sys.argv
     sys.argv = ["lerobot-train", *opts]
     try:
         lerobot_train.main()
     finally:
         sys.argv = argv
-        logging.getLogger().removeHandler(recorder)
+        logging.getLogger().removeFilter(recorder)
     try:
         print(f"compvla-policy train: loss curve {draw_run(out)}", flush=True)
     except LossCurveError as exc:  # a run shorter than one log interval
