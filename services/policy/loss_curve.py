@@ -121,7 +121,7 @@ def plot(rows: list[dict[str, float]], out: str | Path, title: str = "") -> Path
             ax.plot(steps, [r[key] for r in rows], style, label=key)
     ax.set_yscale("log")
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel("flow-matching loss (batch mean, since the last log line)")
+    ax.set_ylabel("loss (mean since the line before)")
     ax.set_title(title or f"loss {rows[0]['loss']:.2f} -> {rows[-1]['loss']:.2f} over {int(steps[-1])} steps")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
