@@ -350,3 +350,6 @@ def test_loss_recorder_survives_lerobot_init_logging(tmp_path):
         root.setLevel(saved[1])
     rows = read_rows(tmp_path / "run" / "loss.csv")
     assert [(r["step"], r["loss"], r["lr"], r["epoch"]) for r in rows] == [(1200, 5.25, 3e-4, 12.0)]
+    with (tmp_path / "run" / "loss.csv").open("a") as f:
+        f.write("1400,12.1,5.2e")  # a run killed mid-number
+    assert len(read_rows(tmp_path / "run" / "loss.csv")) == 1

@@ -69,7 +69,10 @@ def read_rows(path: str | Path) -> list[dict[str, float]]:
     by_step: dict[int, dict[str, float]] = {}
     with path.open(newline="") as f:
         for r in csv.DictReader(f):
-            row = {k: float(v) for k, v in r.items() if k in COLUMNS and v not in ("", None)}
+            try:
+                row = {k: float(v) for k, v in r.items() if k in COLUMNS and v not in ("", None)}
+            except ValueError:  # a line cut short by a killed run: the others still draw
+                continue
             if "step" in row and "loss" in row:
                 by_step[int(row["step"])] = row
     return [by_step[s] for s in sorted(by_step)]
