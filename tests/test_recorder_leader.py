@@ -223,6 +223,11 @@ def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
 
         wait_until(settled, 20)
         time.sleep(1.0)
+        # The follower kept streaming its state while the leader moved (its loop did not end).
+        assert states[-1][0] > t_first + 1.0, (
+            f"the follower's state stopped {time.monotonic() - states[-1][0]:.1f} s ago; last status "
+            f"{statuses[-1] if statuses else None}; follower: {follower_out.text()}"
+        )
         target_end, state_end, status_end = targets[-1][1], states[-1][1], statuses[-1]
         n_targets, t_last = len(targets), targets[-1][0]
 
