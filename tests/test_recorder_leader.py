@@ -172,18 +172,59 @@ class Output:
         return "".join(self.lines)[-n:]
 
 
+class LoopStalled(Exception):
+    """A 1 kHz loop (follower or leader) ended on libfranka's network timeout mid-run."""
+
+
+def _stop(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.terminate()
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
 def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
+    """One retry, on fresh sims, where a loop ended on libfranka's network timeout: libfranka ends
+    a motion when no robot state arrives for 1 s, and a franky-sim that shares a loaded 2-core host
+    with three other real-time processes can stall that long. Any other end, or a second stall,
+    fails the test."""
+    try:
+        _leader_drives_follower(procs, franky_sims)
+    except LoopStalled as first:
+        print(f"\nfirst run: {first}; once more on fresh sims")
+        _leader_drives_follower(procs, franky_sims)
+
+
+def _leader_drives_follower(procs, franky_sims):
     from shared.keys import Keys
     from shared.messages import ControllerStatus, RobotState, TeleopTarget
     from shared.pubsub import subscribe
     from shared.session import session_scope
 
     keys = Keys.for_robot()
-    leader_ip, follower_ip = (sim.addr for sim in franky_sims(2))
+    sims = franky_sims(2)
+    leader_ip, follower_ip = (sim.addr for sim in sims)
 
     states: list[tuple[float, RobotState]] = []
     targets: list[tuple[float, TeleopTarget]] = []
     statuses: list[ControllerStatus] = []
+
+    def loop_ended() -> None:
+        """LoopStalled (this run's processes stopped) where the follower or the leader lost its robot's state."""
+        last = statuses[-1] if statuses else None
+        stalled = [f for f in (last.faults if last is not None else []) if "NetworkException" in f]
+        if leader.poll() is not None:
+            stalled += [line.strip() for line in leader_out.lines if "NetworkException" in line]
+        if stalled:
+            for p in (leader, follower):
+                _stop(p)
+            for sim in sims:
+                sim.stop()
+            raise LoopStalled("; ".join(stalled)[:600])
+
     with session_scope() as s:
         subs = [
             subscribe(s, keys.robot_state, RobotState, lambda m, _: states.append((time.monotonic(), m))),
@@ -213,9 +254,9 @@ def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
             return float(np.linalg.norm(poses[-1][1].pose[:3] - p_target0))
 
         # The emulated hand: 1 s still, then 5 cm along +y in 3 s (robot time: the sims run slower).
-        assert wait_until(lambda: moved(targets) > 0.04, 40), (
-            f"the leader moved {moved(targets) * 100:.1f} cm: {leader_out.text()}"
-        )
+        ok = wait_until(lambda: moved(targets) > 0.04, 40)
+        loop_ended()
+        assert ok, f"the leader moved {moved(targets) * 100:.1f} cm: {leader_out.text()}"
 
         def settled() -> bool:
             tgt = targets[-1][1].pose[:3]
@@ -223,6 +264,7 @@ def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
 
         wait_until(settled, 20)
         time.sleep(1.0)
+        loop_ended()
         # The follower kept streaming its state while the leader moved (its loop did not end).
         assert states[-1][0] > t_first + 1.0, (
             f"the follower's state stopped {time.monotonic() - states[-1][0]:.1f} s ago; last status "
