@@ -2,7 +2,7 @@
 
     python benchmarks/controller.py [--quick]
 
-The last line printed is a JSON object. Its parts (issue 4, "Benchmark"):
+The last line printed is a JSON object. Its parts:
 
 1. `tick_*`: `EdgeController.step` (FR3 kinematics update + scheduler + safety layer + GIC law +
    torque limits: one call, as `loop.ControlLoop` times it) in a tracking scenario. The plant is

@@ -1,4 +1,4 @@
-"""Inference latency of CompVLA against pi0 of the same sizes, and pi0's prefix alone (issue 6).
+"""Inference latency of CompVLA against pi0 of the same sizes, and pi0's prefix alone.
 
     python benchmarks/policy.py [--quick] [--preset tiny|small|paper] [--iters N] [--device cuda|cpu]
     python benchmarks/policy.py --train-step [--preset small] [--batch-size 16]

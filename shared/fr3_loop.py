@@ -248,13 +248,14 @@ def ramp_out(backend: FrankaBackend, tau: np.ndarray, rest_torque, rate: float, 
     for _ in range(max_ticks):
         reading = backend.read()
         tau = tau + np.clip(rest_torque(reading) - tau, -rate, rate)
-        if float(np.abs(tau).max()) < RAMP_DONE_NM:
+        if float(np.abs(tau).max()) < RAMP_DONE_NM:  # this read's command is the last one
+            tau = np.zeros(7)
             break
         backend.write(tau, 0.0)
-    backend.read()
-    final = tau if float(np.abs(tau).max()) >= RAMP_DONE_NM else np.zeros(7)
-    backend.finish(final)
-    return final
+    else:  # out of ticks: the last one goes out at whatever torque the ramp reached
+        backend.read()
+    backend.finish(tau)
+    return tau
 
 
 class RobotLoopBody(ABC):
@@ -353,12 +354,12 @@ class RobotLoopBody(ABC):
         except Exception as exc:  # no robot: report it, nothing to stop
             self.emit(LoopEnded(fault=f"{self.who}: cannot connect to {self.robot_ip}: {exc}"))
             return
-        self.loop = loop = self.build(backend)
-        loop.on_tick = self._after_tick
-        q0 = np.array(backend.state.q)
-        ready = LoopReady(q=q0, ee_disagreement_m=backend.ee_disagreement_m(self.kinematics.forward(q0)))
-        fault = None
+        fault, self.loop = None, None
         try:
+            self.loop = loop = self.build(backend)
+            loop.on_tick = self._after_tick
+            q0 = np.array(backend.state.q)
+            ready = LoopReady(q=q0, ee_disagreement_m=backend.ee_disagreement_m(self.kinematics.forward(q0)))
             backend.start()
             self.emit(ready)
             loop.run(max_ticks=self.max_ticks, stop=self._stopping)
@@ -367,7 +368,13 @@ class RobotLoopBody(ABC):
             fault = f"{self.who}: {type(exc).__name__}: {exc}"
             self.on_fault(fault)
         finally:
-            ended = LoopEnded(fault=fault, status=self.status(), final_tau=self.last_tau, trace=self.trace())
+            built = self.loop is not None  # else build() failed: no status, no record
+            ended = LoopEnded(
+                fault=fault,
+                status=self.status() if built else None,
+                final_tau=self.last_tau,
+                trace=self.trace() if built else None,
+            )
             backend.close()
             try:
                 telemetry.put(ended, timeout=5.0)

@@ -191,8 +191,8 @@ class TickLoop:
         """Tick and period statistics over the last `window` ticks (safe to call from any thread)."""
         n = min(self.ticks, self._window)
         tick = self._tick_ns[:n].copy() / 1e3
-        periods = self._period_ns[: min(max(self.ticks - 1, 0), self._window)].copy() / 1e3
-        periods = periods[periods > 0]
+        periods = self._period_ns[:n].copy() / 1e3
+        periods = periods[periods > 0]  # the first tick has no period
         return LoopStats(
             ticks=self.ticks,
             tick_p50_us=percentile(tick, 50),

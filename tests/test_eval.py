@@ -1,4 +1,4 @@
-"""`compvla eval` (issue 7, item 4): the in-process lockstep evaluation, its JSON figures, outputs
+"""`compvla eval`: the in-process lockstep evaluation, its JSON figures, outputs
 and errors; the replay policy on recorded demonstrations; the ablation `position` against the
 demonstrations' own compliance on erase."""
 

@@ -36,9 +36,64 @@ from shared.fr3_loop import (
     LoopReady,
     LoopStatus,
     RobotLoopBody,
+    ramp_out,
     run_loop_body,
 )
-from shared.tickloop import Command, LoopStats, TickLoop
+from shared.tickloop import Command, JointReading, LoopStats, TickLoop
+
+# --- the stop ramp and the statistics, on a recording backend -----------------------------------
+
+
+class _Recording:
+    """A backend that records the libfranka calls in order (each read must be answered once)."""
+
+    lockstep_capable = True
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, np.ndarray | None]] = []
+        self.t_ns = 0
+
+    def read(self) -> JointReading:
+        self.calls.append(("read", None))
+        self.t_ns += 1_000_000
+        return JointReading(self.t_ns, np.zeros(7), np.zeros(7))
+
+    def write(self, tau, gripper) -> None:
+        self.calls.append(("write", np.array(tau)))
+
+    def finish(self, tau) -> None:
+        self.calls.append(("finish", np.array(tau)))
+
+
+def _alternates(calls) -> bool:
+    return all((a[0] == "read") == (i % 2 == 0) for i, a in enumerate(calls)) and len(calls) % 2 == 0
+
+
+def test_stop_ramp_answers_every_read_once_and_finishes_at_zero():
+    backend = _Recording()
+    final = ramp_out(backend, np.full(7, 1.0), lambda r: np.zeros(7), 0.1, 100)
+    assert _alternates(backend.calls), [c for c, _ in backend.calls]
+    assert backend.calls[-1][0] == "finish" and not final.any() and not backend.calls[-1][1].any()
+    taus = [np.abs(t).max() for c, t in backend.calls if c == "write"]
+    assert np.allclose(np.diff([1.0, *taus]), -0.1)  # at the rate, down to the last step above the floor
+    # Out of ticks: the last command goes out at what the ramp reached, still answering one read.
+    backend = _Recording()
+    final = ramp_out(backend, np.full(7, 1.0), lambda r: np.zeros(7), 0.1, 3)
+    assert _alternates(backend.calls) and np.allclose(final, 0.7) and backend.calls[-1][0] == "finish"
+
+
+def test_loop_stats_count_every_period_from_the_second_tick():
+    class SlowFifth(_Recording):
+        def read(self):
+            if sum(c == "read" for c, _ in self.calls) == 3:  # in the fourth tick
+                time.sleep(0.02)  # so the fifth starts 20 ms late: the newest period is long
+            return super().read()
+
+    loop = TickLoop(SlowFifth(), lambda r: Command(np.zeros(7), 0.0), window=8)
+    loop.run(max_ticks=5)
+    st = loop.stats()
+    assert st.ticks == 5 and st.period_p99_us > 15_000, st  # the newest period is in the window
+
 
 # --- typed messages -----------------------------------------------------------------------------
 

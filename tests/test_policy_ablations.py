@@ -1,4 +1,4 @@
-"""Serve-time ablations (issue 6/7; paper Sec. 5.3): the pure functions on a backend's PlannedChunk, and
+"""Serve-time ablations (paper Sec. 5.3): the pure functions on a backend's PlannedChunk, and
 `compvla-policy serve --ablation` publishing chunks with the ablated compliance over zenoh."""
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def test_each_ablation_replaces_only_the_compliance_channels():
 
 def test_no_virtual_keeps_the_soft_axis_on_the_contact_normal_and_presses_with_nothing():
     """The predicted frame (soft along d, here the board normal, TCP z) survives the ablation;
-    only the displacement goes (issue 12 fix 5: zeroing d put the soft axis on TCP x)."""
+    only the displacement goes (zeroing d put the soft axis on TCP x)."""
     from shared.compliance import stiffness_and_damping
 
     # An oblique contact normal too, and a rotational d, so the frame is not a TCP axis by chance.

@@ -1,4 +1,4 @@
-"""CompVLA's training objective as App. A.1 states it (issue 12, fixes 3 and 4).
+"""CompVLA's training objective as App. A.1 states it.
 
 L = L_a + L_c with squared norms summed over the channels (so a compliance channel weighs as
 much as a motion channel), and tau ~ U(0, 1) (pi0's Beta(1.5, 1) kept as an option).

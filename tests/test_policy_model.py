@@ -1,4 +1,4 @@
-"""CompVLA model (issue 6, deliverable 1): architecture, attention mask, cached inference,
+"""CompVLA model: architecture, attention mask, cached inference,
 processors and a learning smoke check. CPU, tiny preset, float32 (the paper preset on meta)."""
 
 from __future__ import annotations

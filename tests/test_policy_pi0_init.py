@@ -1,4 +1,4 @@
-"""Initialisation from pi0 (issue 6, deliverable 2): a tiny checkpoint in lerobot pi0's key layout
+"""Initialisation from pi0: a tiny checkpoint in lerobot pi0's key layout
 (config.json + model.safetensors, `model.`-prefixed PI0Policy names) loads into a fresh CompVLA,
 every key accounted for, the compliance expert a copy of the action expert."""
 

@@ -1,4 +1,4 @@
-"""The inference service (issue 6, deliverable 5) over zenoh with real sessions: observations in ->
+"""The inference service over zenoh with real sessions: observations in ->
 valid MotionChunks out with the right stamps; incomplete and stale observations refused with the
 reason visible; the scripted path without torch."""
 

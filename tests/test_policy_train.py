@@ -1,4 +1,4 @@
-"""Training (issue 6, item 3): `compvla-policy train` runs lerobot-train's own entry on a dataset in
+"""Training: `compvla-policy train` runs lerobot-train's own entry on a dataset in
 the `shared.dataset` layout; the tiny model overfits a small dataset from the recorder (the
 session's recorded erase demonstrations, `erase_demos`: chunk error down more than 10x) on the
 CPU; `lerobot-train --policy.type=compvla` finds the plugin; the pi0 baseline trains through the

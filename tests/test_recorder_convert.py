@@ -1,4 +1,4 @@
-"""Scripted demonstrations -> MCAP -> LeRobot dataset: the round trip of issue 5.
+"""Scripted demonstrations -> MCAP -> LeRobot dataset: the round trip.
 
 A real run: `compvla-recorder demos` (scripted operator -> teleop follower in the MuJoCo sim,
 recorded over zenoh), then `compvla-recorder convert` (lerobot's writer), then the dataset is

@@ -1,4 +1,4 @@
-"""The dataset contract against the paper (issue 12, fixes 1 and 2).
+"""The dataset contract against the paper.
 
 1. A chunk built from a window of dataset actions carries the pose, k and d of the same
    instant: the MotionChunk contract applies stiffness[i] at poses[i] = (i + 1) dt, so action

@@ -1,4 +1,4 @@
-"""Scripted operators on the randomised tasks (issue 12): 5/5 on seeds no other test uses.
+"""Scripted operators on the randomised tasks: 5/5 on seeds no other test uses.
 
 In process and in lockstep, the way `compvla-recorder demos` runs them but without zenoh and
 wall time: the operator sees what a teleoperator sees (the follower's RobotState, the scene

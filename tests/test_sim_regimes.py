@@ -1,4 +1,4 @@
-"""The tasks' declared randomisation and the scene as a perception system sees it (issue 12).
+"""The tasks' declared randomisation and the scene as a perception system sees it.
 
 Each task declares its randomisation (`Task.randomisation`, bounds per parameter) and which of
 it is uncertain to a policy (`Task.uncertain`); seeds draw inside the bounds, repeatably;

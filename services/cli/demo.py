@@ -2,10 +2,11 @@
 
 Exactly the product path: `compvla up` (the controller with the MuJoCo FR3 in its process, the
 policy service, the gateway) and then `compvla run "erase the whiteboard" --task erase`
-through the gateway's REST API, followed to its outcome; then the stack is stopped. No trained
-checkpoint ships with the project, so the policy is the erase task's scripted operator
-(services/policy/plans.py): from the observed TCP pose only, it lowers the eraser onto the
-board, presses with a virtual displacement along the soft TCP z axis and wipes the letters.
+through the gateway's REST API, followed to its outcome; then the stack is stopped. The policy
+is the erase task's scripted policy (services/policy/plans.py): the shipped learned checkpoints
+erase fewer than 90% of the letters (docs/performance.md; `compvla up --policy compvla:DIR` runs
+them on this path). From the observed TCP pose and the scene's board it lowers the eraser onto the board, presses
+with a virtual displacement along the soft TCP z axis and wipes the letters.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def run_demo(settings: ZenohSettings, seconds: float, stop: threading.Event, pol
     token = secrets.token_urlsafe(16)
     os.environ["COMPVLA_GATEWAY_TOKEN"] = token  # handed to the gateway child by compvla up
     if policy == "scripted":
-        print("policy: the erase task's scripted operator (no trained checkpoint given)", flush=True)
+        print("policy: the erase task's scripted policy (no checkpoint given)", flush=True)
     stack_stop = threading.Event()
     result: dict[str, int] = {}
     stack = threading.Thread(

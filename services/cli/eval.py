@@ -1,4 +1,4 @@
-"""`compvla eval`: evaluate policies on the sim tasks, in-process and in lockstep (issue 7).
+"""`compvla eval`: evaluate policies on the sim tasks, in-process and in lockstep.
 
     compvla eval --task erase --policy scripted --episodes 10 --seed 0 [--ablation position] [--perturb] [--json]
     compvla eval --table --policy scripted --policy compvla:CKPT --episodes 20 --out DIR

@@ -17,8 +17,9 @@ offered once per tick (latest chunk wins); out `LoopReady`, `FollowerState` ever
 TCP pose: the controller's pinocchio FK on franky-sim's URDF is the primary source; `O_T_EE`
 (16 values, column-major) is read for a cross-check and its disagreement reported
 (`ee_disagreement_m`; about 1e-9 m against franky-sim, whose server computes O_T_EE from the same
-URDF; on a real FR3 it depends on the end effector configured in Desk). The pylibfranka Model is
-not needed: pinocchio gives the Jacobian and mass. Measured against franky-sim, `zero_jacobian`
+URDF; on a real FR3 it depends on the end effector configured in Desk). Pinocchio gives the
+Jacobian and mass; the pylibfranka Model gives only the Coriolis term (`coriolis`, on by
+default in the follower). Measured against franky-sim, `zero_jacobian`
 (flat, column-major) equals pinocchio's world-aligned TCP Jacobian, and `mass` equals pinocchio's
 M without the rotor armature (shared.fr3.ARMATURE) that the controller adds.
 
@@ -44,6 +45,7 @@ from typing import ClassVar
 import numpy as np
 
 from shared.fr3_loop import LoopEnded, LoopMessage, LoopProcess, LoopStatus, RobotLoopBody
+from shared.tickloop import PERIOD_S
 
 log = logging.getLogger("compvla.controller.fr3")
 STATE_EVERY = 10  # ticks: 100 Hz telemetry
@@ -176,7 +178,7 @@ class FollowerLoop(RobotLoopBody):
         return -self.controller.safety.limits.fault_damping * reading.dq  # joint damping
 
     def ramp_rate(self) -> float:
-        return self.controller.safety.limits.tau_rate * 1e-3  # Nm/s at 1 kHz
+        return self.controller.safety.limits.tau_rate * PERIOD_S  # Nm per tick
 
     def on_fault(self, fault: str) -> None:
         self.controller.safety.fault(fault)
@@ -227,8 +229,9 @@ def state_message(state: FollowerState):
     )
 
 
-def status_message(status: LoopStatus | None, backend: str = "fr3", fault: str | None = None):
-    """The ControllerStatus message of a LoopStatus (None: the loop never reported one), with `fault` added."""
+def status_message(status: LoopStatus | None, fault: str | None = None, stopped: bool = False):
+    """The ControllerStatus message of a LoopStatus (None: the loop never reported one), with
+    `fault` added; `stopped`: the loop ended cleanly."""
     from shared.messages import ControllerStatus
 
     law: FollowerStatus | None = status.law if status is not None else None
@@ -239,12 +242,14 @@ def status_message(status: LoopStatus | None, backend: str = "fr3", fault: str |
     mode = law.mode if law is not None else "idle"
     if faults:
         mode = "fault"
+    elif stopped:
+        mode = "stopped"
     now = status.stamp_ns if status is not None else time.time_ns()
     obs = law.obs_stamp_ns if law is not None else -1
     return ControllerStatus(
         stamp_ns=max(now, 0),
         mode=mode if mode in ("idle", "hold", "tracking", "fault", "stopped") else "idle",
-        backend=backend,
+        backend="fr3",
         chunk_seq=law.chunk_seq if law is not None else -1,
         chunk_age_ms=(now - obs) / 1e6 if obs >= 0 else 0.0,
         tick_p50_us=st.tick_p50_us if st else 0.0,
@@ -323,8 +328,12 @@ class Fr3Service:
                 ended = self.proc.ended or LoopEnded(fault="robot: the loop process died")
                 if time.monotonic() >= next_fault_status:
                     next_fault_status = time.monotonic() + 0.1
-                    self.status_pub.put(status_message(ended.status, fault=ended.fault or "stopped"))
-                    self.rt.set_health("error", backend="fr3", fault=str(ended.fault)[:200])
+                    if ended.fault:
+                        self.status_pub.put(status_message(ended.status, fault=ended.fault))
+                        self.rt.set_health("error", backend="fr3", fault=ended.fault[:200])
+                    else:  # a clean end (--max-ticks): stopped, not faulted
+                        self.status_pub.put(status_message(ended.status, stopped=True))
+                        self.rt.set_health("stopped", backend="fr3")
 
     def close(self) -> None:
         self._acknowledger.close()

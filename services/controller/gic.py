@@ -289,7 +289,8 @@ class GICController:
     `error_bound` (m, rad): the largest spring stretch |X_e| (None: unbounded).
     `force_bound` (Nm, N): what the spring may exert while d presses, see `_press_within_bound`.
     `gains.compiled` (default) runs `gic_compiled.gic_tick`; otherwise the numpy forms below.
-    The Coriolis torque and the feed-forward are added in Python either way: one vector sum each.
+    Here the Coriolis torque and the feed-forward are added in Python; the controller's compiled
+    tick (`tick_compiled.edge_tick`) adds both inside its one call.
     """
 
     def __init__(

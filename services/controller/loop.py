@@ -72,7 +72,7 @@ class ControlLoop(TickLoop):
                 self.chunks_rejected += 1
                 self.last_rejection = reason
         error = self.backend.error()
-        if error and error not in ctrl.safety.faults:
+        if error and f"robot: {error}" not in ctrl.safety.faults:  # latched once, not every tick
             ctrl.safety.fault(f"robot: {error}")
 
     def _step(self, reading: JointReading) -> TickOutput:

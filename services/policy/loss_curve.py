@@ -33,6 +33,7 @@ class LossRecorder(logging.Filter):
     def __init__(self, path: str | Path):
         super().__init__()
         self.path = Path(path)
+        self._warned = False
 
     def filter(self, record: logging.LogRecord) -> bool:
         to_dict = getattr(record.msg, "to_dict", None)
@@ -44,7 +45,10 @@ class LossRecorder(logging.Filter):
         try:
             values = to_dict()
             row = {"step": int(values["steps"]), "epoch": float(values["epochs"])}
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError) as exc:
+            if not self._warned:  # lerobot's tracker changed its keys: say so once, keep training
+                self._warned = True
+                logging.getLogger(__name__).warning("loss curve: a tracker line without steps/epochs (%s)", exc)
             return
         row.update({k: float(values[k]) for k in COLUMNS[2:] if k in values})
         try:

@@ -270,7 +270,7 @@ def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
         logging.getLogger().removeFilter(recorder)
     try:
         print(f"compvla-policy train: loss curve {draw_run(out)}", flush=True)
-    except LossCurveError as exc:  # a run shorter than one log interval
+    except (LossCurveError, OSError) as exc:  # a run shorter than one log interval; a full disk
         print(f"compvla-policy train: no loss curve ({exc})", flush=True)
     ckpt = out / CHECKPOINT
     try:

@@ -399,8 +399,9 @@ def gripper_main(ip: str, width, stop) -> None:
         while not stop.is_set() and os.getppid() > 1:
             width.value = float(gripper.read_once().width)
             time.sleep(0.02)
-    except Exception:
+    except Exception as exc:  # no hand, or it stopped answering: the follower keeps its gripper
         width.value = -1.0
+        log.warning("leader gripper unreadable", extra={"leader_ip": ip, "error": str(exc)[:200]})
 
 
 class LeaderLoopProcess(LoopProcess):
