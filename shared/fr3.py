@@ -23,3 +23,8 @@ TAU_MAX = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Nm
 ARMATURE = (0.195, 0.195, 0.195, 0.195, 0.074, 0.074, 0.074)
 # A well-conditioned configuration: TCP pointing down, about 0.31 m in front of and 0.49 m above the base.
 HOME_Q = (0.0, -math.pi / 4, 0.0, -3.0 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
+
+# The Franka hand and what the tasks hold in it: the sim builds them, plans and operators aim with them.
+GRIPPER_MAX_M = 0.08  # the hand's widest opening
+ERASER_FACE_BELOW_TCP_M = 0.01  # erase: the eraser's wiping face below the TCP
+FINGER_FACE_M = 0.012  # the closed fingers' pushing face, from the TCP along its x (pivot)

@@ -47,7 +47,7 @@ import numpy as np
 
 from shared import limits as shared_limits
 from shared import se3
-from shared.fr3 import DQ_MAX, Q_MAX_DATASHEET, Q_MIN_DATASHEET, TAU_MAX
+from shared.fr3 import DQ_MAX, GRIPPER_MAX_M, Q_MAX_DATASHEET, Q_MIN_DATASHEET, TAU_MAX
 from shared.messages import QUAT_NORM_TOL, MotionChunk
 
 from . import tick_compiled as tc
@@ -72,7 +72,7 @@ class SafetyLimits:
     moment_max: float = shared_limits.MOMENT_MAX  # Nm, |K_R d_R|
     force_max: float = shared_limits.FORCE_MAX  # N, |K_p d_p|
     gripper_min: float = 0.0  # m
-    gripper_max: float = 0.08  # m
+    gripper_max: float = GRIPPER_MAX_M  # m
     tau_max: np.ndarray = field(default_factory=lambda: np.array(TAU_MAX))  # Nm per joint
     tau_rate: float = 1000.0  # Nm/s per joint (FCI limit)
     dt_nominal: float = 1e-3  # s, first tick

@@ -47,6 +47,7 @@ import numpy as np
 
 from shared import chunks, motion, se3
 from shared.episode import PlannedChunk
+from shared.fr3 import ERASER_FACE_BELOW_TCP_M, FINGER_FACE_M, GRIPPER_MAX_M
 from shared.messages import CHUNK_DT_S, CHUNK_HORIZON
 
 DT_NS = int(CHUNK_DT_S * 1e9)
@@ -119,7 +120,7 @@ class WipePlan(Plan):
     force error that the integrator removes, as an operator regulates on what they feel.
     """
 
-    FACE = 0.01  # m: the eraser's wiping face below the TCP (the tool the arm holds)
+    FACE = ERASER_FACE_BELOW_TCP_M  # the tool the arm holds
     ALIGN_S = 0.8  # s: turned flat to the seen board
     DESCENT_S = 2.0  # s: the reference down onto the seen surface
     PRESS_S = 0.6  # s: then d ramps in to D0...
@@ -229,7 +230,7 @@ class PivotPlan(Plan):
     """
 
     HEIGHT = 0.035  # m above the box's bottom face: a lever about the bottom edge at the lip
-    FINGER = 0.012  # m from the TCP to the closed fingers' pushing face
+    FINGER = FINGER_FACE_M
     APPROACH = (0.6, 1.0)  # s: over the start, then down beside the face
     PUSH_IN_S = 0.6  # s: to the face, with the displacement ramping in
     K_FREE = _k(40.0, 600.0, 600.0)  # in the approach, no displacement
@@ -292,7 +293,7 @@ class PickPlacePlan(Plan):
 
     HOVER = 0.1  # m above the table
     K = _k(60.0, 1000.0, 1000.0)
-    OPEN, CLOSED = 0.08, 0.0
+    OPEN, CLOSED = GRIPPER_MAX_M, 0.0
     LIFTED = 0.015  # m: the cube's bottom this far above the table when it came up with the hand
 
     def __init__(self, obs) -> None:

@@ -71,6 +71,7 @@ from typing import ClassVar
 import numpy as np
 
 from shared import chunks, se3
+from shared.fr3 import GRIPPER_MAX_M
 from shared.fr3_loop import LoopMessage, LoopProcess, RobotLoopBody
 from shared.tickloop import Command, TickLoop
 
@@ -433,7 +434,7 @@ class LeaderLoopProcess(LoopProcess):
 
     def gripper(self) -> float | None:
         w = self.gripper_width.value
-        return min(max(w, 0.0), 0.08) if w >= 0.0 else None
+        return min(max(w, 0.0), GRIPPER_MAX_M) if w >= 0.0 else None
 
 
 # --- the service (parent process) -------------------------------------------------------------------
@@ -445,7 +446,7 @@ class TeleopService:
         cfg: LeaderLoopConfig,
         rt,
         rate_hz: float = 1000.0,
-        gripper_width: float = 0.08,
+        gripper_width: float = GRIPPER_MAX_M,
         read_gripper: bool = False,
     ) -> None:
         from shared.messages import ControllerStatus, RobotState
@@ -590,7 +591,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1000.0,
         help="TeleopTarget publishing rate, 200-1000 (the leader's torque loop always runs at 1 kHz)",
     )
-    p.add_argument("--gripper-width", type=float, default=0.08, help="target gripper width, m (0-0.08)")
+    p.add_argument(
+        "--gripper-width", type=float, default=GRIPPER_MAX_M, help=f"target gripper width, m (0-{GRIPPER_MAX_M})"
+    )
     p.add_argument(
         "--leader-gripper",
         action="store_true",
@@ -624,8 +627,8 @@ def run(args: argparse.Namespace) -> int:
     if not (0.0 <= args.haptic_gain <= 1.0):
         print("compvla-recorder teleop: --haptic-gain must lie in 0..1", file=sys.stderr)
         return 2
-    if not (0.0 <= args.gripper_width <= 0.08):
-        print("compvla-recorder teleop: --gripper-width must lie in 0..0.08 m", file=sys.stderr)
+    if not (0.0 <= args.gripper_width <= GRIPPER_MAX_M):
+        print(f"compvla-recorder teleop: --gripper-width must lie in 0..{GRIPPER_MAX_M} m", file=sys.stderr)
         return 2
     cfg = LeaderLoopConfig(
         args.leader_ip,

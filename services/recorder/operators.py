@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared import chunks, motion, se3
+from shared.fr3 import ERASER_FACE_BELOW_TCP_M, FINGER_FACE_M, GRIPPER_MAX_M
 from shared.messages import RobotState, SceneObjects
 
 WHO = "the operator"  # who needs the scene, in the errors
@@ -44,7 +45,7 @@ class EraseOperator:
     TOUCH_SPEED = 0.008  # m/s, the last centimetres: touch, don't hit
     SLOW_ABOVE = 0.02  # m above the expected surface: slow down
     REACH_BELOW = 0.03  # m below the expected surface: no board there
-    FACE = 0.01  # m: the eraser's face below the TCP (the tool the operator holds)
+    FACE = ERASER_FACE_BELOW_TCP_M  # the tool the operator holds
     PRESS_S = 0.6  # s: the force ramps in over this, then the wipe
     FORCE_GAIN = 0.004  # m of overshoot per N of force error per second
     MAX_OVERSHOOT = 0.03  # m past the surface
@@ -176,7 +177,7 @@ class PickPlaceOperator:
 
     task = "pick_place"
     HOVER = 0.1  # m above the table
-    OPEN, CLOSED = 0.08, 0.0
+    OPEN, CLOSED = GRIPPER_MAX_M, 0.0
     # A smoothstep move peaks at 1.5x its mean speed: at most PEAK_SPEED (the follower refuses
     # targets that run away from its reference, which moves at most 0.25 m/s).
     PEAK_SPEED = 0.2  # m/s
@@ -232,7 +233,7 @@ class PivotOperator:
 
     task = "pivot"
     HEIGHT = 0.035  # m above the table: above the box's middle, for a lever about the bottom edge
-    FINGER_OFFSET = 0.012  # m from the TCP to the closed fingers' pushing face
+    FINGER_OFFSET = FINGER_FACE_M
     FOLLOWER_K = 800.0  # N/m: what leading the follower by 1 mm is worth
     ARRIVED_M = 0.004  # m: the follower is at the start of the push
     CLEAR_M = 0.06  # m off the face where the fingers come down beside the box

@@ -28,14 +28,14 @@ import mujoco
 import numpy as np
 
 from shared import se3
-from shared.fr3 import JOINT_NAMES, TAU_MAX
+from shared.fr3 import GRIPPER_MAX_M, JOINT_NAMES, TAU_MAX
 
 ARM_JOINTS = JOINT_NAMES
 TORQUE_LIMITS = np.array(TAU_MAX)
 TCP_OFFSET = 0.1034
 FRICTION_RESIDUAL = 0.0
 TIMESTEP = 0.001
-GRIPPER_MAX_WIDTH = 0.08
+GRIPPER_MAX_WIDTH = GRIPPER_MAX_M
 DEFAULT_GRASP_FORCE = 70.0  # N, the Franka hand's continuous grasp force
 GRIPPER_SERVO_SCALE = 10.0
 CAMERAS = ("front", "side", "wrist")

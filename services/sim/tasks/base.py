@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from shared.fr3 import GRIPPER_MAX_M
+
 # The FR3 hand's home orientation: TCP z pointing down, hand x along the base y axis.
 TCP_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
@@ -68,7 +70,7 @@ class Task(ABC):
         """Where the arm starts: a 4x4 TCP pose in the base frame."""
 
     def start_gripper_width(self) -> float:
-        return 0.08
+        return GRIPPER_MAX_M
 
     def attach(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:  # noqa: B027 (optional hook)
         """Look up ids after compilation and set initial object states."""

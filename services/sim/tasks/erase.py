@@ -26,6 +26,7 @@ import numpy as np
 from services.sim.model import TABLE_HEIGHT, TCP_OFFSET
 from services.sim.tasks.base import TCP_DOWN, Task
 from shared import se3
+from shared.fr3 import ERASER_FACE_BELOW_TCP_M
 
 # 3 x 5 bitmaps, row 0 at the top.
 FONT = {
@@ -41,7 +42,7 @@ FONT = {
 CELL = 0.012  # m, edge of one ink cell
 BOARD_HALF = (0.16, 0.11, 0.005)  # m
 ERASER_HALF = (0.04, 0.02, 0.015)  # m, along the hand's x, y, z
-FACE_BELOW_TCP = 0.01
+FACE_BELOW_TCP = ERASER_FACE_BELOW_TCP_M
 NOMINAL_TOP = TABLE_HEIGHT + 0.035  # m: the board's top on its riser at zero height offset and tilt
 START_ABOVE = 0.05  # m: the eraser face starts this far above the nominal board top
 # The eraser's felt pad on the board: low sliding friction, and a soft contact (a few mm of
