@@ -21,7 +21,7 @@ from shared.messages import MotionChunk, TeleopTarget
 from . import tick_compiled as tc
 from .gic import GICController, GICGains
 from .safety import SafetyLayer, SafetyLimits, validate_chunk
-from .scheduler import DEFAULT_BLEND_S, ChunkPlan, ChunkScheduler, Reference
+from .scheduler import DEFAULT_BLEND_S, ChunkPlan, ChunkScheduler, Reference, reference_in
 from .teleop import TeleopFollower, TeleopGains
 
 _NO_PLAN = np.zeros((1, tc.N_PLAN))
@@ -52,18 +52,8 @@ class TickOutput:
 
 
 def _tracked(out: np.ndarray, seq: int) -> Reference:
-    """The reference a compiled tick tracked, from its output buffer (`tick_compiled.O_POSE` ..)."""
-    return Reference(
-        out[tc.O_POSE : tc.O_POSE + 16].reshape(4, 4),
-        out[tc.O_TWIST : tc.O_TWIST + 6],
-        out[tc.O_K : tc.O_K + 6],
-        out[tc.O_D : tc.O_D + 6],
-        float(out[tc.O_GRIPPER]),
-        seq,
-        float(out[tc.O_STEP]),
-        float(out[tc.O_BLEND]),
-        (float(out[tc.O_SPEED]), float(out[tc.O_SPEED + 1])),
-    )
+    """The reference a compiled tick tracked, from its output buffer."""
+    return reference_in(out, tc.O_POSE, seq)
 
 
 class EdgeController:

@@ -206,7 +206,7 @@ class ChunkScheduler:
         """The reference `sample` returned last (before the safety layer), None before the first."""
         last = self._last
         if isinstance(last, np.ndarray):  # the compiled tick's output: its sample slots
-            self._last = last = sample_reference(last, self._plan.seq)
+            self._last = last = reference_in(last, tc.O_S_POSE, self._plan.seq)
         return last
 
     def stale(self) -> None:
@@ -239,18 +239,18 @@ class ChunkScheduler:
         return ref
 
 
-def sample_reference(out: np.ndarray, seq: int) -> Reference:
-    """The scheduler's sample in a compiled tick's output buffer (`tick_compiled.O_S_*`), as a Reference."""
-    o = tc
-    values = out[o.O_S_VALUES : o.O_S_VALUES + 13]
+def reference_in(out: np.ndarray, base: int, seq: int) -> Reference:
+    """A Reference in a compiled tick's output buffer: the block at `tick_compiled.O_POSE` (what the
+    law tracked) or at `O_S_POSE` (the scheduler's sample); both blocks share one layout."""
+    o = base - tc.O_POSE
     return Reference(
-        out[o.O_S_POSE : o.O_S_POSE + 16].reshape(4, 4),
-        out[o.O_S_TWIST : o.O_S_TWIST + 6],
-        values[:6],
-        values[6:12],
-        float(values[12]),
+        out[o + tc.O_POSE : o + tc.O_POSE + 16].reshape(4, 4),
+        out[o + tc.O_TWIST : o + tc.O_TWIST + 6],
+        out[o + tc.O_K : o + tc.O_K + 6],
+        out[o + tc.O_D : o + tc.O_D + 6],
+        float(out[o + tc.O_GRIPPER]),
         seq,
-        float(out[o.O_S_STEP]),
-        float(out[o.O_S_BLEND]),
-        (float(out[o.O_S_SPEED]), float(out[o.O_S_SPEED + 1])),
+        float(out[o + tc.O_STEP]),
+        float(out[o + tc.O_BLEND]),
+        (float(out[o + tc.O_SPEED]), float(out[o + tc.O_SPEED + 1])),
     )

@@ -168,7 +168,8 @@ O_POSE, O_TWIST, O_K, O_D, O_GRIPPER, O_STEP, O_BLEND, O_SPEED = (
     _s.add(),
     _s.add(2),
 )
-# The scheduler's own sample, before the safety layer: pose, twist, (k, d, gripper), step, blend, speed.
+# The scheduler's own sample, before the safety layer: pose, twist, (k, d, gripper), step, blend, speed,
+# in the layout of the block above (`scheduler.reference_in` reads both).
 O_S_POSE, O_S_TWIST, O_S_VALUES, O_S_STEP, O_S_BLEND, O_S_SPEED = (
     _s.add(16),
     _s.add(6),
