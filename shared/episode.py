@@ -145,6 +145,7 @@ class PolicyBackend(Protocol):
     cameras: tuple[str, ...]  # camera names the policy needs (…/camera/<name>)
     camera_size: tuple[int, int] | None  # (width, height) its images were trained at; None: any
     needs_instruction: bool
+    predicts_compliance: bool  # False: the chunks carry stiff position gains (pi0), nothing to ablate
 
     def check_task(self, task: str) -> str | None:
         """A reason when the task is not supported, else None."""
@@ -182,6 +183,7 @@ class BackendBase(ABC):
     cameras: tuple[str, ...] = ()
     camera_size: tuple[int, int] | None = None
     needs_instruction: bool = False
+    predicts_compliance: bool = True
 
     def check_task(self, task: str) -> str | None:
         return None

@@ -170,6 +170,22 @@ def test_table_runs_the_grid_and_both_ablations(capsys):
         assert f"n/a scripted on {task}: no scripted policy" in out
 
 
+def test_the_ablation_cells_are_na_for_a_policy_that_predicts_no_compliance(capsys):
+    """Tables 2 and 3 ablate CompVLA's k and d: pi0's chunks carry stiff gains, nothing to ablate."""
+    from types import SimpleNamespace
+
+    from services.cli.eval import run_policy
+    from services.policy.model_backend import Pi0Backend
+
+    assert Pi0Backend.predicts_compliance is False
+    runner = SimpleNamespace(
+        spec="pi0:ckpt", backend=SimpleNamespace(predicts_compliance=False, check_task=lambda t: None)
+    )
+    run = run_policy(runner, "erase", "no_virtual", 3, 0)  # the runner's run() would fail: never called
+    assert run.n == 0 and "predicts no compliance" in run.unsupported
+    assert "n/a" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -384,6 +384,8 @@ def run_policy(
     progress = progress or sys.stderr
     run = RunResult(task, runner.spec, ablation)
     reason = runner.backend.check_task(task)
+    if not reason and ablation != "none" and not runner.backend.predicts_compliance:
+        reason = "it predicts no compliance (executed stiff): nothing to ablate"
     if reason:
         run.unsupported = reason
         print(f"[{runner.spec} {task} {ablation}] n/a: {reason}", file=progress, flush=True)

@@ -154,6 +154,7 @@ class Pi0Backend(CompVLABackend):
 
     kind = "pi0"
     variant = "pi0"
+    predicts_compliance = False
 
 
 def load_model_backend(kind: str, path: str, device: str | None = None):
