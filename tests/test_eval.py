@@ -166,7 +166,7 @@ def test_table_runs_the_grid_and_both_ablations(capsys):
     assert cells[("erase", "none")]["metric_mean"] == 1.0
     assert cells[("erase", "position")]["metric_mean"] < 1.0  # the script's plan with no press erases nothing
     for task in {"pivot", "cup_dispense", "pick_place"} - set(SCRIPTS):
-        assert cells[(task, "none")]["episodes"] == 0  # n/a: no scripted operator yet
+        assert cells[(task, "none")]["episodes"] == 0  # n/a: no scripted policy yet
         assert f"n/a scripted on {task}: no scripted policy" in out
 
 
