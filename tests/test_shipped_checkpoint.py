@@ -13,7 +13,11 @@ pytest.importorskip("lerobot")
 from compvla_test_support import ROOT  # noqa: E402
 
 TASKS = ("erase", "pivot", "cup_dispense", "pick_place")
-SHIPPED = {"compvla-small-erase": ("erase",), "compvla-small": TASKS}
+SHIPPED = {  # name: (the policy kind it loads as, the tasks it was trained on)
+    "compvla-small-erase": ("compvla", ("erase",)),
+    "compvla-small": ("compvla", TASKS),
+    "pi0-small": ("pi0", TASKS),
+}
 
 
 def observe(backend, task: str, seed: int = 0):
@@ -31,12 +35,14 @@ def observe(backend, task: str, seed: int = 0):
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_shipped_checkpoint_plans_chunks_the_safety_layer_accepts(name):
     from services.controller.safety import validate_chunk
+    from services.policy.ablations import POSITION_K
     from services.policy.model_backend import load_model_backend
     from shared.episode import PlannedChunk, to_motion_chunk
 
-    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / name), "cpu")
+    kind, tasks = SHIPPED[name]
+    backend = load_model_backend(kind, str(ROOT / "checkpoints" / name), "cpu")
     assert backend.cameras == ("front", "wrist") and backend.camera_size == (64, 64)
-    for task in SHIPPED[name]:
+    for task in tasks:
         obs = observe(backend, task)
         backend.start_episode(task, obs.instruction)
         plan = backend.infer(obs)  # finite, stiffness >= 0: PlannedChunk checks it
@@ -46,6 +52,8 @@ def test_shipped_checkpoint_plans_chunks_the_safety_layer_accepts(name):
             plan, seq=0, stamp_ns=stamp, obs_stamp_ns=stamp, task_id="", policy=backend.policy_name()
         )
         assert validate_chunk(chunk, stamp) is None, task
+        if kind == "pi0":  # motion only, executed by stiff position control
+            assert np.allclose(plan.stiffness, POSITION_K) and not plan.displacement.any(), task
         # planned from where the arm is (the reference's start is the observed TCP pose)
         assert np.linalg.norm(plan.start[:3, 3] - obs.state.tcp_pose[:3]) < 0.02, task
 
