@@ -366,7 +366,8 @@ class RobotLoopBody(ABC):
             self.last_tau = ramp_out(backend, self.last_tau, self.rest_torque, self.ramp_rate(), self.stop_ramp_ticks)
         except Exception as exc:  # libfranka: reflex, network; the motion is over, command nothing more
             fault = f"{self.who}: {type(exc).__name__}: {exc}"
-            self.on_fault(fault)
+            if self.loop is not None:  # a law that never built has no state to latch the fault in
+                self.on_fault(fault)
         finally:
             built = self.loop is not None  # else build() failed: no status, no record
             ended = LoopEnded(
