@@ -138,6 +138,11 @@ class TrackingPath:
         )
 
 
+def say(line: str) -> None:
+    """One figure line, out at once (the benchmark runs for minutes)."""
+    print(line, flush=True)
+
+
 def build_chunk(
     seq: int, obs_ns: int, start: np.ndarray, path: TrackingPath, t_obs: float, horizon: int = T_STEPS
 ) -> MotionChunk:
@@ -706,50 +711,42 @@ def main() -> int:
     check_osc_port()
     c = measure_compute(n_ticks)
     ratio = c["tick_p99_us"] / c["osc_p99_us"]
-    print(
+    say(
         f"tick (EdgeController.step, kinematics update included), {n_ticks} ticks: "
-        f"p50 {c['tick_p50_us']} us, p99 {c['tick_p99_us']} us",
-        flush=True,
+        f"p50 {c['tick_p50_us']} us, p99 {c['tick_p99_us']} us"
     )
-    print(
+    say(
         f"robosuite OSC_POSE port (numpy, no numba; pinocchio update included), same states: "
-        f"p50 {c['osc_p50_us']} us, p99 {c['osc_p99_us']} us; tick/OSC p99 ratio {ratio:.2f}",
-        flush=True,
+        f"p50 {c['osc_p50_us']} us, p99 {c['osc_p99_us']} us; tick/OSC p99 ratio {ratio:.2f}"
     )
-    print(
+    say(
         f"  without the update: tick law+safety p50 {c['tick_law_p50_us']} / p99 {c['tick_law_p99_us']} us, "
-        f"OSC run_controller p50 {c['osc_law_p50_us']} / p99 {c['osc_law_p99_us']} us",
-        flush=True,
+        f"OSC run_controller p50 {c['osc_law_p50_us']} / p99 {c['osc_law_p99_us']} us"
     )
-    print(
+    say(
         f"  the whole tick in its Python forms (GICGains(compiled=False), kinematics included), same states: "
         f"p50 {c['tick_oracle_p50_us']} / p99 {c['tick_oracle_p99_us']} us (compiled: p50 {c['tick_p50_us']} / "
-        f"p99 {c['tick_p99_us']} us)",
-        flush=True,
+        f"p99 {c['tick_p99_us']} us)"
     )
-    print(
+    say(
         f"  the Python forms in place of the compiled tick: tick law+safety p50 "
         f"{c['tick_law_oracle_p50_us']} / p99 {c['tick_law_oracle_p99_us']} us; the law alone (compute_torque) "
         f"compiled p50 {c['gic_law_p50_us']} / p99 {c['gic_law_p99_us']} us, oracle p50 "
-        f"{c['gic_law_oracle_p50_us']} / p99 {c['gic_law_oracle_p99_us']} us",
-        flush=True,
+        f"{c['gic_law_oracle_p50_us']} / p99 {c['gic_law_oracle_p99_us']} us"
     )
-    print(
+    say(
         f"  updates alone: FR3Kinematics.update p50 {c['kin_p50_us']} / p99 {c['kin_p99_us']} us, "
         f"OSC pinocchio update p50 {c['osc_update_p50_us']} / p99 {c['osc_update_p99_us']} us; "
-        f"offer_chunk p50 {c['offer_p50_us']} us (on the loop's thread: {c['switch_p50_us']} us)",
-        flush=True,
+        f"offer_chunk p50 {c['offer_p50_us']} us (on the loop's thread: {c['switch_p50_us']} us)"
     )
     noise = c["fixed_p99_us"] / c["fixed_p50_us"]
-    print(
+    say(
         f"  the host's noise: a fixed workload in the same loop, p50 {c['fixed_p50_us']} / p99 "
-        f"{c['fixed_p99_us']} us (p99/p50 {noise:.2f}; the tick's {c['tick_p99_us'] / c['tick_p50_us']:.2f})",
-        flush=True,
+        f"{c['fixed_p99_us']} us (p99/p50 {noise:.2f}; the tick's {c['tick_p99_us'] / c['tick_p50_us']:.2f})"
     )
-    print(
+    say(
         f"  modes {c['compute_modes']}, clamps {c['compute_clamps']}, "
-        f"final TCP to virtual target {c['compute_final_ref_error_mm']} mm",
-        flush=True,
+        f"final TCP to virtual target {c['compute_final_ref_error_mm']} mm"
     )
     result.update(
         {
@@ -785,22 +782,20 @@ def main() -> int:
     )
 
     st = measure_startup()
-    print(
+    say(
         f"start-up to the first tick (fresh process): cold numba cache {st['startup_cold_cache_s']} s, warm "
-        f"{st['startup_warm_cache_s']} s (the next tick {st['startup_warm_second_tick_ms']} ms)",
-        flush=True,
+        f"{st['startup_warm_cache_s']} s (the next tick {st['startup_warm_second_tick_ms']} ms)"
     )
     result.update(st)
 
     r = measure_inproc(rt_s)
-    print(
+    say(
         f"sim-inproc realtime 1 kHz, {r['ticks']} ticks ({r['wall_s']} s): period p50 {r['period_p50_us']} us, "
         f"p99 {r['period_p99_us']} us, max {r['period_max_us']} us; deadline misses (period > "
         f"{MISS_FACTOR} ms) {r['deadline_misses']} = {r['miss_rate'] * 100:.2f}% ({r['misses_near_chunk']} on "
         f"chunk-arrival ticks); ticks lost {r['ticks_lost']}; "
         f"loop's tick p50 {r['tick_p50_us']} / p99 {r['tick_p99_us']} us; chunks {r['chunks_accepted']} "
-        f"accepted, {r['chunks_rejected']} rejected; mode {r['mode']} {r['faults'] or ''}",
-        flush=True,
+        f"accepted, {r['chunks_rejected']} rejected; mode {r['mode']} {r['faults'] or ''}"
     )
     result.update(
         {
@@ -816,11 +811,10 @@ def main() -> int:
     )
 
     r = measure_inproc(rt_s, horizon=MAX_HORIZON)
-    print(
+    say(
         f"sim-inproc realtime with T = {MAX_HORIZON} chunks at 10 Hz: deadline misses {r['deadline_misses']} = "
         f"{r['miss_rate'] * 100:.2f}%, period p99 {r['period_p99_us']} us, max {r['period_max_us']} us; chunks "
-        f"{r['chunks_accepted']} accepted, {r['chunks_rejected']} rejected",
-        flush=True,
+        f"{r['chunks_accepted']} accepted, {r['chunks_rejected']} rejected"
     )
     result.update(
         {"inproc_miss_rate_large_chunks": r["miss_rate"], "inproc_period_max_us_large_chunks": r["period_max_us"]}
@@ -828,29 +822,27 @@ def main() -> int:
 
     t0 = time.perf_counter()
     sf = measure_safety()
-    print(
+    say(
         f"safety: d-clamp stream peak speed {sf['clamp_stream_peak_speed_mps']} m/s, peak force "
         f"{sf['clamp_stream_peak_force_n']} N (safety stop: {sf['clamp_stream_safety_stop']}); walked "
         f"{sf['walked_stream_peak_speed_mps']} m/s, {sf['walked_stream_peak_force_n']} N; adversarial k/d: arm "
         f"energy +{sf['energy_injected_tank_j']} J with the tank (bound {sf['energy_tank_bound_j']} J), "
         f"+{sf['energy_injected_notank_j']} J without; damping ratios (critical) {sf['zeta_per_axis']}, "
-        f"(unit-mass) {sf['zeta_unit_mass_per_axis']} ({time.perf_counter() - t0:.0f} s)",
-        flush=True,
+        f"(unit-mass) {sf['zeta_unit_mass_per_axis']} ({time.perf_counter() - t0:.0f} s)"
     )
     result.update(sf)
 
     f, why = measure_fr3(rt_s)
     if f is None:
-        print(f"fr3 (franky-sim): not measured: {why}", flush=True)
+        say(f"fr3 (franky-sim): not measured: {why}")
         result.update({"fr3_period_p99_us": None, "fr3_miss_rate": None, "fr3_note": why})
     else:
-        print(
+        say(
             f"fr3 via franky-sim (loop process, self-paced), {f['ticks']} ticks: period p50 {f['period_p50_us']} "
             f"us, p99 {f['period_p99_us']} us (median of {f['windows']} 1 s windows; worst window "
             f"{f['period_p99_max_us']} us); deadline misses {f['deadline_misses']} = {f['miss_rate'] * 100:.2f}%; "
             f"readOnce late reads {f['late_reads']}; loop's tick p99 {f['tick_p99_us']} us; chunks "
-            f"{f['chunks_accepted']} accepted, {f['chunks_rejected']} rejected; mode {f['mode']}",
-            flush=True,
+            f"{f['chunks_accepted']} accepted, {f['chunks_rejected']} rejected; mode {f['mode']}"
         )
         result.update(
             {
@@ -863,10 +855,9 @@ def main() -> int:
             }
         )
     result["load1_end"] = round(os.getloadavg()[0], 2)
-    print(
+    say(
         f"load average (1 min) {result['load1_start']} at start, {result['load1_end']} at the end, "
-        f"{result['cpus']} CPUs",
-        flush=True,
+        f"{result['cpus']} CPUs"
     )
     print(json.dumps(result))
     return 0

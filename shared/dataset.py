@@ -143,6 +143,47 @@ def labels_per_frame(first_gripper: float, actions: np.ndarray) -> dict[str, np.
     return {"gripper": gripper, "stiffness": a["stiffness"][prev], "displacement": a["displacement"][prev]}
 
 
+def read_frames(root: str | Path, extra: tuple[str, ...] = ()) -> dict[int, dict[str, np.ndarray]]:
+    """episode_index -> {"frame_index", STATE_KEY (N, 13), ACTION_KEY (N, 26), *extra} in frame
+    order, from every data/**/*.parquet of a converted dataset. A ValueError says what is not as
+    this contract has it (no parquet files, a missing column, a state or action of another width)."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError as exc:  # pragma: no cover - pyarrow comes with lerobot[dataset]
+        raise ValueError("reading a dataset needs pyarrow (pip install 'compvla[policy]')") from exc
+    root = Path(root)
+    files = sorted((root / "data").rglob("*.parquet"))
+    if not files:
+        raise ValueError(f"{root}: no data/**/*.parquet files: not a converted LeRobot dataset")
+    columns = ["episode_index", "frame_index", STATE_KEY, ACTION_KEY, *extra]
+    parts: dict[int, list[dict[str, np.ndarray]]] = {}
+    for f in files:
+        missing = [c for c in columns if c not in pq.read_schema(f).names]
+        if missing:
+            raise ValueError(f"{root}: {f.relative_to(root)} has no column(s) {missing}")
+        table = pq.read_table(f, columns=columns)
+        if table.num_rows == 0:
+            continue
+        cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in columns}
+        for c in (STATE_KEY, ACTION_KEY):
+            cols[c] = np.stack(cols[c]).astype(float)
+        if cols[STATE_KEY].shape[1:] != (STATE_DIM,) or cols[ACTION_KEY].shape[1:] != (ACTION_DIM,):
+            raise ValueError(
+                f"{root}: {f.relative_to(root)}: {STATE_KEY} {cols[STATE_KEY].shape[1:]} / {ACTION_KEY} "
+                f"{cols[ACTION_KEY].shape[1:]}, expected ({STATE_DIM},) / ({ACTION_DIM},)"
+            )
+        ep = cols.pop("episode_index")
+        for e in np.unique(ep):
+            m = ep == e
+            parts.setdefault(int(e), []).append({c: v[m] for c, v in cols.items()})
+    out = {}
+    for e, chunks in parts.items():
+        merged = {c: np.concatenate([p[c] for p in chunks]) for c in chunks[0]}
+        order = np.argsort(merged["frame_index"], kind="stable")
+        out[e] = {c: v[order] for c, v in merged.items()}
+    return out
+
+
 def read_episodes_meta(root: str | Path) -> list[dict]:
     path = Path(root) / EPISODES_META
     if not path.exists():

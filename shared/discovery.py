@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 
 import zenoh
 
@@ -32,6 +33,19 @@ def wait_connected(session: zenoh.Session, timeout_s: float = 2.0, settle_s: flo
     return seen > 0
 
 
+def health_answers(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> Iterator[ServiceHealth]:
+    """Every service's health answer under the prefix; an answer that is an error or does not
+    decode is passed over (one bad peer must not hide the others)."""
+    for reply in session.get(keys.key("health", "*"), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            health = decode(reply.ok.payload.to_bytes(), ServiceHealth)
+        except CodecError:
+            continue
+        yield health
+
+
 def live_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> dict[str, dict]:
     """Services with a liveliness token under the prefix, with their health answer if any."""
     services: dict[str, dict] = {}
@@ -39,13 +53,7 @@ def live_services(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) ->
         if reply.ok is not None:
             services[str(reply.ok.key_expr).rsplit("/", 1)[-1]] = {"state": "unknown"}
     if services:
-        for reply in session.get(keys.key("health", "*"), timeout=timeout_s):
-            if reply.ok is None:
-                continue
-            try:
-                h = decode(reply.ok.payload.to_bytes(), ServiceHealth)
-            except CodecError:
-                continue
+        for h in health_answers(session, keys, timeout_s):
             if h.service in services:
                 services[h.service] = {
                     "state": h.state,

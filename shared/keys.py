@@ -17,11 +17,33 @@ def check_chunk(value: str, what: str) -> str:
     return value
 
 
+class _Topic:
+    """A fixed topic of `Keys`: its key under the instance's prefix, read as an attribute."""
+
+    def __init__(self, *parts: str) -> None:
+        self.parts = parts
+
+    def __get__(self, keys: Keys | None, owner: type) -> str | _Topic:
+        return self if keys is None else keys.key(*self.parts)
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key builder; `prefix` is `compvla/<robot>` unless given whole (e.g. "lab2/compvla/fr3")."""
 
     prefix: str
+
+    # The fixed topics (docs/architecture.md); the per-name ones are the methods below.
+    robot_state = _Topic("robot", "state")
+    cameras = _Topic("camera", "*")
+    policy_chunk = _Topic("policy", "chunk")
+    controller_status = _Topic("controller", "status")
+    task_command = _Topic("task", "command")
+    task_status = _Topic("task", "status")
+    teleop_target = _Topic("teleop", "target")
+    scene_objects = _Topic("scene", "objects")
+    ft_raw = _Topic("ft", "raw")
+    everything = _Topic("**")
 
     @classmethod
     def for_robot(cls, robot: str = DEFAULT_ROBOT) -> Keys:
@@ -42,32 +64,8 @@ class Keys:
     def relative(self, key: str) -> str:
         return key[len(self.prefix) + 1 :] if key.startswith(self.prefix + "/") else key
 
-    @property
-    def robot_state(self) -> str:
-        return self.key("robot", "state")
-
     def camera(self, name: str) -> str:
         return self.key("camera", check_chunk(name, "camera name"))
-
-    @property
-    def cameras(self) -> str:
-        return self.key("camera", "*")
-
-    @property
-    def policy_chunk(self) -> str:
-        return self.key("policy", "chunk")
-
-    @property
-    def controller_status(self) -> str:
-        return self.key("controller", "status")
-
-    @property
-    def task_command(self) -> str:
-        return self.key("task", "command")
-
-    @property
-    def task_status(self) -> str:
-        return self.key("task", "status")
 
     def sim(self, *parts: str) -> str:
         return self.key("sim", *parts)
@@ -75,24 +73,8 @@ class Keys:
     def teleop(self, *parts: str) -> str:
         return self.key("teleop", *parts)
 
-    @property
-    def teleop_target(self) -> str:
-        return self.key("teleop", "target")
-
-    @property
-    def scene_objects(self) -> str:
-        return self.key("scene", "objects")
-
-    @property
-    def ft_raw(self) -> str:
-        return self.key("ft", "raw")
-
     def alive(self, service: str) -> str:
         return self.key("alive", check_chunk(service, "service name"))
 
     def health(self, service: str) -> str:
         return self.key("health", check_chunk(service, "service name"))
-
-    @property
-    def everything(self) -> str:
-        return self.key("**")

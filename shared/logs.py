@@ -75,6 +75,15 @@ def setup_logging(service: str, level: str = "info", fmt: str = "logfmt") -> log
     return logging.getLogger(f"compvla.{service}")
 
 
+def refuse(prog: str, reason: object, log: logging.Logger | None = None, event: str = "cannot start") -> int:
+    """A command that cannot do what it was asked: ``prog: reason`` on stderr (and one structured log line
+    where the command logs), and exit status 2, argparse's for bad usage."""
+    if log is not None:
+        log.error(event, extra={"error": str(reason)})
+    print(f"{prog}: {reason}", file=sys.stderr)
+    return 2
+
+
 def add_logging_arguments(parser) -> None:
     g = parser.add_argument_group("logging")
     g.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])

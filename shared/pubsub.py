@@ -16,13 +16,13 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from typing import Generic, TypeVar
 
 import zenoh
 
 from shared.codec import DEFAULT_MAX_BYTES, CodecError, decode, encode
-from shared.messages import Message
+from shared.messages import Message, TaskStatus
 
 M = TypeVar("M", bound=Message)
 log = logging.getLogger("compvla.pubsub")
@@ -92,6 +92,33 @@ class MessagePublisher:
             self._pub.undeclare()
         except Exception:  # already undeclared, or the session is closed
             pass
+
+    undeclare = close  # one name for every declared handle (see `undeclare`)
+
+
+class OnChange:
+    """Passes a message on when what it says changes (`summary(msg)`), and at least every
+    `heartbeat_s` when it does not: a status computed every tick must not flood the bus, and a
+    subscriber that joins late still hears it within a heartbeat."""
+
+    def __init__(self, pub: MessagePublisher, summary: Callable[[M], Hashable], heartbeat_s: float = 1.0) -> None:
+        self.pub, self.summary, self.heartbeat_s = pub, summary, heartbeat_s
+        self._last: Hashable | None = None
+        self._due = 0.0
+
+    def put(self, msg: M, force: bool = False) -> bool:
+        """Publish `msg` if it is due (or `force`); whether it was published."""
+        key, now = self.summary(msg), time.monotonic()
+        if not (force or key != self._last or now >= self._due):
+            return False
+        self._last, self._due = key, now + self.heartbeat_s
+        self.pub.put(msg)
+        return True
+
+
+def task_summary(status: TaskStatus) -> tuple:
+    """What of a TaskStatus is news: its task, state, reason and metric (to 1e-4)."""
+    return (status.task_id, status.state, round(status.metric, 4), status.reason)
 
 
 def subscribe(
@@ -181,8 +208,20 @@ class WorkerSubscriber(Generic[M]):
             pass
         self._thread.join(timeout_s)
 
+    undeclare = close
+
     def __enter__(self) -> WorkerSubscriber[M]:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def undeclare(*handles) -> None:
+    """Undeclare a service's handles in order: zenoh's subscribers, queryables and publishers and
+    this module's, each alone or in a list; None (a handle the service did not declare) is passed over."""
+    for h in handles:
+        if isinstance(h, (list, tuple)):
+            undeclare(*h)
+        elif h is not None:
+            h.undeclare()

@@ -31,6 +31,7 @@ from pathlib import Path
 import zenoh
 
 from shared.keys import DEFAULT_ROBOT, Keys
+from shared.logs import add_logging_arguments
 
 log = logging.getLogger("compvla.zenoh")
 DEFAULT_PORT = 7447
@@ -158,6 +159,12 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--port", type=int, help=f"loopback rendezvous port (default {DEFAULT_PORT})")
     g.add_argument("--robot", help=f"robot name in the key prefix compvla/<robot> (default {DEFAULT_ROBOT})")
     g.add_argument("--prefix", help="whole key prefix, overrides --robot")
+
+
+def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every zenoh service takes: its session (defaults from COMPVLA_*) and its log format."""
+    add_zenoh_arguments(parser)
+    add_logging_arguments(parser)
 
 
 def settings_from_args(args: argparse.Namespace) -> ZenohSettings:

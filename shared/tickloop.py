@@ -76,6 +76,22 @@ class LoopStats:
     chunks_accepted: int
     chunks_rejected: int
 
+    def timing(self) -> dict[str, float | int]:
+        """The fields a ControllerStatus reports of the loop's timing, by their names there."""
+        return {f: getattr(self, f) for f in TIMING_FIELDS}
+
+
+# What of LoopStats a ControllerStatus carries (the chunk counts go to its clamps).
+TIMING_FIELDS = (
+    "ticks",
+    "tick_p50_us",
+    "tick_p99_us",
+    "period_p50_us",
+    "period_p99_us",
+    "jitter_us",
+    "deadline_misses",
+)
+
 
 def percentile(a: np.ndarray, q: float) -> float:
     """np.percentile that reads 0 for an empty window (the first ticks)."""
@@ -170,7 +186,7 @@ class TickLoop:
         n = 0
         period = self.period_ns
         deadline = time.perf_counter_ns()
-        paced = self.clock == "realtime" and not getattr(self.backend, "self_paced", False)
+        paced = self.clock == "realtime" and not self.backend.self_paced
         while not stop.is_set() and (max_ticks is None or n < max_ticks):
             if paced:
                 now = time.perf_counter_ns()

@@ -5,6 +5,7 @@ import sys
 
 import pytest
 from compvla_test_support import ROOT, script
+from fixtures.processes import block_imports_prelude
 
 SCRIPTS = [
     "compvla",
@@ -49,15 +50,7 @@ def test_bad_zenoh_config_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "does not exist" in r.stderr
 
 
-BLOCK_TORCH = r"""
-import importlib.abc, sys
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split('.')[0] in {'torch', 'lerobot', 'torchvision', 'transformers'}:
-            raise ImportError(f'edge host: {name} must not be imported')
-sys.meta_path.insert(0, Block())
-import runpy
-"""
+BLOCK_TORCH = block_imports_prelude("edge host")
 
 
 @pytest.mark.parametrize(

@@ -48,6 +48,7 @@ class _Recording:
     """A backend that records the libfranka calls in order (each read must be answered once)."""
 
     lockstep_capable = True
+    self_paced = False
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, np.ndarray | None]] = []

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import threading
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
 from compvla_test_support import wait_until
 from fixtures.messages import robot_state as fixture_state
+from fixtures.processes import block_imports_prelude
 
 from shared import se3
 from shared.codec import decode
@@ -260,16 +262,10 @@ def test_pi0_baseline_service_chunks_are_motion_executed_stiff(procs, tiny_pi0_c
     assert service.poll() is None, service.stderr.read()
 
 
-BLOCK_TORCH = r"""
-import importlib.abc, runpy, sys
-class Block(importlib.abc.MetaPathFinder):
-    def find_spec(self, name, path=None, target=None):
-        if name.split('.')[0] in {'torch', 'lerobot', 'torchvision', 'transformers'}:
-            raise ImportError(f'scripted policy: {name} must not be imported')
-sys.meta_path.insert(0, Block())
-sys.argv = ['compvla-policy', 'serve', '--policy', 'scripted']
-runpy.run_module('services.policy.cli', run_name='__main__')
-"""
+BLOCK_TORCH = block_imports_prelude("scripted policy") + (
+    "sys.argv = ['compvla-policy', 'serve', '--policy', 'scripted']\n"
+    "runpy.run_module('services.policy.cli', run_name='__main__')\n"
+)
 
 
 def erase_scene() -> SceneObjects:
@@ -284,9 +280,11 @@ def erase_scene() -> SceneObjects:
         env.close()
 
 
-def test_scripted_service_without_torch(procs):
-    """The scripted path imports no torch; a task without a script is answered with a clear status;
-    erase gets chunks from the observed pose."""
+@contextmanager
+def scripted_erase_service(procs):
+    """The scripted policy service (torch unimportable) seeing the erase scene, once it takes task
+    commands: yields (session, keys, commands, obs, chunks, statuses), statuses being the
+    policy's own; the service must still run at the end."""
     settings = settings_from_env()
     keys = settings.keys
     service = procs.python("-c", BLOCK_TORCH)
@@ -304,19 +302,7 @@ def test_scripted_service_without_torch(procs):
         try:
             commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
             assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
-            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="p1", task="juggle"))
-            assert wait_until(lambda: any(s.state == "failed" for s in statuses), timeout=10)
-            failed = next(s for s in statuses if s.state == "failed")
-            assert failed.task_id == "p1" and "no scripted policy for task 'juggle' yet" in failed.reason
-            assert not chunks
-
-            commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="e1", task="erase"))
-            scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
-            scene.put(TaskStatus(stamp_ns=time.time_ns(), task_id="e1", task="erase", state="running", source="sim"))
-            assert wait_until(lambda: len(chunks) >= 2, timeout=10)
-            c = chunks[0]
-            assert c.obs_stamp_ns in obs.states and c.task_id == "e1" and c.policy == "scripted:erase"
-            np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-9)
+            yield session, keys, commands, obs, chunks, statuses
         finally:
             obs.close()
             for sub in subs:
@@ -324,28 +310,32 @@ def test_scripted_service_without_torch(procs):
     assert service.poll() is None, service.stderr.read()
 
 
+def test_scripted_service_without_torch(procs):
+    """The scripted path imports no torch; a task without a script is answered with a clear status;
+    erase gets chunks from the observed pose."""
+    with scripted_erase_service(procs) as (session, keys, commands, obs, chunks, statuses):
+        commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="p1", task="juggle"))
+        assert wait_until(lambda: any(s.state == "failed" for s in statuses), timeout=10)
+        failed = next(s for s in statuses if s.state == "failed")
+        assert failed.task_id == "p1" and "no scripted policy for task 'juggle' yet" in failed.reason
+        assert not chunks
+
+        commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="e1", task="erase"))
+        scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
+        scene.put(TaskStatus(stamp_ns=time.time_ns(), task_id="e1", task="erase", state="running", source="sim"))
+        assert wait_until(lambda: len(chunks) >= 2, timeout=10)
+        c = chunks[0]
+        assert c.obs_stamp_ns in obs.states and c.task_id == "e1" and c.policy == "scripted:erase"
+        np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-9)
+
+
 def test_policy_runs_only_episodes_the_controller_acknowledged(procs):
     """A start that no controller takes (one restarting missed it) gets no chunk and fails, naming
     the task, within the acknowledgement timeout; an acknowledged one runs, and a stop naming
     another task leaves it running."""
-    settings = settings_from_env()
-    keys = settings.keys
-    service = procs.python("-c", BLOCK_TORCH)
-    statuses: list[TaskStatus] = []
-    chunks: list[MotionChunk] = []
-    with session_scope(settings) as session:
-        subs = [
-            subscribe(session, keys.policy_chunk, MotionChunk, lambda m, _: chunks.append(m)),
-            subscribe(
-                session, keys.task_status, TaskStatus, lambda m, _: statuses.append(m) if m.source == "policy" else None
-            ),
-        ]
-        obs = Observations(session, keys, (8, 8))
-        obs.scene = erase_scene()
+    with scripted_erase_service(procs) as (session, keys, commands, obs, chunks, statuses):
         scene = MessagePublisher(session, keys.task_status, first_put_wait_s=0)
         try:
-            commands = MessagePublisher(session, keys.task_command, first_put_wait_s=0)
-            assert commands.wait_for_subscriber(30), service.stderr.read() if service.poll() is not None else ""
             t0 = time.monotonic()
             commands.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task_id="u1", task="erase"))
             assert wait_until(lambda: any(s.task_id == "u1" and s.state == "running" for s in statuses), 5)
@@ -380,8 +370,4 @@ def test_policy_runs_only_episodes_the_controller_acknowledged(procs):
             first = min(c.obs_stamp_ns for c in chunks if c.task_id == "b1")
             assert first >= reset_ns, f"planned from a state {(reset_ns - first) / 1e6:.0f} ms before the reset"
         finally:
-            obs.close()
             scene.close()
-            for sub in subs:
-                sub.undeclare()
-    assert service.poll() is None, service.stderr.read()

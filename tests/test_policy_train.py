@@ -17,6 +17,7 @@ import os
 import re
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -237,6 +238,15 @@ def test_lerobot_train_finds_the_compvla_plugin(dataset, tmp_path, discovery):
     assert json.loads(out.joinpath(*CHECKPOINT, "config.json").read_text())["type"] == "compvla"
 
 
+def infer_erase(backend, images):
+    """One chunk from `backend` for the erase instruction seen in `images`, the TCP pointing down:
+    25 finite twists."""
+    state = SimpleNamespace(tcp_pose=np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0]), gripper_width=0.04)
+    chunk = backend.infer(SimpleNamespace(images=images, instruction="erase the whiteboard", state=state))
+    assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
+    return chunk
+
+
 def test_pi0_baseline_trains_with_the_wrapper_and_serves_stiff(dataset, tmp_path):
     from safetensors import safe_open
 
@@ -259,16 +269,7 @@ def test_pi0_baseline_trains_with_the_wrapper_and_serves_stiff(dataset, tmp_path
     backend = load_model_backend("pi0", str(ckpt), "cpu")
     assert backend.name == "pi0" and backend.policy_name() == "pi0:pi0run/000004"
 
-    class Obs:
-        images = {cam: np.zeros((32, 32, 3), dtype=np.uint8) for cam in CAMERAS}
-        instruction = "erase the whiteboard"
-
-        class state:  # noqa: N801
-            tcp_pose = np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
-            gripper_width = 0.04
-
-    chunk = backend.infer(Obs)
-    assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
+    chunk = infer_erase(backend, {cam: np.zeros((32, 32, 3), dtype=np.uint8) for cam in CAMERAS})
     np.testing.assert_array_equal(chunk.stiffness, np.tile(POSITION_K, (25, 1)))
     np.testing.assert_array_equal(chunk.displacement, np.zeros((25, 6)))
 
@@ -286,16 +287,7 @@ def test_a_converted_recording_trains_and_serves(erase_demos, tmp_path):
     backend = load_model_backend("compvla", str(out.joinpath(*CHECKPOINT)), "cpu")
     assert set(backend.cameras) == {"front", "wrist"}
 
-    class Obs:
-        images = {cam: np.full((224, 224, 3), 128, dtype=np.uint8) for cam in backend.cameras}
-        instruction = "erase the whiteboard"
-
-        class state:  # noqa: N801
-            tcp_pose = np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0])
-            gripper_width = 0.04
-
-    chunk = backend.infer(Obs)
-    assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
+    chunk = infer_erase(backend, {cam: np.full((224, 224, 3), 128, dtype=np.uint8) for cam in backend.cameras})
     assert (chunk.stiffness >= 0).all() and np.isfinite(chunk.displacement).all()
 
 

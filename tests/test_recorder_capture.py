@@ -2,6 +2,7 @@
 
 import signal
 import time
+from contextlib import contextmanager
 
 from compvla_test_support import PUBLISHER, script, wait_until
 from mcap.reader import make_reader
@@ -27,37 +28,28 @@ def recorder_alive(s):
     return [r for r in s.liveliness().get(KEYS.alive("recorder"), timeout=0.5) if r.ok]
 
 
-def test_episode_from_task_commands(procs, tmp_path):
-    rec = procs.start(script("compvla-recorder"), "record", "--out", str(tmp_path))
+@contextmanager
+def recording(procs, out):
+    """`compvla-recorder record --out OUT` and a 100 Hz RobotState publisher: yields (recorder,
+    session, task command publisher) once the recorder is alive; the publisher stops after."""
+    rec = procs.start(script("compvla-recorder"), "record", "--out", str(out))
     pub = procs.python(PUBLISHER, "--rate", "100", "--seconds", "60")
     with session_scope() as s:
         assert wait_until(lambda: recorder_alive(s), 30)
-        cmd = MessagePublisher(s, KEYS.task_command, first_put_wait_s=5)
+        yield rec, s, MessagePublisher(s, KEYS.task_command, first_put_wait_s=5)
+    pub.terminate()
+
+
+def test_episode_from_task_commands(procs, tmp_path):
+    with recording(procs, tmp_path) as (rec, s, cmd):
         status = MessagePublisher(s, KEYS.task_status, first_put_wait_s=5)
-        cmd.put(
-            TaskCommand(
-                stamp_ns=time.time_ns(),
-                command="start",
-                task="erase",
-                instruction="erase the whiteboard",
-                task_id="ep7",
-            )
-        )
+        episode = dict(task="erase", task_id="ep7", instruction="erase the whiteboard")
+        cmd.put(TaskCommand(stamp_ns=time.time_ns(), command="start", **episode))
         time.sleep(2.0)
-        status.put(
-            TaskStatus(
-                stamp_ns=time.time_ns(),
-                task="erase",
-                task_id="ep7",
-                state="succeeded",
-                metric=0.75,
-                instruction="erase the whiteboard",
-            )
-        )
+        status.put(TaskStatus(stamp_ns=time.time_ns(), state="succeeded", metric=0.75, **episode))
         time.sleep(0.3)
         cmd.put(TaskCommand(stamp_ns=time.time_ns(), command="stop", task_id="ep7"))
         assert wait_until(lambda: list(tmp_path.glob("*.mcap")), 10)
-    pub.terminate()
     rec.send_signal(signal.SIGTERM)
     _, err = rec.communicate(timeout=20)
     assert rec.returncode == 0, err
@@ -73,11 +65,7 @@ def test_episode_from_task_commands(procs, tmp_path):
 
 
 def test_sigkill_keeps_finished_episodes_and_the_partial_one_is_repaired(procs, tmp_path):
-    rec = procs.start(script("compvla-recorder"), "record", "--out", str(tmp_path))
-    pub = procs.python(PUBLISHER, "--rate", "100", "--seconds", "60")
-    with session_scope() as s:
-        assert wait_until(lambda: recorder_alive(s), 30)
-        cmd = MessagePublisher(s, KEYS.task_command, first_put_wait_s=5)
+    with recording(procs, tmp_path) as (rec, _, cmd):
         cmd.put(TaskCommand(stamp_ns=time.time_ns(), command="start", task="erase", task_id="first"))
         time.sleep(1.0)
         cmd.put(TaskCommand(stamp_ns=time.time_ns(), command="stop"))
@@ -87,7 +75,6 @@ def test_sigkill_keeps_finished_episodes_and_the_partial_one_is_repaired(procs, 
         killed_at = time.time_ns()
         rec.send_signal(signal.SIGKILL)
         rec.communicate(timeout=10)
-    pub.terminate()
     [first] = list(tmp_path.glob("*first*.mcap"))
     meta, msgs = read_episode(first)  # intact: summary and metadata readable
     assert meta["episode"]["messages"] == str(len(msgs)) and len(msgs) > 50

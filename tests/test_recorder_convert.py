@@ -208,3 +208,22 @@ def test_one_dataset_frame_per_chunk_step():
 
     # A window of consecutive actions is a chunk only if a frame lasts exactly one chunk step.
     assert isinstance(ds.FPS, int) and ds.DT == CHUNK_DT_S == MotionChunk.model_fields["dt"].default
+
+
+def test_read_frames_gives_each_episode_in_frame_order_and_names_what_is_missing(dataset_dir, tmp_path):
+    import pyarrow.parquet as pq
+
+    frames = ds.read_frames(dataset_dir, extra=("timestamp",))
+    assert sorted(frames) == [0, 1]
+    states, actions = _frames(dataset_dir)
+    f = frames[0]
+    assert np.array_equal(f["frame_index"], np.arange(len(states)))
+    assert np.allclose(f[ds.STATE_KEY], states) and np.allclose(f[ds.ACTION_KEY], actions)
+    assert np.all(np.diff(f["timestamp"]) > 0)
+    with pytest.raises(ValueError, match="not a converted LeRobot dataset"):
+        ds.read_frames(tmp_path)
+    src = sorted((dataset_dir / "data").rglob("*.parquet"))[0]
+    (tmp_path / "data").mkdir()
+    pq.write_table(pq.read_table(src).drop_columns([ds.ACTION_KEY]), tmp_path / "data" / "part.parquet")
+    with pytest.raises(ValueError, match=r"data/part.parquet has no column\(s\) \['action'\]"):
+        ds.read_frames(tmp_path)

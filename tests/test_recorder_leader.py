@@ -9,7 +9,6 @@ feedback path is exercised end to end only with zeros; its law is tested by the 
 """
 
 import math
-import signal
 import subprocess
 import threading
 import time
@@ -17,6 +16,7 @@ import time
 import numpy as np
 import pytest
 from compvla_test_support import script, wait_until
+from fixtures.processes import interrupt
 
 from services.recorder.leader import (
     EmulatedHand,
@@ -38,12 +38,11 @@ def _rz(angle: float) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def kin():
-    pytest.importorskip("pinocchio")
+def kin(kin):
+    """The tests' kinematics (tests/conftest.py), at the FR3's home pose."""
     from shared.fr3 import HOME_Q
-    from shared.kinematics import FR3Kinematics
 
-    return FR3Kinematics().update(np.array(HOME_Q), np.zeros(7))
+    return kin.update(np.array(HOME_Q), np.zeros(7))
 
 
 def follower_pushing(R_f: np.ndarray, force_base, moment_base=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -273,12 +272,7 @@ def _leader_drives_follower(procs, franky_sims):
         target_end, state_end, status_end = targets[-1][1], states[-1][1], statuses[-1]
         n_targets, t_last = len(targets), targets[-1][0]
 
-        leader.send_signal(signal.SIGINT)
-        try:
-            leader.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            leader.kill()
-            raise
+        interrupt(leader)
         # The follower holds once the targets stop (100 ms of its robot time: slower than wall time here).
         wait_until(lambda: statuses[-1].mode == "hold", 10)
         status_after = statuses[-1]
@@ -307,7 +301,10 @@ def _leader_drives_follower(procs, franky_sims):
     print("".join(line for line in leader_out.lines if "leader stopped" in line or "warn" in line))
     assert np.linalg.norm(d_leader) > 0.02 and np.linalg.norm(d_follower) > 0.02
     cos = float(d_leader @ d_follower / (np.linalg.norm(d_leader) * np.linalg.norm(d_follower)))
-    assert cos > 0.95, (d_leader, d_follower)
+    assert cos > 0.95, (
+        f"leader moved {d_leader}, follower {d_follower}; follower statuses: "
+        f"{sorted({(st.mode, *st.faults) for st in statuses})}, last {status_end}; follower: {follower_out.text()}"
+    )
     assert d_leader[1] > 0.02  # the line runs along base +y
     assert final_err < 0.015, final_err
     # while moving the follower trails the newest target by its lag: 15-47 mm seen on 2 cores
@@ -364,12 +361,7 @@ def test_leader_renders_the_followers_contact_wrench_on_franky_sim(procs, franky
         p1 = targets[-1][:3].copy()
         time.sleep(0.5)
         p2 = targets[-1][:3].copy()
-        leader.send_signal(signal.SIGINT)
-        try:
-            leader.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            leader.kill()
-            raise
+        interrupt(leader)
         sub.undeclare()
         pub.close()
     d = p1 - p0

@@ -11,8 +11,8 @@ from compvla_test_support import PUBLISHER, ROOT, free_port, script, wait_until
 
 from shared.codec import decode, encode
 from shared.keys import Keys
-from shared.messages import CameraFrame, RobotState, ServiceHealth
-from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
+from shared.messages import CameraFrame, RobotState, ServiceHealth, TaskStatus
+from shared.pubsub import MessagePublisher, OnChange, WorkerSubscriber, subscribe, task_summary, undeclare
 from shared.session import ConfigError, ZenohSettings, session_scope, settings_from_env
 
 
@@ -256,3 +256,34 @@ def test_oversized_chunk_payloads_are_refused_by_length_and_the_largest_valid_ch
         sub.undeclare()
         pub.close()
     assert "exceeds the limit" in str(errors[0]) and got[0].T == T
+
+
+def test_a_status_goes_out_on_change_and_on_its_heartbeat_and_every_handle_is_undeclared():
+    keys = Keys.for_robot()
+    heard: list[TaskStatus] = []
+    with session_scope() as a, session_scope() as b:
+        sub = subscribe(b, keys.task_status, TaskStatus, lambda m, _: heard.append(m))
+        pub = MessagePublisher(a, keys.task_status, first_put_wait_s=5)
+        news = OnChange(pub, task_summary, heartbeat_s=0.3)
+
+        def status(state="running", metric=0.5, stamp=0):
+            return TaskStatus(stamp_ns=stamp, task_id="t1", state=state, metric=metric)
+
+        sent = [news.put(status(stamp=i)) for i in range(50)]  # the same news, at tick rate
+        assert sent[0] and not any(sent[1:])
+        assert news.put(status(metric=0.5 + 2e-5)) is False  # below the metric's resolution
+        assert news.put(status(metric=0.51)) and news.put(status(state="succeeded", metric=0.51))
+        assert news.put(status(state="succeeded", metric=0.51), force=True)
+        time.sleep(0.35)
+        assert news.put(status(state="succeeded", metric=0.51, stamp=99))  # the heartbeat
+        assert wait_until(lambda: len(heard) == 5, 5), heard
+        assert [m.state for m in heard] == ["running", "running", "succeeded", "succeeded", "succeeded"]
+        assert heard[-1].stamp_ns == 99
+        undeclare([sub], None, pub)
+        with pytest.raises(zenoh.ZError):
+            pub.put(status(state="failed"))
+        other = MessagePublisher(a, keys.task_status, first_put_wait_s=0)
+        other.put(status(state="failed"))  # the undeclared subscriber hears no more
+        time.sleep(0.3)
+        other.close()
+        assert len(heard) == 5

@@ -8,7 +8,7 @@ import sys
 import threading
 
 from shared.logs import add_logging_arguments, setup_logging
-from shared.session import ConfigError, add_zenoh_arguments, session_scope, settings_from_args
+from shared.session import ConfigError, add_service_arguments, session_scope, settings_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,8 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     t_hz.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     t_hz.add_argument("--json", action="store_true", help="print one JSON object of the final window and exit")
     for sp in (t_list, t_echo, t_hz):
-        add_zenoh_arguments(sp)
-        add_logging_arguments(sp)
+        add_service_arguments(sp)
 
     up = sub.add_parser("up", help="launch the whole stack on this machine: controller (sim), policy, gateway")
     up.add_argument("--task", default="erase", help="the sim scene the controller starts with")
@@ -41,8 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--http-port", type=int, default=8080, help="the gateway's HTTP port")
     up.add_argument("--cameras", default="front,side,wrist", help="cameras the sim publishes ('' for none)")
     up.add_argument("--record", metavar="DIR", help="also run the recorder, writing episodes to DIR")
-    add_zenoh_arguments(up)
-    add_logging_arguments(up)
+    add_service_arguments(up)
     run = sub.add_parser("run", help="run one task through the gateway (REST) and follow it to its outcome")
     run.add_argument("instruction", nargs="?", default="", help="language instruction (default: the task's own)")
     run.add_argument("--task", required=True, help="task name (erase, pivot, cup_dispense, pick_place)")
@@ -77,8 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="one erase episode end to end: compvla up, then compvla run (scripted policy)")
     demo.add_argument("--seconds", type=float, default=60.0, help="stop the task after this long")
-    add_zenoh_arguments(demo)
-    add_logging_arguments(demo)
+    add_service_arguments(demo)
     return p
 
 

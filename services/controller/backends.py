@@ -32,6 +32,7 @@ class Backend(Protocol):
 
     name: str
     lockstep_capable: bool  # True when time advances only per `write` (a sim), so lockstep can run
+    self_paced: bool  # True when `read` blocks until the robot's next state (the FR3): the robot is the clock
 
     def read(self) -> JointReading:
         """The current joint state (cheap: called every tick)."""
@@ -67,6 +68,7 @@ class SimInprocBackend:
 
     name = "sim-inproc"
     lockstep_capable = True
+    self_paced = False
 
     def __init__(self, task: str = "erase", seed: int = 0, env=None, **env_options):
         if env is None:

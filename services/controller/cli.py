@@ -6,8 +6,8 @@ import argparse
 import sys
 
 from shared.compliance import DAMPING_FORMS
-from shared.logs import add_logging_arguments, setup_logging
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.logs import refuse, setup_logging
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 from .backends import BACKENDS
 from .loop import CLOCKS
@@ -71,8 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="sim: longest a tick waits on the network (default 20 lockstep, 3 realtime); later degrades to hold",
     )
-    add_zenoh_arguments(p)
-    add_logging_arguments(p)
+    add_service_arguments(p)
     return p
 
 
@@ -128,9 +127,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 service.close()
     except (ConfigError, ValueError, RuntimeError) as exc:
-        log.error("cannot start", extra={"error": str(exc)})
-        print(f"compvla-controller: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-controller", exc, log)
     return 0
 
 

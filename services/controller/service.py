@@ -22,7 +22,7 @@ import numpy as np
 
 from shared import se3
 from shared.messages import ControllerStatus, FTReading, MotionChunk, RobotState, TaskCommand, TaskStatus, TeleopTarget
-from shared.pubsub import MessagePublisher, subscribe
+from shared.pubsub import MessagePublisher, OnChange, subscribe, task_summary, undeclare
 from shared.service import ServiceRuntime
 
 from .backends import Backend, JointReading
@@ -56,14 +56,13 @@ class ControllerService:
         self.state_pub = MessagePublisher(s, self.keys.robot_state, first_put_wait_s=0, express=True) if env else None
         self.status_pub = MessagePublisher(s, self.keys.controller_status, first_put_wait_s=0)
         self.task_pub = MessagePublisher(s, self.keys.task_status, first_put_wait_s=0) if env else None
+        self._task_news = OnChange(self.task_pub, task_summary) if env else None
         self.scene_pub = MessagePublisher(s, self.keys.scene_objects, first_put_wait_s=0) if env else None
         has_ft = env is not None and hasattr(backend, "ft_reading")
         self.ft_pub = MessagePublisher(s, self.keys.ft_raw, first_put_wait_s=0) if has_ft else None
         cameras = env.cameras if env is not None else ()
         self.camera_pubs = {c: MessagePublisher(s, self.keys.camera(c), first_put_wait_s=0) for c in cameras}
         self.dropped = 0  # undecodable or invalid chunk payloads
-        self._last_task: tuple | None = None
-        self._next_task_wall = 0.0
         # The largest per-joint torque change between two ticks, per ms of robot time, since the
         # episode started (the FCI's limit is 1 Nm per 1 ms tick): ControllerStatus.clamps.
         self._tau_prev: tuple | None = None
@@ -186,13 +185,7 @@ class ControllerService:
             backend=self.backend.name,
             chunk_seq=ctrl.source.seq,
             chunk_age_ms=(now - obs) / 1e6 if obs >= 0 else 0.0,
-            tick_p50_us=st.tick_p50_us,
-            tick_p99_us=st.tick_p99_us,
-            period_p50_us=st.period_p50_us,
-            period_p99_us=st.period_p99_us,
-            jitter_us=st.jitter_us,
-            deadline_misses=st.deadline_misses,
-            ticks=st.ticks,
+            **st.timing(),
             clamps={
                 **ctrl.safety.clamps,
                 "chunks_rejected": st.chunks_rejected,
@@ -209,13 +202,7 @@ class ControllerService:
     def _publish_task(self, force: bool = False) -> None:
         if self.env is None:
             return
-        status = self.env.status()
-        key = (status.task_id, status.state, round(status.metric, 4), status.reason)
-        now = time.monotonic()
-        if force or key != self._last_task or now >= self._next_task_wall:
-            self._last_task = key
-            self._next_task_wall = now + 1.0
-            self.task_pub.put(status)
+        self._task_news.put(self.env.status(), force)
 
     def run(self) -> None:
         log.info("serving", extra={"backend": self.backend.name, "clock": self.loop.clock})
@@ -233,15 +220,9 @@ class ControllerService:
                 self.frames.stop()
 
     def close(self) -> None:
-        self._sub.undeclare()
-        if self._teleop_sub is not None:
-            self._teleop_sub.undeclare()
-        if self._task_sub is not None:
-            self._task_sub.undeclare()
-        pubs = (self.state_pub, self.status_pub, self.task_pub, self.ft_pub, self.scene_pub)
-        for pub in (*pubs, *self.camera_pubs.values()):
-            if pub is not None:
-                pub.close()
+        undeclare(self._sub, self._teleop_sub, self._task_sub)
+        undeclare(self.state_pub, self.status_pub, self.task_pub, self.ft_pub, self.scene_pub)
+        undeclare(list(self.camera_pubs.values()))
         self.backend.close()
 
 

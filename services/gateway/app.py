@@ -51,8 +51,8 @@ from fastapi.responses import HTMLResponse, JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.gateway.defaults import MAX_BODY_BYTES, MAX_TASKS, POST_BURST, POST_RATE_PER_S
-from shared.codec import CodecError, decode
-from shared.discovery import live_services
+from shared.codec import CodecError
+from shared.discovery import health_answers, live_services
 from shared.keys import ROOT, Keys, check_chunk
 from shared.messages import (
     TASK_ACK_TIMEOUT_S,
@@ -60,11 +60,10 @@ from shared.messages import (
     ControllerStatus,
     MotionChunk,
     RobotState,
-    ServiceHealth,
     TaskCommand,
     TaskStatus,
 )
-from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
+from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe, undeclare
 from shared.session import ZenohSettings
 
 TERMINAL = ("succeeded", "failed", "stopped")
@@ -162,11 +161,7 @@ class RobotLink:
             self.frames.clear()
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        if self._camera_sub is not None:
-            self._camera_sub.close()
-        self.commands.close()
+        undeclare(self._subs, self._camera_sub, self.commands)
 
 
 class TokenBucket:
@@ -303,13 +298,7 @@ class Gateway:
             return cached[1]
         keys = self.keys_for(robot)
         out: dict[str, dict] = {}
-        for reply in self.session.get(keys.key("health", "*"), timeout=0.5):
-            if reply.ok is None:
-                continue
-            try:
-                h = decode(reply.ok.payload.to_bytes(), ServiceHealth)
-            except CodecError:
-                continue
+        for h in health_answers(self.session, keys, timeout_s=0.5):
             if h.service in ("controller", "sim"):
                 out[h.service] = dict(h.detail)
         with self.lock:

@@ -10,9 +10,9 @@ import threading
 from pathlib import Path
 
 from services.gateway.defaults import MAX_TASKS, POST_BURST, POST_RATE_PER_S
-from shared.logs import add_logging_arguments, setup_logging
+from shared.logs import refuse, setup_logging
 from shared.messages import TASK_ACK_TIMEOUT_S
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 TOKEN_ENV = "COMPVLA_GATEWAY_TOKEN"
 
@@ -46,8 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--post-rate", type=float, default=POST_RATE_PER_S, help="POSTs a second per token (average)")
     p.add_argument("--post-burst", type=int, default=POST_BURST, help="POSTs per token in a burst")
     p.add_argument("--max-tasks", type=int, default=MAX_TASKS, help="tasks kept in the table (oldest finished go)")
-    add_zenoh_arguments(p)
-    add_logging_arguments(p)
+    add_service_arguments(p)
     return p
 
 
@@ -70,8 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         token = read_token(args)
     except ConfigError as exc:
-        print(f"compvla-gateway: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-gateway", exc)
     if not (args.ack_timeout > 0 and args.post_rate > 0 and args.post_burst >= 1 and args.max_tasks >= 1):
         print(
             "compvla-gateway: --ack-timeout and --post-rate must be > 0, --post-burst and --max-tasks >= 1",
@@ -116,8 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             if not rt.stop_event.is_set() and not server.started:
                 raise OSError(f"cannot serve HTTP on {args.host}:{args.http_port}")
     except (ConfigError, OSError, ValueError) as exc:
-        print(f"compvla-gateway: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-gateway", exc)
     return 0
 
 

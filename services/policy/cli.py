@@ -17,9 +17,9 @@ import argparse
 import sys
 
 from services.policy.ablations import ABLATIONS
-from shared.logs import add_logging_arguments, setup_logging
+from shared.logs import refuse, setup_logging
 from shared.messages import CHUNK_DT_S
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,30 +66,25 @@ def build_parser() -> argparse.ArgumentParser:
         default="wall",
         help="observation age against this host's wall clock, or the robot's clock (a simulator's sim time)",
     )
-    add_zenoh_arguments(s)
-    add_logging_arguments(s)
+    add_service_arguments(s)
 
-    from .train import __doc__ as train_doc
-    from .train import add_train_arguments
+    from . import loss_curve, train
 
-    t = sub.add_parser(
+    def documented(name: str, module, **kw) -> argparse.ArgumentParser:
+        """A subcommand whose description is its module's docstring, kept as written."""
+        kw.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        return sub.add_parser(name, description=module.__doc__, **kw)
+
+    t = documented(
         "train",
+        train,
         help="train CompVLA (or the pi0 baseline) with lerobot-train",
-        description=train_doc,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
         allow_abbrev=False,
         epilog="Further lerobot-train options (--key=value, e.g. --policy.freeze_vision_encoder=true) are passed "
         "through unchanged, after the wrapper's own: they win.",
     )
-    add_train_arguments(t)
-    from .loss_curve import __doc__ as curve_doc
-
-    c = sub.add_parser(
-        "loss-curve",
-        help="draw a training run's loss curve (RUN/loss.png)",
-        description=curve_doc,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    train.add_train_arguments(t)
+    c = documented("loss-curve", loss_curve, help="draw a training run's loss curve (RUN/loss.png)")
     c.add_argument("run", metavar="RUN_DIR", help="the run directory of compvla-policy train (its --out)")
     c.add_argument("--log", metavar="FILE", default=None, help="rebuild the rows from this saved lerobot-train log")
     c.add_argument("--out", metavar="PNG", default=None, help="where to draw it (default: RUN_DIR/loss.png)")
@@ -105,8 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return run(args, extra)
         except (TrainError, FileExistsError, FileNotFoundError) as exc:
-            print(f"compvla-policy train: {exc}", file=sys.stderr)
-            return 2
+            return refuse("compvla-policy train", exc)
     if args.command == "loss-curve":
         from .loss_curve import LossCurveError, draw_run
 
@@ -115,8 +109,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             print(f"compvla-policy loss-curve: {draw_run(args.run, args.log, args.out)}")
         except LossCurveError as exc:
-            print(f"compvla-policy loss-curve: {exc}", file=sys.stderr)
-            return 2
+            return refuse("compvla-policy loss-curve", exc)
         return 0
     if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
@@ -140,9 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                 ablation=args.ablation,
             )
     except (ConfigError, ValueError) as exc:
-        log.error("cannot serve", extra={"error": str(exc)})
-        print(f"compvla-policy: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-policy", exc, log, "cannot serve")
     return 0
 
 

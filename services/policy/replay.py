@@ -33,15 +33,14 @@ import numpy as np
 
 from shared import chunks, se3
 from shared.dataset import (
-    ACTION_DIM,
     ACTION_KEY,
     DT,
     FPS,
-    STATE_DIM,
     STATE_KEY,
     labels_per_frame,
     pose_from_state,
     read_episodes_meta,
+    read_frames,
 )
 from shared.episode import BackendBase, Observation, PlannedChunk
 from shared.messages import CHUNK_HORIZON
@@ -88,37 +87,10 @@ class Demonstration:
 def _read_frames(root: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """episode_index -> (states (N, 13), actions (N, 26)) in frame order."""
     try:
-        import pyarrow.parquet as pq
-    except ImportError as exc:  # pragma: no cover - pyarrow comes with lerobot[dataset]
-        raise ValueError(f"replay:{root}: reading a dataset needs pyarrow (pip install 'compvla[policy]')") from exc
-    files = sorted((root / "data").rglob("*.parquet"))
-    if not files:
-        raise ValueError(f"replay:{root}: no data/**/*.parquet files: not a converted LeRobot dataset")
-    columns = ["episode_index", "frame_index", STATE_KEY, ACTION_KEY]
-    per_episode: dict[int, list] = {}
-    for f in files:
-        table = pq.read_table(f)
-        missing = [c for c in columns if c not in table.column_names]
-        if missing:
-            raise ValueError(f"replay:{root}: {f.relative_to(root)} has no column(s) {missing} (shared/dataset.py)")
-        ep = table.column("episode_index").to_numpy()
-        fr = table.column("frame_index").to_numpy()
-        states = np.stack(table.column(STATE_KEY).to_numpy(zero_copy_only=False)).astype(float)
-        actions = np.stack(table.column(ACTION_KEY).to_numpy(zero_copy_only=False)).astype(float)
-        if states.shape[1:] != (STATE_DIM,) or actions.shape[1:] != (ACTION_DIM,):
-            raise ValueError(
-                f"replay:{root}: {STATE_KEY} {states.shape[1:]} / {ACTION_KEY} {actions.shape[1:]}, expected "
-                f"({STATE_DIM},) / ({ACTION_DIM},) as in shared/dataset.py"
-            )
-        for e in np.unique(ep):
-            m = ep == e
-            per_episode.setdefault(int(e), []).append((fr[m], states[m], actions[m]))
-    out = {}
-    for e, parts in per_episode.items():
-        fr = np.concatenate([p[0] for p in parts])
-        order = np.argsort(fr, kind="stable")
-        out[e] = (np.concatenate([p[1] for p in parts])[order], np.concatenate([p[2] for p in parts])[order])
-    return out
+        frames = read_frames(root)
+    except ValueError as exc:
+        raise ValueError(f"replay:{exc}") from None
+    return {e: (f[STATE_KEY], f[ACTION_KEY]) for e, f in frames.items()}
 
 
 def load_demonstrations(path: str | Path) -> list[Demonstration]:

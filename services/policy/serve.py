@@ -67,7 +67,7 @@ from shared.messages import (
     TaskCommand,
     TaskStatus,
 )
-from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe
+from shared.pubsub import MessagePublisher, WorkerSubscriber, subscribe, undeclare
 from shared.service import ServiceRuntime
 
 from . import ablations
@@ -492,12 +492,7 @@ class PolicyServer:
             worker.join(10.0)
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        if self._camera_sub is not None:
-            self._camera_sub.close()
-        self.chunk_pub.close()
-        self.status_pub.close()
+        undeclare(self._subs, self._camera_sub, self.chunk_pub, self.status_pub)
 
 
 def serve(spec: str, rt: ServiceRuntime, *, device: str | None = None, **options: Any) -> None:

@@ -10,8 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from shared.logs import add_logging_arguments, setup_logging
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.logs import add_logging_arguments, refuse, setup_logging
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,8 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--out", required=True, type=Path, help="directory for the episodes")
     rec.add_argument("--episode", help="start recording this episode now (ends at SIGINT/SIGTERM)")
     rec.add_argument("--flush-s", type=float, default=0.5, help="fsync interval: at most this much is lost on a crash")
-    add_zenoh_arguments(rec)
-    add_logging_arguments(rec)
+    add_service_arguments(rec)
     ls = sub.add_parser("list", help="episodes in a directory, with their metadata")
     ls.add_argument("dir", type=Path)
     rp = sub.add_parser("repair", help="repair or discard partial episodes left by a killed recorder")
@@ -76,8 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="--realtime: a follower (compvla-controller --teleop) runs already (implies --realtime)",
     )
-    add_zenoh_arguments(dm)
-    add_logging_arguments(dm)
+    add_service_arguments(dm)
     cv = sub.add_parser(
         "convert",
         help="convert MCAP episodes into a LeRobot dataset with compliance labels (paper App. B)",
@@ -102,8 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         "renders the follower's contact wrench on the leader as haptic torque (1 kHz torque control).",
     )
     add_teleop_arguments(tp)
-    add_zenoh_arguments(tp)
-    add_logging_arguments(tp)
+    add_service_arguments(tp)
     return p
 
 
@@ -140,8 +137,7 @@ def cmd_convert(args) -> int:
             use_videos=not args.images,
         )
     except (ConvertError, OSError) as exc:
-        print(f"compvla-recorder convert: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-recorder convert", exc)
     for line in report.skipped:
         print(f"skipped {line}", file=sys.stderr)
     print(
@@ -274,8 +270,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             rec.close()
     except (ConfigError, OSError) as exc:
-        print(f"compvla-recorder: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-recorder", exc)
     return 0
 
 

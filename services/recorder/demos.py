@@ -32,7 +32,7 @@ from shared import se3
 from shared.episode import Acknowledgements, EpisodeStart
 from shared.keys import Keys
 from shared.messages import RobotState, SceneObjects, TaskCommand, TaskStatus, TeleopTarget
-from shared.pubsub import MessagePublisher, subscribe
+from shared.pubsub import MessagePublisher, subscribe, undeclare
 
 from .capture import PARTIAL, Recorder, episode_suffix
 from .operators import OPERATORS, make_operator
@@ -266,7 +266,7 @@ class DemoRunner:
                     "operator",
                     extra={
                         "t": round(t, 2),
-                        "phase": getattr(operator, "phase", ""),
+                        "phase": operator.phase,
                         "felt_n": float(state.wrench_tcp[5]),
                         "z": round(float(T[2, 3]), 4),
                         "state_age_ms": round((time.time_ns() - state.stamp_ns) / 1e6, 1),
@@ -282,11 +282,9 @@ class DemoRunner:
         return DemoResult(seed, state, metric, reason, time.monotonic() - t_start)
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
+        undeclare(self._subs)
         self.recorder.close()
-        self.commands.close()
-        self.targets.close()
+        undeclare(self.commands, self.targets)
 
 
 def run_demos(

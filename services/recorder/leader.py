@@ -616,7 +616,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """`compvla-recorder teleop`."""
-    from shared.logs import setup_logging
+    from shared.logs import refuse, setup_logging
     from shared.service import ServiceRuntime
     from shared.session import ConfigError, settings_from_args
 
@@ -646,6 +646,4 @@ def run(args: argparse.Namespace) -> int:
             finally:
                 service.close()
     except (ConfigError, RuntimeError) as exc:
-        log.error("cannot start", extra={"error": str(exc)})
-        print(f"compvla-recorder teleop: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-recorder teleop", exc, log)

@@ -17,6 +17,8 @@ a press regulated along one axis, a wipe along the seen surface, a release.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 
 from shared import chunks, motion, se3
@@ -24,6 +26,17 @@ from shared.fr3 import ERASER_FACE_BELOW_TCP_M, FINGER_FACE_M, GRIPPER_MAX_M
 from shared.messages import RobotState, SceneObjects
 
 WHO = "the operator"  # who needs the scene, in the errors
+
+
+class Operator(Protocol):
+    """What the demo runner drives: a leader target per tick, the gripper width it holds, and
+    the phase it is in (recorded with each target)."""
+
+    phase: str
+    gripper: float  # m
+
+    def target(self, t: float, state: RobotState, scene: SceneObjects | None = None) -> np.ndarray | None:
+        """The leader's TCP target (4, 4) at t s into the episode; None when the operator is done."""
 
 
 class EraseOperator:
@@ -289,7 +302,9 @@ OPERATORS = {
 }
 
 
-def make_operator(task: str, first_state: RobotState, rng: np.random.Generator, scene: SceneObjects | None = None):
+def make_operator(
+    task: str, first_state: RobotState, rng: np.random.Generator, scene: SceneObjects | None = None
+) -> Operator:
     """The task's operator, starting from the follower's first state and the scene it sees."""
     if task not in OPERATORS:
         known = ", ".join(sorted(OPERATORS))

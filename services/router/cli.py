@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.logs import add_logging_arguments, setup_logging
+from shared.logs import refuse, setup_logging
 from shared.service import ServiceRuntime
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -20,8 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config", dest="zenoh_config", metavar="FILE", help="router json5 config (deploy/zenoh/router.json5)"
     )
-    add_zenoh_arguments(p)
-    add_logging_arguments(p)
+    add_service_arguments(p)
     p.set_defaults(mode="router")
     return p
 
@@ -37,8 +36,7 @@ def main(argv: list[str] | None = None) -> int:
             rt.set_health("ok", listen=",".join(settings.listen) or "config")
             rt.stop_event.wait()
     except ConfigError as exc:
-        log.error("cannot start", extra={"error": str(exc)})
-        return 2
+        return refuse("compvla-router", exc, log)
     return 0
 
 

@@ -8,8 +8,8 @@ import sys
 from services.sim.model import CAMERA_GEOMS, CAMERAS, SceneOptions
 from services.sim.robot import SafetyThresholds
 from services.sim.tasks import TASKS
-from shared.logs import add_logging_arguments, setup_logging
-from shared.session import ConfigError, add_zenoh_arguments, settings_from_args
+from shared.logs import refuse, setup_logging
+from shared.session import ConfigError, add_service_arguments, settings_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,8 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=SafetyThresholds.tcp_torque,
         help="safety stop: external TCP torque (Nm)",
     )
-    add_zenoh_arguments(p)
-    add_logging_arguments(p)
+    add_service_arguments(p)
     return p
 
 
@@ -87,9 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 server.close()
     except (ConfigError, ValueError) as exc:
-        log.error("cannot start", extra={"error": str(exc)})
-        print(f"compvla-sim: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla-sim", exc, log)
     return 0
 
 

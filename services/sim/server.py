@@ -26,7 +26,7 @@ from services.sim.env import SimEnv
 from services.sim.frames import FrameRenderer
 from shared.codec import CodecError, decode, encode
 from shared.messages import JointTorqueCommand, TaskCommand
-from shared.pubsub import MessagePublisher, subscribe
+from shared.pubsub import MessagePublisher, OnChange, subscribe, task_summary, undeclare
 from shared.service import ServiceRuntime
 
 log = logging.getLogger("compvla.sim")
@@ -51,8 +51,7 @@ class SimServer:
         self.step_state_pub = MessagePublisher(s, self.keys.sim("state"), first_put_wait_s=0, express=True)
         self._step_state_matched = False
         self._pending: tuple[np.ndarray, float | None] | None = None
-        self._last_status: tuple | None = None
-        self._next_status_wall = 0.0
+        self._status_news = OnChange(self.status_pub, task_summary)
         self.overruns = 0
         self.commands = 0
         self.bad_commands = 0  # payloads on …/sim/command that did not decode (NaN, wrong shape, garbage)
@@ -179,13 +178,7 @@ class SimServer:
             log.warning("refused torque command", extra={"error": str(exc), "refused": self.bad_commands})
 
     def _publish_status(self, force: bool = False) -> None:
-        status = self.env.status()
-        key = (status.task_id, status.state, round(status.metric, 4), status.reason)
-        now = time.monotonic()
-        if force or key != self._last_status or now >= self._next_status_wall:
-            self._last_status = key
-            self._next_status_wall = now + 1.0
-            self.status_pub.put(status)
+        if self._status_news.put(self.env.status(), force):
             log_ = self.env.robot.log  # the torque interface's own refusals and clips
             self.rt.set_health(
                 "ok",
@@ -236,9 +229,5 @@ class SimServer:
         self.frames.stop()
 
     def close(self) -> None:
-        for q in self._queryables:
-            q.undeclare()
-        self.step_state_pub.close()
-        self._sub.undeclare()
-        self._task_sub.undeclare()
+        undeclare(self._queryables, self.step_state_pub, self._sub, self._task_sub)
         self.env.close()

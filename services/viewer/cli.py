@@ -16,6 +16,7 @@ import sys
 import threading
 from pathlib import Path
 
+from shared.logs import refuse
 from shared.session import add_zenoh_arguments, session_scope
 
 APP_ID = "compvla"
@@ -89,8 +90,7 @@ def run_view(args: argparse.Namespace, stop: threading.Event) -> int:
                 finally:
                     live.close()
     except ViewError as exc:
-        print(f"compvla view: {exc}", file=sys.stderr)
-        return 2
+        return refuse("compvla view", exc)
     try:
         rec.flush()
     except RuntimeError as exc:  # the viewer went away (closed, or never came up)

@@ -45,6 +45,16 @@ from shared.messages import (
     TeleopTarget,
 )
 
+# What a live view subscribes, by its key in `Keys` (the cameras come through a worker thread).
+LIVE_TOPICS: tuple[tuple[str, type[Message]], ...] = (
+    ("robot_state", RobotState),
+    ("policy_chunk", MotionChunk),
+    ("controller_status", ControllerStatus),
+    ("scene_objects", SceneObjects),
+    ("task_status", TaskStatus),
+    ("task_command", TaskCommand),
+    ("teleop_target", TeleopTarget),
+)
 TIMELINE = "time"
 STIFFNESS_M_PER_N_PER_M = 5e-5  # ellipsoid half-size per N/m: 3000 N/m -> 15 cm, 200 N/m -> 1 cm
 FORCE_M_PER_N = 0.01  # wrench arrow length per N

@@ -17,19 +17,9 @@ from shared import dataset as ds
 from shared import se3
 from shared.codec import CodecError, decode
 from shared.keys import Keys
-from shared.messages import (
-    CHUNK_HORIZON,
-    CameraFrame,
-    ControllerStatus,
-    MotionChunk,
-    RobotState,
-    SceneObjects,
-    TaskCommand,
-    TaskStatus,
-    TeleopTarget,
-)
+from shared.messages import CHUNK_HORIZON, CameraFrame, RobotState
 
-from .log import ComplianceLog
+from .log import LIVE_TOPICS, ComplianceLog
 
 
 class ViewError(ValueError):
@@ -73,40 +63,13 @@ def from_mcap(path: str | Path, log: ComplianceLog) -> dict[str, int]:
 def _episode_frames(root: Path, episode: int):
     """(timestamps (N,), states (N, 13), actions (N, 26), frame indices (N,)) of one episode."""
     try:
-        import pyarrow.parquet as pq
-    except ImportError as exc:  # pragma: no cover - pyarrow comes with lerobot[dataset]
-        raise ViewError("reading a dataset needs pyarrow (pip install 'compvla[recorder]')") from exc
-    files = sorted((root / "data").rglob("*.parquet"))
-    if not files:
-        raise ViewError(f"{root}: no data/**/*.parquet files: not a converted LeRobot dataset")
-    cols = ["episode_index", "frame_index", "timestamp", ds.STATE_KEY, ds.ACTION_KEY]
-    parts, episodes = [], set()
-    for f in files:
-        table = pq.read_table(f)
-        missing = [c for c in cols if c not in table.column_names]
-        if missing:
-            raise ViewError(f"{root}: {f.relative_to(root)} has no column(s) {missing} (shared/dataset.py)")
-        ep = table.column("episode_index").to_numpy()
-        episodes.update(int(e) for e in np.unique(ep))
-        m = ep == episode
-        if not m.any():
-            continue
-        parts.append(
-            (
-                table.column("frame_index").to_numpy()[m],
-                table.column("timestamp").to_numpy()[m].astype(float),
-                np.stack(table.column(ds.STATE_KEY).to_numpy(zero_copy_only=False)[m]).astype(float),
-                np.stack(table.column(ds.ACTION_KEY).to_numpy(zero_copy_only=False)[m]).astype(float),
-            )
-        )
-    if not parts:
-        raise ViewError(f"{root}: no episode {episode} (episodes: {', '.join(map(str, sorted(episodes)))})")
-    fr = np.concatenate([p[0] for p in parts])
-    order = np.argsort(fr, kind="stable")
-    t, states, actions = (np.concatenate([p[i] for p in parts])[order] for i in (1, 2, 3))
-    if states.shape[1:] != (ds.STATE_DIM,) or actions.shape[1:] != (ds.ACTION_DIM,):
-        raise ViewError(f"{root}: state {states.shape[1:]} / action {actions.shape[1:]}, not as in shared/dataset.py")
-    return t, states, actions, fr[order]
+        frames = ds.read_frames(root, extra=("timestamp",))
+    except ValueError as exc:
+        raise ViewError(str(exc)) from None
+    if episode not in frames:
+        raise ViewError(f"{root}: no episode {episode} (episodes: {', '.join(map(str, sorted(frames)))})")
+    f = frames[episode]
+    return f["timestamp"].astype(float), f[ds.STATE_KEY], f[ds.ACTION_KEY], f["frame_index"]
 
 
 def _videos(root: Path, episode: int) -> dict[str, tuple[Path, float]]:
@@ -197,15 +160,7 @@ class Live:
         from shared.pubsub import WorkerSubscriber, subscribe
 
         self.log = log
-        self._subs = [
-            subscribe(session, keys.robot_state, RobotState, self._on),
-            subscribe(session, keys.policy_chunk, MotionChunk, self._on),
-            subscribe(session, keys.controller_status, ControllerStatus, self._on),
-            subscribe(session, keys.scene_objects, SceneObjects, self._on),
-            subscribe(session, keys.task_status, TaskStatus, self._on),
-            subscribe(session, keys.task_command, TaskCommand, self._on),
-            subscribe(session, keys.teleop_target, TeleopTarget, self._on),
-        ]
+        self._subs = [subscribe(session, getattr(keys, k), t, self._on) for k, t in LIVE_TOPICS]
         self._cameras = WorkerSubscriber(session, keys.cameras, CameraFrame, self._on, capacity=6, name="view-cameras")
 
     def _on(self, msg, _sample) -> None:
@@ -216,6 +171,6 @@ class Live:
         return dict(self.log.counts)
 
     def close(self) -> None:
-        for sub in self._subs:
-            sub.undeclare()
-        self._cameras.close()
+        from shared.pubsub import undeclare
+
+        undeclare(self._subs, self._cameras)

@@ -737,7 +737,7 @@ class CompVLAPolicy(PreTrainedPolicy):
         `noise`/`time`: optional (noise_a, noise_c) / (time_a, time_c) for reproducible tests
         (the second of each is ignored by the pi0 baseline)."""
         c = self.config
-        images, img_masks, lang_tokens, lang_masks, state = self._inputs(batch)
+        inputs = self._inputs(batch)  # images, img_masks, lang_tokens, lang_masks, state
         parts = self.split_action(batch[ACTION])
         actions = pad_vector(torch.cat([parts["motion"], parts["joints"]], dim=-1), c.max_action_dim)
         bsize, device = actions.shape[0], actions.device
@@ -757,20 +757,7 @@ class CompVLAPolicy(PreTrainedPolicy):
         else:
             time_a = self.model.sample_time(bsize, device)
             time_c = self.model.sample_time(bsize, device) if has_c else None
-        loss_a, loss_c = self.model(
-            images,
-            img_masks,
-            lang_tokens,
-            lang_masks,
-            state,
-            actions,
-            compliance,
-            condition,
-            noise_a,
-            time_a,
-            noise_c,
-            time_c,
-        )
+        loss_a, loss_c = self.model(*inputs, actions, compliance, condition, noise_a, time_a, noise_c, time_c)
         valid = torch.ones(loss_a.shape[:2], device=device)
         if "action_is_pad" in batch:
             valid = (~batch["action_is_pad"].bool()).float()
