@@ -151,7 +151,7 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
     if stage in ("train_compvla", "train_pi0"):
         run = w / "runs" / stage.removeprefix("train_")
         cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
-        cmd += ["--num-workers", "1", "--save-freq", "500"]  # one loader beside the trainer; resume loses <= 500 steps
+        cmd += ["--save-freq", "500"]  # resume loses <= 500 steps
         if stage == "train_pi0":
             cmd += ["--baseline", "pi0"]
         if args.steps is not None:

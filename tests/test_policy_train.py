@@ -182,7 +182,7 @@ def test_small_preset_trains_with_its_cpu_recipe(dataset, tmp_path):
     cmd = r.stdout.split("lerobot-train ", 1)[1].split()
     for opt in ("--policy.preset=small", "--batch_size=16", "--steps=5000", "--policy.optimizer_lr=0.0003",
                 "--policy.scheduler_warmup_steps=300", "--policy.scheduler_decay_steps=5000",
-                "--policy.scheduler_decay_lr=3e-05"):  # fmt: skip
+                "--policy.scheduler_decay_lr=3e-05", "--num_workers=0"):  # fmt: skip
         assert opt in cmd, (opt, cmd)
     assert "--policy.gradient_checkpointing=true" not in cmd
     r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
@@ -345,3 +345,39 @@ def test_loss_recorder_survives_lerobot_init_logging(tmp_path):
     with (tmp_path / "run" / "loss.csv").open("a") as f:
         f.write("1400,12.1,5.2e")  # a run killed mid-number
     assert len(read_rows(tmp_path / "run" / "loss.csv")) == 1
+
+
+def test_chunk_queries_decode_only_the_current_frames_images(tmp_path, monkeypatch):
+    """`dataset_queries.install()`: a sample's action chunk comes from the action column alone
+    (the same tensors as lerobot's whole-row query), so only the sampled frame's own camera
+    images are decoded, not those of the 25 frames its chunk spans."""
+    import datasets
+    import torch
+    from lerobot.datasets import dataset_reader
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from services.policy import dataset_queries
+
+    root = write_dataset(tmp_path / "ds", episodes=2, length=30, cameras=CAMERAS, use_videos=False)
+    chunk = {"action": [i / 10 for i in range(25)]}
+    reader = dataset_reader.DatasetReader
+    monkeypatch.setattr(reader, "_query_hf_dataset", reader._query_hf_dataset)  # undone after the test
+    decodes = []
+    decode = datasets.Image.decode_example
+    monkeypatch.setattr(datasets.Image, "decode_example", lambda im, *a, **k: decodes.append(1) or decode(im, *a, **k))
+
+    def items(ds):
+        decodes.clear()
+        out = [ds[i] for i in (0, 7, 29, 30, 52, 59)]
+        return out, len(decodes)
+
+    before, decoded_before = items(LeRobotDataset(REPO_ID, root=root, delta_timestamps=chunk))
+    assert dataset_queries.install() is True
+    after, decoded_after = items(LeRobotDataset(REPO_ID, root=root, delta_timestamps=chunk))
+    assert decoded_after == 6 * len(CAMERAS)  # the sampled frames' own images, nothing more
+    assert decoded_before >= 25 * decoded_after  # lerobot 0.6.1's row query decodes the whole chunk's
+    for x, y in zip(before, after, strict=True):
+        assert x.keys() == y.keys()
+        for key, value in x.items():
+            assert torch.equal(value, y[key]) if isinstance(value, torch.Tensor) else value == y[key], key
+    assert after[1]["action"].shape == (25, 26) and after[2]["action_is_pad"].sum() == 24  # the episode's end pads

@@ -81,7 +81,7 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-from-pi0", metavar="DIR", default=None, help="initialise from a lerobot pi0 checkpoint")
     p.add_argument("--tokenizer", metavar="DIR_OR_ID", default=None, help="PaliGemma tokenizer (paper preset)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
-    p.add_argument("--num-workers", type=int, default=None, help="data loader workers (default: lerobot's, 4)")
+    p.add_argument("--num-workers", type=int, default=None, help="loader workers (default: small 0, else lerobot's 4)")
     p.add_argument("--save-freq", type=int, default=None, help="checkpoint every N steps (and after the last)")
     p.add_argument("--log-freq", type=int, default=None, help="log every N steps (default: steps/20, at most 200)")
     p.add_argument("--seed", type=int, default=None, help="seed (default: lerobot's, 1000)")
@@ -148,11 +148,13 @@ def _repo_id(root: Path) -> str:
 # runs are tests): the paper's App. A.1 (batch 32, 100000 steps; AdamW at 2.5e-5, 1000 warmup
 # steps, cosine decay to 2.5e-6 over 30000: CompVLAConfig's optimiser fields). small: trained from
 # scratch on a CPU within an hour, not fine-tuned from pi0, so a 10x higher peak rate, a short
-# warmup and the cosine over the whole run; batch 16 (a step ~225 ms: benchmarks/policy.py).
+# warmup and the cosine over the whole run; batch 16 (a step ~225 ms: benchmarks/policy.py); the
+# batches loaded in the training process (a loader worker beside the trainer on two cores slows
+# each update by more than the loading it takes over).
 RECIPES: dict[str, dict[str, float | int | None]] = {
     "paper": {"steps": 100_000, "batch_size": 32},
     "tiny": {"steps": 100_000, "batch_size": 32},
-    "small": {"steps": 8_000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 300, "decay_lr": 3e-5},
+    "small": {"steps": 8_000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 300, "decay_lr": 3e-5, "num_workers": 0},
 }
 
 
@@ -256,6 +258,10 @@ def run(args: argparse.Namespace, extra: list[str] = ()) -> int:
     from lerobot.scripts import lerobot_train
 
     import services.policy.compvla  # noqa: F401  (registers --policy.type=compvla)
+
+    from . import dataset_queries
+
+    dataset_queries.install()  # chunk queries decode no images (lerobot's later fix)
 
     from .loss_curve import CSV_NAME, LossCurveError, LossRecorder, draw_run
 
