@@ -18,7 +18,9 @@
   Table 1 and its two ablations (Tables 2 and 3), results.json and plots.
 
 Every stage is resumable: a finished stage is skipped (`--redo STAGE` runs it again), the
-recorder skips the episodes it has, training resumes from its last checkpoint. The time and the
+recorder skips the episodes it has, training resumes from its last checkpoint, the evaluation
+from its episode journal (WORK/eval/episodes.jsonl; started afresh when redone or when a model
+was trained in the same invocation). The time and the
 output size of each stage go to WORK/stages.json and are printed as a table at the end.
 """
 
@@ -185,8 +187,11 @@ def check_inputs(stage: str, args: argparse.Namespace) -> None:
                 raise ReproduceError(f"eval: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
 
 
-def run_stage(stage: str, args: argparse.Namespace) -> Path:
+def run_stage(stage: str, args: argparse.Namespace, fresh: bool = False) -> Path:
+    """`fresh`: the stage's earlier output is stale (an evaluation of models trained since)."""
     cmds, output = commands(stage, args)
+    if stage == "eval" and fresh and output.exists():
+        shutil.rmtree(output)  # its journal holds episodes of other checkpoints
     if stage == "convert" and output.exists():
         shutil.rmtree(output)  # a converter interrupted half-way leaves a dataset it cannot append to
     if stage.startswith("train_") and output.exists() and "--resume" not in cmds[0]:
@@ -215,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(argv)
         stages = Stages(args.work)
         t_all = time.monotonic()
+        trained = False  # a model trained in this invocation: its evaluation starts afresh
         for stage in [s for s in STAGES if s in args.stages]:
             if stage in stages.done and stage not in args.redo:
                 rec = stages.done[stage]
@@ -227,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
             check_inputs(stage, args)
             t0 = time.monotonic()
             print(f"[{stage}] starting", flush=True)
-            output = run_stage(stage, args)
+            output = run_stage(stage, args, fresh=trained or stage in args.redo)
+            trained = trained or stage.startswith("train_")
             stages.mark(stage, time.monotonic() - t0, output)
             rec = stages.done[stage]
             print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {output}", flush=True)

@@ -357,3 +357,30 @@ def test_a_model_sees_frames_of_the_size_it_was_trained_on(demos):
     backend = Sized(demos)
     EpisodeRunner(backend, f"replay:{demos}", max_seconds=0.5).run("erase", 0)
     assert backend.shapes == {(48, 64, 3)}
+
+
+def test_an_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
+    """--out keeps each finished episode in episodes.jsonl: a second run into the same directory
+    takes them instead of running them again, drops a line a crash cut off (that episode runs
+    again), and refuses a journal recorded with other options."""
+    out = tmp_path / "out"
+    args = ["--task", "erase", "--policy", "scripted", "--seed", "0", "--max-seconds", "3", "--out", str(out)]
+    rc, first, text = run_json(capsys, *args, "--episodes", "2")
+    assert rc == 0, text
+    journal = out / "episodes.jsonl"
+    lines = journal.read_text().splitlines()
+    assert len(lines) == 2 and [json.loads(x)["episode"]["seed"] for x in lines] == [0, 1]
+    journal.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])  # the second line cut off mid-write
+    rc, again, text = run_json(capsys, *args, "--episodes", "3")
+    assert rc == 0, text
+    assert "dropping its cut-off last line" in text
+    assert "episode 1/3 seed 0: recorded in" in text  # taken from the journal...
+    assert "episode 2/3 seed 1: recorded in" not in text and "episode 3/3 seed 2: " in text  # ...the rest run
+    assert again["episodes"] == 3
+    kept = json.loads(lines[0])["episode"]
+    episodes = json.loads((out / "results.json").read_text())["runs"][0]["per_episode"]
+    assert episodes[0] == {k: v for k, v in kept.items() if k != "profile"}  # the recorded episode, unchanged
+    assert len(journal.read_text().splitlines()) == 3
+    assert (out / "profiles" / "scripted_erase_none_ep000.csv").is_file()  # its profile came back too
+    rc, _, text = run_json(capsys, *args, "--episodes", "3", "--perturb")
+    assert rc == 2 and "give another --out, or the same options to resume it" in text

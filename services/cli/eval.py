@@ -41,6 +41,12 @@ With `--out DIR`: results.json (every run and episode), profiles/*.csv (10 Hz, o
 episode) and plots/*.png (success per method and task; force, stiffness and displacement of
 each run's first episode) when matplotlib is installed (`pip install matplotlib`, in the
 `dev` and `all` extras). With `--json` the last stdout line is one JSON object of the figures.
+
+Resuming: with `--out DIR` every finished episode is appended to DIR/episodes.jsonl at once, and
+a run into the same DIR with the same `--perturb` and `--max-seconds` takes the episodes recorded
+there (policy spec, task, ablation and seed match) instead of running them again, so an
+interrupted grid goes on where it stopped. A line cut off by a crash is dropped with a warning
+(that episode runs again); a journal written with other options is refused.
 """
 
 from __future__ import annotations
@@ -374,13 +380,68 @@ def _profile_row(env, out, wrench: np.ndarray, f_norm: float) -> list[float]:
     return [env.time_s, *wrench.tolist(), f_norm, *k, *d, *p.tolist(), float(env.task.outcome.metric)]
 
 
+class EpisodeJournal:
+    """OUT/episodes.jsonl: one finished episode a line, appended and flushed as it ends."""
+
+    NAME = "episodes.jsonl"
+
+    def __init__(self, out: Path, settings: dict[str, Any], progress=None):
+        self.path = Path(out) / self.NAME
+        self.settings = settings
+        self.done: dict[tuple[str, str, str, int], EpisodeResult] = {}
+        if self.path.is_file():
+            self._load(progress or sys.stderr)
+
+    def _load(self, progress) -> None:
+        lines = self.path.read_text().splitlines()
+        for n, line in enumerate(lines, 1):
+            try:
+                entry = json.loads(line)
+                key = (entry["policy"], entry["task"], entry["ablation"], int(entry["episode"]["seed"]))
+                settings = entry["settings"]
+                episode = EpisodeResult(**entry["episode"])
+            except (ValueError, KeyError, TypeError) as exc:
+                if n == len(lines):  # the line a crash cut off: that episode runs again
+                    print(f"compvla eval: {self.path}: dropping its cut-off last line ({exc})", file=progress)
+                    self.path.write_text("".join(f"{x}\n" for x in lines[:-1]))
+                    return
+                raise EvalError(f"{self.path}: line {n} is not an episode record ({exc})") from None
+            if settings != self.settings:
+                raise EvalError(
+                    f"{self.path} was recorded with {settings}, this run asks for {self.settings}: "
+                    "give another --out, or the same options to resume it"
+                )
+            self.done[key] = episode
+
+    def get(self, policy: str, task: str, ablation: str, seed: int) -> EpisodeResult | None:
+        return self.done.get((policy, task, ablation, seed))
+
+    def append(self, policy: str, task: str, ablation: str, episode: EpisodeResult) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        entry = {"policy": policy, "task": task, "ablation": ablation, "settings": self.settings,
+                 "episode": asdict(episode)}  # fmt: skip
+        with self.path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+        self.done[(policy, task, ablation, episode.seed)] = episode
+
+
 # --- runs, tables -----------------------------------------------------------------------------
 
 
 def run_policy(
-    runner: EpisodeRunner, task: str, ablation: str, episodes: int, seed: int, *, progress=None, rrd=None
+    runner: EpisodeRunner,
+    task: str,
+    ablation: str,
+    episodes: int,
+    seed: int,
+    *,
+    progress=None,
+    rrd=None,
+    journal: EpisodeJournal | None = None,
 ) -> RunResult:
-    """`rrd`: a directory to write an .rrd per episode into (services/viewer/episode.py)."""
+    """`rrd`: a directory to write an .rrd per episode into (services/viewer/episode.py);
+    `journal`: episodes recorded there are taken, not run, and each new one is appended."""
     progress = progress or sys.stderr
     run = RunResult(task, runner.spec, ablation)
     reason = runner.backend.check_task(task)
@@ -391,6 +452,13 @@ def run_policy(
         print(f"[{runner.spec} {task} {ablation}] n/a: {reason}", file=progress, flush=True)
         return run
     for i in range(episodes):
+        recorded = journal.get(runner.spec, task, ablation, seed + i) if journal is not None else None
+        if recorded is not None:
+            run.episodes.append(recorded)
+            print(f"[{runner.spec} {task} {ablation}] episode {i + 1}/{episodes} seed {seed + i}: recorded in "
+                  f"{journal.path} ({'succeeded' if recorded.success else 'failed'}, metric {recorded.metric:.2f})",
+                  file=progress, flush=True)  # fmt: skip
+            continue
         hooks, rec = {}, None
         if rrd is not None:
             from services.viewer.episode import EpisodeRrd
@@ -402,6 +470,8 @@ def run_policy(
         if rec is not None:
             rec.close()
         run.episodes.append(ep)
+        if journal is not None:
+            journal.append(runner.spec, task, ablation, ep)
         outcome = "succeeded" if ep.success else "failed"
         demo = f" demo {ep.demonstration}" if ep.demonstration is not None else ""
         print(
@@ -646,7 +716,10 @@ def add_arguments(ev) -> None:
         "erase's board height and tilt, ...); a replay keeps its demonstration",
     )
     ev.add_argument("--table", action="store_true", help="run the paper's Table 1 grid and its two ablations")
-    ev.add_argument("--out", metavar="DIR", default=None, help="write results.json, profiles/ and plots/ here")
+    ev.add_argument(
+        "--out", metavar="DIR", default=None,
+        help="write results.json, profiles/ and plots/ here; episodes.jsonl there resumes an interrupted run",
+    )  # fmt: skip
     ev.add_argument("--json", action="store_true", help="print one JSON object of the figures as the last line")
     ev.add_argument(
         "--rrd",
@@ -690,6 +763,10 @@ def run_eval(args, out=None, progress=None) -> int:
         for t in tasks:
             if t not in TASKS:
                 raise EvalError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+        journal = None
+        if args.out:
+            settings = {"perturb": bool(getattr(args, "perturb", False)), "max_seconds": args.max_seconds}
+            journal = EpisodeJournal(Path(args.out), settings, progress=progress)
         runners = {}
         for spec in policies:
             backend = load_policy(spec, args.device)
@@ -710,8 +787,9 @@ def run_eval(args, out=None, progress=None) -> int:
     for spec, runner in runners.items():
         for task, ablation in cells:
             runs[(spec, task, ablation)] = run_policy(
-                runner, task, ablation, args.episodes, args.seed, progress=progress, rrd=getattr(args, "rrd", None)
-            )
+                runner, task, ablation, args.episodes, args.seed, progress=progress, rrd=getattr(args, "rrd", None),
+                journal=journal,
+            )  # fmt: skip
     ordered = list(runs.values())
     if args.table:
         print(format_tables(runs, policies, tasks), file=out)
