@@ -113,3 +113,50 @@ def test_fr3_service_acknowledges_task_starts_itself():
             sub.undeclare()
             pub.close()
     assert seen[0].source == "controller"
+
+
+def test_a_loop_that_stops_reporting_is_a_fault_in_the_status_and_health(franky_sims):
+    """The loop process alive but silent (here stopped with SIGSTOP, as a process blocked or
+    starved would be): within LOOP_SILENT_S the service says so in its ControllerStatus faults and
+    its health, without waiting for the loop's own end."""
+    import os
+    import signal
+    import threading
+    from types import SimpleNamespace
+
+    from compvla_test_support import wait_until
+
+    from shared.keys import Keys
+    from shared.messages import ControllerStatus
+    from shared.pubsub import subscribe
+    from shared.session import session_scope
+
+    addr = franky_sims().addr
+    keys = Keys.for_robot()
+    statuses: list[ControllerStatus] = []
+    health: list[tuple[str, dict]] = []
+    with session_scope() as a, session_scope() as b:
+        rt = SimpleNamespace(session=a, keys=keys, stop_event=threading.Event())
+        rt.set_health = lambda state, **detail: health.append((state, detail))
+        service = fr3.Fr3Service(Fr3LoopConfig(addr), rt)
+        sub = subscribe(b, keys.controller_status, ControllerStatus, lambda m, _s: statuses.append(m))
+        runner = threading.Thread(target=service.run, daemon=True)
+        runner.start()
+        pid = None
+        try:
+            assert wait_until(lambda: statuses and statuses[-1].mode == "hold", 30), statuses[-1:]
+            assert health[-1][0] == "ok" and not statuses[-1].faults
+            pid = service.proc.proc.pid
+            os.kill(pid, signal.SIGSTOP)
+            stopped_at = time.monotonic()
+            silent = lambda: any("has reported nothing" in f for m in statuses[-3:] for f in m.faults)  # noqa: E731
+            assert wait_until(silent, 5), statuses[-1:]
+            assert time.monotonic() - stopped_at < fr3.LOOP_SILENT_S + 1.0
+            assert statuses[-1].mode == "fault" and health[-1][0] == "error", health[-1]
+        finally:
+            if pid is not None:
+                os.kill(pid, signal.SIGCONT)
+            rt.stop_event.set()
+            runner.join(10)
+            service.close()
+            sub.undeclare()

@@ -172,7 +172,8 @@ class Output:
 
 
 class LoopStalled(Exception):
-    """A 1 kHz loop (follower or leader) ended on libfranka's network timeout mid-run."""
+    """A 1 kHz loop (follower or leader) ended on libfranka's network timeout mid-run, or the
+    follower's loop stopped reporting (its robot's states stopped coming)."""
 
 
 def _stop(p: subprocess.Popen) -> None:
@@ -186,10 +187,11 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
-    """One retry, on fresh sims, where a loop ended on libfranka's network timeout: libfranka ends
-    a motion when no robot state arrives for 1 s, and a franky-sim that shares a loaded 2-core host
-    with three other real-time processes can stall that long. Any other end, or a second stall,
-    fails the test."""
+    """One retry, on fresh sims, where a loop ended on libfranka's network timeout or the
+    follower's loop stopped reporting: libfranka ends a motion when no robot state arrives for 1 s,
+    and a franky-sim that shares a loaded 2-core host with three other real-time processes can
+    stall that long (or, seen once, for good, with the follower's loop blocked on it). Any other
+    end, or a second stall, fails the test."""
     try:
         _leader_drives_follower(procs, franky_sims)
     except LoopStalled as first:
@@ -215,6 +217,7 @@ def _leader_drives_follower(procs, franky_sims):
         """LoopStalled (this run's processes stopped) where the follower or the leader lost its robot's state."""
         last = statuses[-1] if statuses else None
         stalled = [f for f in (last.faults if last is not None else []) if "NetworkException" in f]
+        stalled += [f for f in (last.faults if last is not None else []) if "has reported nothing" in f]
         if leader.poll() is not None:
             stalled += [line.strip() for line in leader_out.lines if "NetworkException" in line]
         if stalled:

@@ -29,7 +29,10 @@ by default) rotated into the TCP frame and reordered to (torque, force). franky-
 Faults: a libfranka exception (ControlException on a reflex, NetworkException) ends the robot's
 motion; the loop latches it as a controller fault, stops commanding and reports it in the last
 status and in `LoopEnded`. Errors the robot reports in `current_errors` while the motion goes
-on fault the controller through `Backend.error`, which ramps the torque to joint damping.
+on fault the controller through `Backend.error`, which ramps the torque to joint damping. A
+loop process that is alive but reports nothing for `LOOP_SILENT_S` (blocked in `readOnce` on a
+robot that stopped sending states, or starved of the CPU) is said as a fault in the status and
+the health (error) until it reports again or ends.
 SIGINT / SIGTERM (or `Fr3LoopProcess.stop`) stop the loop: the torque ramps to joint damping at
 the rate limit, a final command with `motion_finished` ends the motion and the connection closes.
 """
@@ -49,6 +52,9 @@ from shared.tickloop import PERIOD_S
 
 log = logging.getLogger("compvla.controller.fr3")
 STATE_EVERY = 10  # ticks: 100 Hz telemetry
+# s without any telemetry from a loop process that is alive: 50 state periods, a blocked loop
+# (a robot that stopped sending states, a starved process), said as a fault in the status.
+LOOP_SILENT_S = 0.5
 
 
 @dataclass
@@ -310,11 +316,27 @@ class Fr3Service:
         )
         self.rt.set_health("ok", backend="fr3", robot_ip=self.cfg.robot_ip)
         next_fault_status = 0.0
+        last_heard, last_status = time.monotonic(), None
         while not self.rt.stop_event.is_set():
-            for msg in self.proc.poll(0.05):
+            messages = self.proc.poll(0.05)
+            if messages:
+                if time.monotonic() - last_heard > LOOP_SILENT_S and self.proc.ended is None:
+                    log.warning("the loop reports again", extra={"silent_s": round(time.monotonic() - last_heard, 2)})
+                    self.rt.set_health("ok", backend="fr3", robot_ip=self.cfg.robot_ip)
+                last_heard = time.monotonic()
+            elif self.proc.ended is None and time.monotonic() - last_heard > LOOP_SILENT_S:
+                # Alive but silent: blocked (a robot that stopped sending states, a starved
+                # process). Said as a fault; the loop's own end, if it comes, is reported after.
+                if time.monotonic() >= next_fault_status:
+                    next_fault_status = time.monotonic() + 0.1
+                    fault = f"robot: the loop has reported nothing for {time.monotonic() - last_heard:.1f} s"
+                    self.status_pub.put(status_message(last_status, fault=fault))
+                    self.rt.set_health("error", backend="fr3", fault=fault)
+            for msg in messages:
                 if isinstance(msg, FollowerState):
                     self.state_pub.put(state_message(msg))
                 elif isinstance(msg, LoopStatus):
+                    last_status = msg
                     self.status_pub.put(status_message(msg))
                 elif isinstance(msg, LoopEnded):
                     self.status_pub.put(status_message(msg.status, fault=msg.fault))
