@@ -357,7 +357,9 @@ def test_leader_renders_the_followers_contact_wrench_on_franky_sim(procs, franky
         )
         pub = MessagePublisher(s, keys.robot_state, first_put_wait_s=5.0)
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 0.5:  # 100 Hz, as the follower publishes
+        # 100 Hz, as the follower publishes, until the leader has given way by 1 cm (0.5 s of wall
+        # time where franky-sim keeps real time; its physics slows down with the host's load)
+        while time.monotonic() - t0 < 15.0 and np.linalg.norm(targets[-1][:3] - p0) < 0.01:
             pub.put(state)
             time.sleep(0.01)
         time.sleep(1.5)  # the wrench is stale after 100 ms: the torque ramps out, damping stops the arm

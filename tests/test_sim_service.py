@@ -5,6 +5,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 from compvla_test_support import script, wait_until
 
 from shared.codec import decode, encode
@@ -27,23 +28,33 @@ def query(session, key, payload, timeout=10.0):
 
 
 def test_realtime_sim_publishes_state_and_frames_at_their_rates(procs):
+    """State at 100 Hz and each camera at 5 Hz of the sim's own stamps, and close to that in wall
+    time (a 2-core host that runs the sim below real time lowers the wall rate, not the stamps')."""
     sim = start_sim(procs, "--clock", "realtime", "--camera-hz", "5")
-    states, frames = [], []
+    states, frames, stamps = [], [], []
     with session_scope() as s:
         subs = [
-            subscribe(s, KEYS.robot_state, RobotState, lambda m, _: states.append(time.monotonic())),
+            subscribe(
+                s,
+                KEYS.robot_state,
+                RobotState,
+                lambda m, _: states.append(time.monotonic()) or stamps.append(m.stamp_ns),
+            ),
             subscribe(s, KEYS.cameras, CameraFrame, lambda m, _: frames.append((m.name, time.monotonic()))),
         ]
         assert wait_until(lambda: len(states) > 10, 60), sim.stderr.read() if sim.poll() is not None else ""
         states.clear()
         frames.clear()
+        stamps.clear()
         time.sleep(3.0)
         for sub in subs:
             sub.undeclare()
-    assert 90 <= len(states) / 3.0 <= 110
+    assert np.median(np.diff(stamps)) == pytest.approx(10e6, abs=0.5e6)  # 100 Hz of its clock
+    rate = len(states) / 3.0
+    assert 60 <= rate <= 110, rate
     for cam in ("front", "side", "wrist"):
         n = sum(1 for name, _ in frames if name == cam)
-        assert 3.5 <= n / 3.0 <= 6.0, (cam, n)
+        assert 3.5 * rate / 100 <= n / 3.0 <= 6.0, (cam, n, rate)  # 5 Hz at the state's pace
     sim.send_signal(signal.SIGTERM)
     _, err = sim.communicate(timeout=20)
     assert sim.returncode == 0, err
