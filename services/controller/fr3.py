@@ -319,19 +319,20 @@ class Fr3Service:
         last_heard, last_status = time.monotonic(), None
         while not self.rt.stop_event.is_set():
             messages = self.proc.poll(0.05)
+            now = time.monotonic()
+            silent = self.proc.ended is None and now - last_heard > LOOP_SILENT_S
             if messages:
-                if time.monotonic() - last_heard > LOOP_SILENT_S and self.proc.ended is None:
-                    log.warning("the loop reports again", extra={"silent_s": round(time.monotonic() - last_heard, 2)})
+                if silent:
+                    log.warning("the loop reports again", extra={"silent_s": round(now - last_heard, 2)})
                     self.rt.set_health("ok", backend="fr3", robot_ip=self.cfg.robot_ip)
-                last_heard = time.monotonic()
-            elif self.proc.ended is None and time.monotonic() - last_heard > LOOP_SILENT_S:
+                last_heard = now
+            elif silent and now >= next_fault_status:
                 # Alive but silent: blocked (a robot that stopped sending states, a starved
                 # process). Said as a fault; the loop's own end, if it comes, is reported after.
-                if time.monotonic() >= next_fault_status:
-                    next_fault_status = time.monotonic() + 0.1
-                    fault = f"robot: the loop has reported nothing for {time.monotonic() - last_heard:.1f} s"
-                    self.status_pub.put(status_message(last_status, fault=fault))
-                    self.rt.set_health("error", backend="fr3", fault=fault)
+                next_fault_status = now + 0.1
+                fault = f"robot: the loop has reported nothing for {now - last_heard:.1f} s"
+                self.status_pub.put(status_message(last_status, fault=fault))
+                self.rt.set_health("error", backend="fr3", fault=fault)
             for msg in messages:
                 if isinstance(msg, FollowerState):
                     self.state_pub.put(state_message(msg))

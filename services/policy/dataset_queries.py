@@ -18,13 +18,13 @@ before lerobot-train builds the dataset; the loader's workers are forked and inh
 
 from __future__ import annotations
 
+import torch
+
 _VIEWS = "_compvla_column_views"
 
 
 def _query_columns(self, query_indices: dict[str, list[int]]) -> dict:
     """`DatasetReader._query_hf_dataset` through one single-column view per key."""
-    import torch
-
     views = self.__dict__.setdefault(_VIEWS, {})
     result: dict = {}
     for key, rows in query_indices.items():
