@@ -187,11 +187,11 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
-    """One retry, on fresh sims, where a loop ended on libfranka's network timeout or the
-    follower's loop stopped reporting: libfranka ends a motion when no robot state arrives for 1 s,
-    and a franky-sim that shares a loaded 2-core host with three other real-time processes can
-    stall that long (or, seen once, for good, with the follower's loop blocked on it). Any other
-    end, or a second stall, fails the test."""
+    """One retry, on fresh sims, where a loop ended on libfranka's network timeout, the
+    follower's loop stopped reporting or the leader's loop never became ready: libfranka ends a
+    motion when no robot state arrives for 1 s, and a franky-sim that shares a loaded 2-core host
+    with three other real-time processes can stall that long (or, seen twice, for good, with a
+    loop blocked on it). Any other end, or a second stall, fails the test."""
     try:
         _leader_drives_follower(procs, franky_sims)
     except LoopStalled as first:
@@ -246,7 +246,15 @@ def _leader_drives_follower(procs, franky_sims):
             "--leader-gripper",
         )
         leader_out = Output(leader)
-        assert wait_until(lambda: len(targets) > 10, 60), f"no teleop target: {leader_out.text()}"
+        started = wait_until(lambda: len(targets) > 10, 60)
+        if not started and "no answer from the leader's loop process" in leader_out.text():
+            # the leader's sim stalled before its first state (seen once on a loaded CI host)
+            for p in (leader, follower):
+                _stop(p)
+            for sim in sims:
+                sim.stop()
+            raise LoopStalled(f"the leader's loop never became ready: {leader_out.text(600)}")
+        assert started, f"no teleop target: {leader_out.text()}"
         t_first = targets[0][0]
         p_target0 = targets[0][1].pose[:3].copy()
         p_follow0 = states[-1][1].tcp_pose[:3].copy()
