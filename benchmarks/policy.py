@@ -98,18 +98,26 @@ def make_batch(cfg, device: str, size: int = 1) -> dict:
 
 def measure_train_step(preset: str, device: str, batch_size: int, iters: int) -> int:
     """One training step (forward, both losses, backward, AdamW) of `preset` at `batch_size`, timed
-    interleaved with its peers in the same run: the tiny preset, and `preset` with three cameras
+    interleaved with its peers in the same run: the tiny preset, `preset` with three cameras
     at 96x96 in 12x12 patches (the same 64 tokens a camera: what a third camera and larger images
-    cost). Random weights and data: the model's cost, not lerobot's data loading (video decoding
-    comes on top in lerobot-train)."""
+    cost), and `preset` with the joint forward's attention in transformers' eager form (what the
+    fused kernel saves). Random weights and data: the model's cost, not lerobot's data loading
+    (video decoding comes on top in lerobot-train)."""
     import torch
+    from transformers.models.gemma import modeling_gemma
 
-    from services.policy.compvla import CompVLAConfig, CompVLAPolicy
+    from services.policy.compvla import CompVLAConfig, CompVLAPolicy, modeling_compvla
+
+    fused = modeling_compvla.joint_attention
+
+    def eager(attn, query, key, value, mask_4d):
+        return modeling_gemma.eager_attention_forward(attn, query, key, value, mask_4d, attn.scaling)[0]
 
     wide = {"image_resolution": (96, 96), "num_cameras": 3, "vision_patch_size": 12}
-    variants = [(preset, preset, {}), (f"{preset}@96x96x3", preset, wide)]
+    variants = [(preset, preset, {}), (f"{preset}@eager", preset, {}), (f"{preset}@96x96x3", preset, wide)]
     if preset != "tiny":
         variants.insert(1, ("tiny", "tiny", {}))
+    attention = {name: eager if name.endswith("@eager") else fused for name, _, _ in variants}
     runs = {}
     for name, base, overrides in variants:
         cfg = CompVLAConfig(preset=base, device=device, **overrides).default_features()
@@ -123,6 +131,7 @@ def measure_train_step(preset: str, device: str, batch_size: int, iters: int) ->
     times: dict[str, list[float]] = {k: [] for k in runs}
     for i in range(2 + iters):
         for name, (policy, batch, opt, _) in runs.items():
+            modeling_compvla.joint_attention = attention[name]
             start = time.perf_counter()
             loss, _ = policy.forward(batch)
             opt.zero_grad()
@@ -132,6 +141,7 @@ def measure_train_step(preset: str, device: str, batch_size: int, iters: int) ->
                 torch.cuda.synchronize()
             if i >= 2:
                 times[name].append(time.perf_counter() - start)
+    modeling_compvla.joint_attention = fused
     result = {"preset": preset, "device": device, "batch_size": batch_size, "iters": iters}
     for name, (_, _, _, n) in runs.items():
         p50 = percentile_ms(times[name], 50)

@@ -12,6 +12,7 @@ pytest.importorskip("lerobot")
 from lerobot.configs import NormalizationMode, PreTrainedConfig  # noqa: E402
 from lerobot.policies.common.flow_matching import euler_integrate  # noqa: E402
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors  # noqa: E402
+from transformers.models.gemma import modeling_gemma  # noqa: E402
 
 from services.policy.compvla import CompVLAConfig, CompVLAPolicy, build_tiny_tokenizer  # noqa: E402
 from services.policy.compvla.modeling_compvla import CompVLAFlowMatching  # noqa: E402
@@ -297,6 +298,32 @@ def test_cached_prefix_equals_joint_forward(policy):
     torch.testing.assert_close(v_a_cached, v_a, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(v_c_cached, v_c, atol=2e-5, rtol=1e-4)
     torch.testing.assert_close(v_c_again, v_c_cached, atol=0, rtol=0)
+
+
+def test_fused_joint_attention_equals_the_eager_form_in_value_and_gradient(monkeypatch):
+    """The training forward's fused attention against transformers' eager attention (the form the
+    cached inference runs), on a batch with padded language tokens: the same losses and the same
+    gradient in every parameter."""
+    from services.policy.compvla import modeling_compvla as mc
+
+    def grads():
+        p = tiny_policy(seed=3).train()
+        loss, _ = p.forward(tiny_batch(p.config))
+        loss.backward()
+        return loss.detach(), {n: w.grad.clone() for n, w in p.named_parameters() if w.grad is not None}
+
+    def eager(attn, query, key, value, mask_4d):
+        return modeling_gemma.eager_attention_forward(attn, query, key, value, mask_4d, attn.scaling)[0]
+
+    torch.manual_seed(11)
+    loss_fused, g_fused = grads()
+    monkeypatch.setattr(mc, "joint_attention", eager)
+    torch.manual_seed(11)
+    loss_eager, g_eager = grads()
+    torch.testing.assert_close(loss_fused, loss_eager, atol=1e-5, rtol=1e-5)
+    assert g_fused.keys() == g_eager.keys() and len(g_fused) > 20
+    for name in g_fused:
+        torch.testing.assert_close(g_fused[name], g_eager[name], atol=1e-5, rtol=1e-4, msg=name)
 
 
 def test_cached_sampling_equals_uncached_reference(policy):

@@ -237,6 +237,25 @@ def build_joint_attention_mask(
     return mask
 
 
+def joint_attention(attn, query: Tensor, key: Tensor, value: Tensor, mask_4d: Tensor) -> Tensor:
+    """softmax(q k^T * scaling + mask) v of the joint forward, (B, L, H, D): what
+    `modeling_gemma.eager_attention_forward` computes (the cached inference path keeps that one),
+    through torch's fused kernel. On the CPU the eager form materialises and softmaxes the
+    (B, H, L, L) scores in float32 and keeps them for the backward: a third of a small-preset
+    training step; the fused kernel does neither. The additive mask keeps padded rows finite (a
+    boolean mask would give them NaN)."""
+    out = F.scaled_dot_product_attention(
+        query,
+        key,
+        value,
+        attn_mask=mask_4d.to(query.dtype),
+        dropout_p=0.0,
+        scale=attn.scaling,
+        enable_gqa=attn.num_key_value_groups > 1,
+    )
+    return out.transpose(1, 2)
+
+
 def _joint_layer(layers, streams: list[Tensor], mask_4d: Tensor, position_ids: Tensor, rotary_emb) -> list[Tensor]:
     """One decoder layer over several token streams with one shared attention (pi0's
     `compute_layer_complete`, generalised to any number of streams and heads)."""
@@ -253,8 +272,7 @@ def _joint_layer(layers, streams: list[Tensor], mask_4d: Tensor, position_ids: T
     value = torch.cat(values, dim=2)
     cos, sin = rotary_emb(query.new_zeros(query.shape[0], query.shape[2], query.shape[-1]), position_ids)
     query, key = modeling_gemma.apply_rotary_pos_emb(query, key, cos, sin, unsqueeze_dim=1)
-    attn = layers[0].self_attn
-    att_out, _ = modeling_gemma.eager_attention_forward(attn, query, key, value, mask_4d, attn.scaling)
+    att_out = joint_attention(layers[0].self_attn, query, key, value, mask_4d)
     att_out = att_out.reshape(query.shape[0], query.shape[2], -1)
 
     outputs, start = [], 0
