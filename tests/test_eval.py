@@ -384,3 +384,27 @@ def test_an_interrupted_run_resumes_from_its_journal(tmp_path, capsys):
     assert (out / "profiles" / "scripted_erase_none_ep000.csv").is_file()  # its profile came back too
     rc, _, text = run_json(capsys, *args, "--episodes", "3", "--perturb")
     assert rc == 2 and "give another --out, or the same options to resume it" in text
+
+
+def test_cells_run_apart_join_into_one_table_by_their_journals(tmp_path, capsys):
+    """Cells run side by side into directories of their own; their journals concatenated make the
+    table's journal, from which --table takes every episode (nothing runs again)."""
+    common = ["--policy", "scripted", "--seed", "0", "--episodes", "1", "--max-seconds", "3"]
+    cells = ("none", "no_virtual", "position")
+    ran = {}
+    for ablation in cells:
+        rc, result, text = run_json(
+            capsys, "--task", "erase", "--ablation", ablation, *common, "--out", str(tmp_path / ablation)
+        )
+        assert rc == 0, text
+        ran[ablation] = result["metric_mean"]
+    table = tmp_path / "table"
+    table.mkdir()
+    (table / "episodes.jsonl").write_text("".join((tmp_path / a / "episodes.jsonl").read_text() for a in cells))
+    rc, result, text = run_json(capsys, "--table", "--task", "erase", *common, "--out", str(table))
+    assert rc == 0, text
+    assert text.count(": recorded in ") == 3 and " s sim in " not in text  # taken, not run
+    assert {r["ablation"]: r["metric_mean"] for r in result["table"]} == ran
+    runs = json.loads((table / "results.json").read_text())["runs"]
+    assert sorted(r["ablation"] for r in runs) == sorted(cells)
+    assert len((table / "episodes.jsonl").read_text().splitlines()) == 3  # nothing appended
