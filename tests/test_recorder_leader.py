@@ -221,11 +221,15 @@ def _leader_drives_follower(procs, franky_sims):
         if leader.poll() is not None:
             stalled += [line.strip() for line in leader_out.lines if "NetworkException" in line]
         if stalled:
-            for p in (leader, follower):
-                _stop(p)
-            for sim in sims:
-                sim.stop()
-            raise LoopStalled("; ".join(stalled)[:600])
+            stall("; ".join(stalled))
+
+    def stall(why: str) -> None:
+        """Stop this run's processes and sims; LoopStalled (the test retries once)."""
+        for p in (leader, follower):
+            _stop(p)
+        for sim in sims:
+            sim.stop()
+        raise LoopStalled(why[:600])
 
     with session_scope() as s:
         subs = [
@@ -249,11 +253,7 @@ def _leader_drives_follower(procs, franky_sims):
         started = wait_until(lambda: len(targets) > 10, 60)
         if not started and "no answer from the leader's loop process" in leader_out.text():
             # the leader's sim stalled before its first state (seen once on a loaded CI host)
-            for p in (leader, follower):
-                _stop(p)
-            for sim in sims:
-                sim.stop()
-            raise LoopStalled(f"the leader's loop never became ready: {leader_out.text(600)}")
+            stall(f"the leader's loop never became ready: {leader_out.text(600)}")
         assert started, f"no teleop target: {leader_out.text()}"
         t_first = targets[0][0]
         p_target0 = targets[0][1].pose[:3].copy()
