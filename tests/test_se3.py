@@ -208,3 +208,26 @@ def test_interpolation_follows_the_constant_twist_path(T0, xi, s):
 def test_batch_pose_conversion_matches_one_by_one(Ts):
     wire = np.stack([se3.matrix_to_pose(T) for T in Ts])
     assert np.allclose(se3.poses_to_matrices(wire), np.stack([se3.pose_to_matrix(p) for p in wire]), atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rotvec, vec3, vec6, vec6)
+def test_transform_wrench_is_the_adjoint_transpose_and_keeps_the_power(w, p, wrench, twist_b):
+    from shared.wrench import transform_wrench
+
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = se3.exp_so3(w), p
+    W_b = transform_wrench(wrench, T)
+    assert np.allclose(W_b, se3.adjoint(T).T @ wrench, atol=1e-9)
+    # The same power in both frames for the twist V_a = Ad_T V_b.
+    assert W_b @ twist_b == pytest.approx(wrench @ (se3.adjoint(T) @ twist_b), abs=1e-7)
+
+
+@settings(max_examples=40, deadline=None)
+@given(rotvec, vec3, st.floats(0.0, 5.0))
+def test_load_wrench_is_the_weight_and_its_moment_about_the_sensor(w, com, mass):
+    from shared.wrench import GRAVITY, load_wrench
+
+    R = se3.exp_so3(w)
+    force = R.T @ (-mass * GRAVITY)  # what the sensor holds up, in its frame
+    assert np.allclose(load_wrench(R, mass, com), np.concatenate([np.cross(com, force), force]), atol=1e-9)

@@ -1,5 +1,6 @@
 """The MuJoCo sim in process: torque interface, gravity compensation, F/T, safety stop, erase task."""
 
+import mujoco
 import numpy as np
 import pytest
 from sim_scripts import ScriptedArm
@@ -162,3 +163,17 @@ def test_cameras_draw_the_arms_collision_geometry_by_default():
     assert 0 < diff.mean() < 0.2, diff.mean()  # the arm's pixels, not the scene's
     with pytest.raises(ValueError, match="unknown camera_geoms 'wire'"):
         SimEnv("erase", options=SceneOptions(camera_geoms="wire"))
+
+
+def test_the_ft_calibration_is_the_sensor_to_tcp_transform_at_any_configuration(env):
+    env.reset("pivot", seed=2)
+    rng = np.random.default_rng(0)
+    r = env.robot
+    for _ in range(3):
+        env.data.qpos[r.ids.arm_qpos] += rng.uniform(-0.3, 0.3, 7)
+        mujoco.mj_forward(env.model, env.data)
+        *_, T_s_tcp = r.ft_raw()
+        T_w_s = np.eye(4)
+        T_w_s[:3, :3] = env.data.site_xmat[r.ids.ft_site].reshape(3, 3)
+        T_w_s[:3, 3] = env.data.site_xpos[r.ids.ft_site]
+        assert np.allclose(T_w_s @ T_s_tcp, r.tcp_pose(), atol=1e-12)

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
+from .numba_cache import entry
 from .numba_cache import jit as _jit
 
 # Below this angle the closed forms lose precision and Taylor series take over (as in shared.se3).
@@ -137,6 +139,19 @@ def compose(A, B, C):
             C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] + (A[i, 3] if j == 3 else 0.0)
     C[3, 0] = C[3, 1] = C[3, 2] = 0.0
     C[3, 3] = 1.0
+
+
+_IN2 = numba.types.Array(numba.float64, 2, "A", readonly=True)
+_IN1 = numba.types.Array(numba.float64, 1, "A", readonly=True)
+_OUT2 = numba.types.Array(numba.float64, 2, "C")
+
+
+@entry(numba.void(_IN2, _IN1, numba.float64, _OUT2, _OUT2))
+def interpolate_pose(T0, xi, s, E, out):
+    """out = T0 Exp(s xi) (`se3.interpolate_pose` with xi = Log(T0^-1 T1) given), E scratch 4x4:
+    the teleop follower's hold, its Log taken once per target, sampled every tick."""
+    exp_se3(xi, s, E)
+    compose(T0, E, out)
 
 
 @_jit

@@ -24,7 +24,11 @@ import numpy as np
 from shared import se3
 from shared.messages import TeleopTarget
 
+from . import se3_compiled
 from .scheduler import Reference
+
+_ZERO6 = np.zeros(6)
+_ZERO6.flags.writeable = False  # shared by every hold's Reference (its arrays are never modified)
 
 
 def _vec(*v: float) -> np.ndarray:
@@ -54,6 +58,7 @@ class TeleopFollower:
         self._gripper = 0.08
         self._t_ns = 0  # arrival of the newest target
         self._interval_ns = 0.0
+        self._scratch = np.empty((4, 4))
         self.seq = -1
         self.obs_stamp_ns = -1
         self.reason = "no teleop target"
@@ -66,9 +71,10 @@ class TeleopFollower:
         T = se3.pose_to_matrix(target.pose)
         ref = self.sample(now_ns)
         base = ref.pose if ref is not None else (current.pose if current is not None else None)
+        travel, jump_m = np.zeros(6), 0.0  # from where the hold starts (base) to the target
         if base is not None:
-            xi = se3.log_se3(se3.inverse(base) @ T)
-            jump_m, jump_rad = float(np.linalg.norm(base[:3, 3] - T[:3, 3])), float(np.linalg.norm(xi[:3]))
+            travel = se3.log_se3(se3.inverse(base) @ T)
+            jump_m, jump_rad = float(np.linalg.norm(base[:3, 3] - T[:3, 3])), float(np.linalg.norm(travel[:3]))
             if jump_m > self.gains.max_jump_m or jump_rad > self.gains.max_jump_rad:
                 self.reason = (
                     f"teleop target {jump_m * 100:.1f} cm / {math.degrees(jump_rad):.0f} deg away from the "
@@ -85,11 +91,12 @@ class TeleopFollower:
             arrival, self._from = 0.0, T
         # Never faster than the speed limits, however far the target leapt.
         g = self.gains
-        travel = se3.log_se3(se3.inverse(self._from) @ T)
-        limit_s = max(
-            np.linalg.norm(self._from[:3, 3] - T[:3, 3]) / g.max_speed, np.linalg.norm(travel[:3]) / g.max_rot_speed
-        )
+        limit_s = max(jump_m / g.max_speed, float(np.linalg.norm(travel[:3])) / g.max_rot_speed)
         self._interval_ns = max(arrival, limit_s * 1e9)
+        # The hold's path and velocity, fixed until the next target: each tick then costs one Exp.
+        self._travel = travel
+        self._twist = travel / (self._interval_ns * 1e-9) if self._interval_ns > 0 else np.zeros(6)
+        self._speed = (float(np.linalg.norm(self._twist[3:])), float(np.linalg.norm(self._twist[:3])))
         self._to, self._t_ns = T, now_ns
         self._gripper = float(target.gripper)
         self.seq, self.obs_stamp_ns, self.source, self.reason = target.seq, target.stamp_ns, target.source, ""
@@ -104,10 +111,12 @@ class TeleopFollower:
             return None
         k = self.gains.stiffness
         if self._interval_ns > 0 and t_ns - self._t_ns < self._interval_ns:
+            # The geodesic from the previous target to the newest (se3.interpolate_pose, its Log
+            # taken once at the offer), at the constant body twist that traces it.
             s = (t_ns - self._t_ns) / self._interval_ns
-            pose = se3.interpolate_pose(self._from, self._to, s)
-            twist = se3.body_twist_between(self._from, self._to, self._interval_ns * 1e-9)
+            pose = np.empty((4, 4))
+            se3_compiled.interpolate_pose(self._from, self._travel, s, self._scratch, pose)
+            twist, speed = self._twist, self._speed
         else:
-            pose, twist = self._to, np.zeros(6)
-        speed = (float(np.linalg.norm(twist[3:])), float(np.linalg.norm(twist[:3])))
-        return Reference(pose, twist, k, np.zeros(6), self._gripper, self.seq, 0.0, 1.0, speed)
+            pose, twist, speed = self._to, _ZERO6, (0.0, 0.0)
+        return Reference(pose, twist, k, _ZERO6, self._gripper, self.seq, 0.0, 1.0, speed)

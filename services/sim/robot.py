@@ -9,6 +9,7 @@ frame as the wrench the robot exerts on its environment, rotation first (torque,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import mujoco
@@ -46,7 +47,14 @@ class RobotInterface:
         hand = self.ids.hand_body
         # Bodies below the sensor: the hand and everything attached to it (fingers, tool).
         self._load_bodies = np.array([b for b in range(model.nbody) if self._is_below(b, hand)], dtype=int)
+        self._load_masses = model.body_mass[self._load_bodies].copy()
+        self._load_mass = float(self._load_masses.sum())
+        # Sensor and TCP are sites of the hand: the TCP in the sensor frame is the model's constant.
+        self._T_s_tcp = se3.inverse(_site_in_body(model, self.ids.ft_site)) @ _site_in_body(model, self.ids.tcp_site)
+        self._T_s_tcp.flags.writeable = False
+        self._joint_torque_limits = np.asarray(safety.joint_torque, dtype=float)
         self._joint_limits = np.array(TORQUE_LIMITS)
+        self._neg_joint_limits = -self._joint_limits
 
     def _is_below(self, body: int, ancestor: int) -> bool:
         while body > 0:
@@ -64,12 +72,13 @@ class RobotInterface:
             if reason not in self.log.faults:
                 self.log.faults.append(reason)
         else:
-            clipped = np.clip(torque, -self._joint_limits, self._joint_limits)
-            if np.any(clipped != torque):
+            # np.clip's dispatch costs more than the two ufuncs on a 7-vector at 1 kHz.
+            clipped = np.minimum(np.maximum(torque, self._neg_joint_limits), self._joint_limits)
+            if (clipped != torque).any():
                 self.log.clipped += 1
             self.tau = clipped
-        if gripper is not None and np.isfinite(gripper):
-            self.gripper_width = float(np.clip(gripper, 0.0, GRIPPER_MAX_WIDTH))
+        if gripper is not None and math.isfinite(gripper):
+            self.gripper_width = min(max(float(gripper), 0.0), GRIPPER_MAX_WIDTH)
         self.apply()
 
     def apply(self) -> None:
@@ -94,7 +103,7 @@ class RobotInterface:
     def ft_raw(self) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
         """The wrist sensor's raw reading (torque, force; sensor frame, load included), the load's
         mass and centre of mass (sensor frame), and the TCP pose in the sensor frame."""
-        m, d, ids = self.model, self.data, self.ids
+        d, ids = self.data, self.ids
         reading = np.concatenate(
             [
                 d.sensordata[ids.ft_torque_adr : ids.ft_torque_adr + 3],
@@ -103,11 +112,10 @@ class RobotInterface:
         )
         R_s = d.site_xmat[ids.ft_site].reshape(3, 3)
         p_s = d.site_xpos[ids.ft_site]
-        # The load below the sensor: hand, fingers, a mounted tool.
-        masses = m.body_mass[self._load_bodies]
-        total = float(masses.sum())
-        com_w = (d.xipos[self._load_bodies] * masses[:, None]).sum(axis=0) / total
-        return reading, total, R_s.T @ (com_w - p_s), se3.inverse(_pose(R_s, p_s)) @ self.tcp_pose()
+        # The load below the sensor: hand, fingers, a mounted tool (the fingers move, so its
+        # centre of mass is read every call; the masses are the model's).
+        com_w = self._load_masses @ d.xipos[self._load_bodies] / self._load_mass
+        return reading, self._load_mass, R_s.T @ (com_w - p_s), self._T_s_tcp
 
     def wrench_tcp(self) -> np.ndarray:
         """Compensated wrench the robot exerts on the environment, at the TCP, in the TCP frame."""
@@ -134,14 +142,15 @@ class RobotInterface:
             return self.reflex
         if self.data.nefc == 0:  # no contact and no limit active: nothing external acts on the arm
             return None
-        w = self.wrench_tcp()
-        if np.linalg.norm(w[3:]) > self.safety.tcp_force:
-            self.reflex = f"tcp force {np.linalg.norm(w[3:]):.1f} N > {self.safety.tcp_force:g} N"
-        elif np.linalg.norm(w[:3]) > self.safety.tcp_torque:
-            self.reflex = f"tcp torque {np.linalg.norm(w[:3]):.1f} Nm > {self.safety.tcp_torque:g} Nm"
+        tx, ty, tz, fx, fy, fz = self.wrench_tcp().tolist()
+        force, torque = math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
+        if force > self.safety.tcp_force:
+            self.reflex = f"tcp force {force:.1f} N > {self.safety.tcp_force:g} N"
+        elif torque > self.safety.tcp_torque:
+            self.reflex = f"tcp torque {torque:.1f} Nm > {self.safety.tcp_torque:g} Nm"
         else:
-            ext = np.abs(self.external_joint_torque())
-            over = np.nonzero(ext > np.asarray(self.safety.joint_torque))[0]
+            ext = np.abs(self.data.qfrc_constraint[self.ids.arm_dof])
+            over = np.flatnonzero(ext > self._joint_torque_limits)
             if len(over):
                 j = int(over[0])
                 self.reflex = f"joint {j + 1} external torque {ext[j]:.1f} Nm > {self.safety.joint_torque[j]:g} Nm"
@@ -170,8 +179,9 @@ class RobotInterface:
         return q
 
 
-def _pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+def _site_in_body(model: mujoco.MjModel, site: int) -> np.ndarray:
+    """A site's pose in its body's frame (the model's constant)."""
     T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
+    T[:3, :3] = se3.quat_to_rot(model.site_quat[site])
+    T[:3, 3] = model.site_pos[site]
     return T
