@@ -98,6 +98,11 @@ def percentile(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if len(a) else 0.0
 
 
+def percentiles(a: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """`percentile` at several q in one pass (one sort of the window, not one each)."""
+    return [float(v) for v in np.percentile(a, qs)] if len(a) else [0.0] * len(qs)
+
+
 class TickLoop:
     """Read, run the law, write, once per tick; paced by `clock`, timed over a window of ticks."""
 
@@ -209,12 +214,14 @@ class TickLoop:
         tick = self._tick_ns[:n].copy() / 1e3
         periods = self._period_ns[:n].copy() / 1e3
         periods = periods[periods > 0]  # the first tick has no period
+        tick_p50, tick_p99 = percentiles(tick, (50, 99))
+        period_p50, period_p99 = percentiles(periods, (50, 99))
         return LoopStats(
             ticks=self.ticks,
-            tick_p50_us=percentile(tick, 50),
-            tick_p99_us=percentile(tick, 99),
-            period_p50_us=percentile(periods, 50),
-            period_p99_us=percentile(periods, 99),
+            tick_p50_us=tick_p50,
+            tick_p99_us=tick_p99,
+            period_p50_us=period_p50,
+            period_p99_us=period_p99,
             jitter_us=float(periods.std()) if len(periods) else 0.0,
             deadline_misses=self.deadline_misses,
             chunks_accepted=self.chunks_accepted,

@@ -177,3 +177,49 @@ def test_the_ft_calibration_is_the_sensor_to_tcp_transform_at_any_configuration(
         T_w_s[:3, :3] = env.data.site_xmat[r.ids.ft_site].reshape(3, 3)
         T_w_s[:3, 3] = env.data.site_xpos[r.ids.ft_site]
         assert np.allclose(T_w_s @ T_s_tcp, r.tcp_pose(), atol=1e-12)
+
+
+def test_the_cameras_draw_what_mujocos_renderer_draws_across_resets_with_one_gl_context():
+    """The renderer outlives a reset (one GL context; the meshes uploaded again only when they
+    change): frame for frame the same images as a fresh mujoco.Renderer of each new scene."""
+    from services.sim.model import CAMERA_GEOMS, SceneOptions
+
+    env = SimEnv("erase", 0, options=SceneOptions(width=64, height=48))
+    option = mujoco.MjvOption()
+    option.geomgroup[:] = 0
+    for group in CAMERA_GEOMS["collision"]:
+        option.geomgroup[group] = 1
+    for task, seed in (("erase", 0), ("pivot", 3), ("cup_dispense", 1), ("erase", 5)):
+        env.reset(task, seed)
+        for _ in range(20):
+            env.step()
+        with mujoco.Renderer(env.model, 48, 64) as reference:
+            for camera in ("front", "side", "wrist"):
+                reference.update_scene(env.data, camera=camera, scene_option=option)
+                assert np.array_equal(env.render(camera).data, reference.render()), (task, seed, camera)
+    assert env._renderer.contexts_made == 1  # the tasks add primitives only: one upload of the meshes
+    env.close()
+
+
+def test_the_reflex_bound_on_the_tcp_wrench_holds_while_pressing_and_gripping(env):
+    """The reflex computes the compensated wrench only where a bound from the raw reading says it
+    could trip: that bound must hold, pressing on the board, shoved about, opening the hand."""
+    env.reset("erase", seed=3)
+    arm, task, r = ScriptedArm(env), env.task, env.robot
+    T0 = r.tcp_pose()
+    R, p = T0[:3, :3], T0[:3, 3].copy()
+    z = task.board_top + 0.01
+    arm.move(p, [p[0], p[1], z + 0.005], R, 0.5)
+    rng = np.random.default_rng(1)
+    margin = []
+    for i in range(1500):
+        push = DOWN * 40.0 * min(1.0, (i + 1) / 500) + rng.normal(0, 5.0, 3)  # with a shove sideways
+        env.step(arm.torque([p[0], p[1], r.tcp_pose()[2, 3]], R, push), gripper=0.04 + 0.04 * np.sin(i / 100))
+        w = r.wrench_tcp()
+        f_bound, t_bound = r.tcp_wrench_bounds()
+        margin.append((f_bound - np.linalg.norm(w[3:]), t_bound - np.linalg.norm(w[:3])))
+        if env.status().state != "running":
+            break
+    margin = np.array(margin)
+    assert margin.min() >= -1e-9, margin.min(axis=0)
+    assert task.contact_force > 20.0  # it pressed

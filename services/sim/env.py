@@ -12,6 +12,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import CAMERA_GEOMS, CAMERAS, READY_Q, SceneOptions, fr3_spec
+from services.sim.render import CameraRenderer
 from services.sim.robot import RobotInterface, SafetyThresholds
 from services.sim.tasks import TASKS, Task, task_class
 from services.sim.tasks.base import PERCEPTION_POS_M, PERCEPTION_ROT_DEG
@@ -47,7 +48,7 @@ class SimEnv:
         self.safety = safety or SafetyThresholds()
         self.camera_hz = camera_hz
         self.cameras = tuple(cameras)
-        self._renderer: mujoco.Renderer | None = None
+        self._renderer: CameraRenderer | None = None
         self.task_id = ""
         self.reset(task, seed, perturb=perturb)
 
@@ -85,10 +86,7 @@ class SimEnv:
         self.robot.command(np.zeros(7), width)
         self.task.attach(self.model, self.data)
         mujoco.mj_forward(self.model, self.data)
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-        self.steps = 0
+        self.steps = 0  # the renderer stays: it rebinds to the new model at its next frame
         self._next_frame_step = 0
         self._wall_start = time.time_ns()
         return self.state()
@@ -206,13 +204,10 @@ class SimEnv:
         if camera not in CAMERAS:
             raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.options.height, self.options.width)
-            self._render_option = mujoco.MjvOption()
-            self._render_option.geomgroup[:] = 0
-            for group in CAMERA_GEOMS[self.options.camera_geoms]:
-                self._render_option.geomgroup[group] = 1
-        self._renderer.update_scene(self.data, camera=camera, scene_option=self._render_option)
-        img = self._renderer.render()
+            self._renderer = CameraRenderer(
+                self.options.width, self.options.height, CAMERA_GEOMS[self.options.camera_geoms]
+            )
+        img = self._renderer.render(self.model, self.data, camera)
         return CameraFrame(stamp_ns=self.stamp_ns, name=camera, width=img.shape[1], height=img.shape[0], data=img)
 
     def frames_due(self) -> list[CameraFrame]:

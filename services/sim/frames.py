@@ -46,10 +46,10 @@ class FrameRenderer:
                 if data is None:
                     continue
                 if view is None or view.model is not self.env.model:
-                    if view is not None:
-                        view.close()
-                    view = copy.copy(self.env)  # shares the model; its own renderer, made in this thread
-                    view._renderer = None
+                    # Shares the model; the renderer is this thread's, kept across resets.
+                    renderer = view._renderer if view is not None else None
+                    view = copy.copy(self.env)
+                    view._renderer = renderer
                 if data.qpos.shape[0] != view.model.nq:
                     continue  # a snapshot of the scene before a reset
                 view.data = data

@@ -17,7 +17,7 @@ import numpy as np
 
 from services.sim.model import GRIPPER_MAX_WIDTH, TORQUE_LIMITS, Ids
 from shared import se3
-from shared.wrench import contact_wrench_from_reading, transform_wrench
+from shared.wrench import GRAVITY, contact_wrench_from_reading, transform_wrench
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,10 @@ class RobotInterface:
         # Sensor and TCP are sites of the hand: the TCP in the sensor frame is the model's constant.
         self._T_s_tcp = se3.inverse(_site_in_body(model, self.ids.ft_site)) @ _site_in_body(model, self.ids.tcp_site)
         self._T_s_tcp.flags.writeable = False
+        # For the reflex's cheap bound (tcp_wrench_bounds).
+        self._load_weight = self._load_mass * float(np.linalg.norm(GRAVITY))
+        self._tcp_offset = float(np.linalg.norm(self._T_s_tcp[:3, 3]))
+        self._com_radius: float | None = None
         self._joint_torque_limits = np.asarray(safety.joint_torque, dtype=float)
         self._joint_limits = np.array(TORQUE_LIMITS)
         self._neg_joint_limits = -self._joint_limits
@@ -142,8 +146,11 @@ class RobotInterface:
             return self.reflex
         if self.data.nefc == 0:  # no contact and no limit active: nothing external acts on the arm
             return None
-        tx, ty, tz, fx, fy, fz = self.wrench_tcp().tolist()
-        force, torque = math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
+        force = torque = 0.0
+        f_bound, t_bound = self.tcp_wrench_bounds()
+        if f_bound > self.safety.tcp_force or t_bound > self.safety.tcp_torque:  # else it cannot trip
+            tx, ty, tz, fx, fy, fz = self.wrench_tcp().tolist()
+            force, torque = math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
         if force > self.safety.tcp_force:
             self.reflex = f"tcp force {force:.1f} N > {self.safety.tcp_force:g} N"
         elif torque > self.safety.tcp_torque:
@@ -155,6 +162,23 @@ class RobotInterface:
                 j = int(over[0])
                 self.reflex = f"joint {j + 1} external torque {ext[j]:.1f} Nm > {self.safety.joint_torque[j]:g} Nm"
         return self.reflex
+
+    def tcp_wrench_bounds(self) -> tuple[float, float]:
+        """Bounds on the compensated TCP force and torque from the raw reading alone (two norms;
+        the wrench itself costs some twenty numpy calls, every tick of the reflex check):
+        |f_tcp| <= |f_s| + m g and |tau_tcp| <= |tau_s| + r m g + |p| (|f_s| + m g), for a load of
+        weight m g whose centre of mass lies within r of the sensor, and the TCP at p from it."""
+        d, ids = self.data, self.ids
+        if self._com_radius is None:
+            # Each load body's centre of mass keeps its distance from the sensor, but for the
+            # fingers, which slide by less than the hand's opening.
+            p_s = d.site_xpos[ids.ft_site]
+            self._com_radius = float(np.linalg.norm(d.xipos[self._load_bodies] - p_s, axis=1).max()) + GRIPPER_MAX_WIDTH
+        tx, ty, tz = d.sensordata[ids.ft_torque_adr : ids.ft_torque_adr + 3].tolist()
+        fx, fy, fz = d.sensordata[ids.ft_force_adr : ids.ft_force_adr + 3].tolist()
+        f_bound = math.sqrt(fx * fx + fy * fy + fz * fz) + self._load_weight
+        t_bound = math.sqrt(tx * tx + ty * ty + tz * tz) + self._com_radius * self._load_weight
+        return f_bound, t_bound + self._tcp_offset * f_bound
 
     # --- reset helpers ----------------------------------------------------------------
     def solve_ik(self, target: np.ndarray, seed: np.ndarray, iters: int = 200) -> np.ndarray:

@@ -83,3 +83,24 @@ class Task(ABC):
         if self.outcome.state == "running":
             self.outcome.state = "succeeded" if succeeded else "failed"
             self.outcome.reason = reason
+
+
+def contact_normal_force(
+    model: mujoco.MjModel, data: mujoco.MjData, geom: int, other: int | None, buf: np.ndarray
+) -> float:
+    """Total normal force of the contacts between `geom` and `other` (any geom when None), in
+    contact order; `buf` a (6,) scratch. The contacts are matched as one array, not one Python
+    object each: a task reads this every physics step."""
+    if data.ncon == 0:
+        return 0.0
+    g = data.contact.geom
+    hit = (
+        (g == geom).any(axis=1)
+        if other is None
+        else ((g[:, 0] == geom) & (g[:, 1] == other)) | ((g[:, 1] == geom) & (g[:, 0] == other))
+    )
+    total = 0.0
+    for i in np.flatnonzero(hit).tolist():
+        mujoco.mj_contactForce(model, data, i, buf)
+        total += buf[0]
+    return total

@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT
-from services.sim.tasks.base import TCP_DOWN, Task
+from services.sim.tasks.base import TCP_DOWN, Task, contact_normal_force
 
 HOUSING_HALF = (0.05, 0.05, 0.05)  # m: the dispenser body, a 10 cm cube on the table
 BUTTON_RADIUS = 0.02  # m
@@ -165,17 +165,11 @@ class CupDispenseTask(Task):
 
     def button_force(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
         """Total normal force of the contacts on the button (only the robot can touch it)."""
-        total = 0.0
-        for i in range(data.ncon):
-            con = data.contact[i]
-            if con.geom1 == self.button_geom or con.geom2 == self.button_geom:
-                mujoco.mj_contactForce(model, data, i, self._force)
-                total += self._force[0]
-        return total
+        return contact_normal_force(model, data, self.button_geom, None, self._force)
 
     def step(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self.depth = float(data.qpos[self.button_qpos])
-        self.contact_force = self.button_force(model, data) if data.ncon else 0.0
+        self.contact_force = self.button_force(model, data)
         self.max_depth = max(self.max_depth, self.depth)
         self.max_force = max(self.max_force, self.contact_force)
         if self.contact_force > self.force_max:

@@ -24,7 +24,7 @@ import mujoco
 import numpy as np
 
 from services.sim.model import TABLE_HEIGHT, TCP_OFFSET
-from services.sim.tasks.base import TCP_DOWN, Task
+from services.sim.tasks.base import TCP_DOWN, Task, contact_normal_force
 from shared import se3
 from shared.fr3 import ERASER_FACE_BELOW_TCP_M
 
@@ -190,16 +190,10 @@ class EraseTask(Task):
         self._force = np.zeros(6)
 
     def normal_force(self, model: mujoco.MjModel, data: mujoco.MjData) -> float:
-        total = 0.0
-        for i in range(data.ncon):
-            con = data.contact[i]
-            if {con.geom1, con.geom2} == {self.board_geom, self.eraser_geom}:
-                mujoco.mj_contactForce(model, data, i, self._force)
-                total += self._force[0]
-        return total
+        return contact_normal_force(model, data, self.board_geom, self.eraser_geom, self._force)
 
     def step(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        self.contact_force = self.normal_force(model, data) if data.ncon else 0.0
+        self.contact_force = self.normal_force(model, data)
         if self.force_min <= self.contact_force <= self.force_max:
             R = data.xmat[self.eraser_body].reshape(3, 3)
             p = data.xpos[self.eraser_body]
