@@ -160,6 +160,26 @@ def peek_type(payload: bytes | bytearray | memoryview) -> str | None:
     return env.get("type") if isinstance(env.get("type"), str) else None
 
 
+def envelope_header(
+    payload: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BYTES
+) -> tuple[str, int | None]:
+    """(type name, data.stamp_ns or None) of a payload, what a recorder files it under, without
+    decoding its arrays (a quarter of the cost of `decode_envelope`). Raises CodecError on what
+    is no envelope; "unknown" for a type that is not a string."""
+    if len(payload) > max_bytes:
+        raise CodecError(f"payload of {len(payload)} bytes exceeds the limit of {max_bytes}")
+    try:
+        env = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False, max_ext_len=0)
+    except Exception as exc:  # garbage: many msgpack error types, all "malformed"
+        raise CodecError(f"malformed payload: {type(exc).__name__}: {exc}") from None
+    if not isinstance(env, dict):
+        raise CodecError("not a message envelope")
+    type_name = env.get("type") if isinstance(env.get("type"), str) else "unknown"
+    data = env.get("data")
+    stamp = data.get("stamp_ns") if isinstance(data, dict) else None
+    return type_name, stamp if isinstance(stamp, int) and not isinstance(stamp, bool) else None
+
+
 def decode_envelope(payload: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BYTES) -> dict:
     """The raw envelope (arrays decoded, no model validation): for tools that show anything."""
     if len(payload) > max_bytes:

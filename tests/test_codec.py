@@ -269,3 +269,24 @@ def test_scene_objects_name_their_count_and_look_up_by_name():
     assert np.allclose(sc.pose("cube")[:3, 3], [0.5, 0.1, 0.02])
     with pytest.raises(KeyError, match="objects: cube"):
         sc.pose("target")
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: type(m).__name__)
+def test_the_envelope_header_is_the_type_and_stamp_of_the_full_decode(msg):
+    from shared.codec import decode_envelope, envelope_header
+
+    payload = encode(msg)
+    env = decode_envelope(payload)
+    assert envelope_header(payload) == (env["type"], env["data"].get("stamp_ns"))
+
+
+@settings(max_examples=200)
+@given(st.binary(max_size=256))
+def test_the_envelope_header_of_garbage_raises_only_codec_error(payload):
+    from shared.codec import envelope_header
+
+    try:
+        type_name, stamp = envelope_header(payload)
+    except CodecError:
+        return
+    assert isinstance(type_name, str) and (stamp is None or isinstance(stamp, int))

@@ -27,7 +27,7 @@ from mcap.exceptions import McapError
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from shared.codec import CodecError, decode, decode_envelope
+from shared.codec import CodecError, decode, envelope_header
 from shared.keys import Keys
 from shared.messages import TaskCommand, TaskStatus
 
@@ -89,9 +89,7 @@ class EpisodeWriter:
 
     def write(self, key: str, payload: bytes, log_time_ns: int) -> None:
         try:
-            env = decode_envelope(payload)
-            type_name = env.get("type") if isinstance(env.get("type"), str) else "unknown"
-            stamp = env.get("data", {}).get("stamp_ns") if isinstance(env.get("data"), dict) else None
+            type_name, stamp = envelope_header(payload)
         except CodecError:
             type_name, stamp = "unknown", None
         channel = self._channels.get(key)
