@@ -79,8 +79,8 @@ def with_z(T: np.ndarray, z: float) -> np.ndarray:
 def turn(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
     """R0 turned the fraction s in [0, 1] of the way to R1, along the geodesic: a turn in place
     (the rotation part of `se3.interpolate_pose`, whose screw path would also move the TCP)."""
-    zero = np.zeros(3)
-    return se3.interpolate_pose(pose(R0, zero), pose(R1, zero), s)[:3, :3]
+    R0 = np.asarray(R0, dtype=float)
+    return R0 @ se3.exp_so3(float(s) * se3.log_so3(R0.T @ R1))
 
 
 def scene_object(
