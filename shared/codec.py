@@ -151,15 +151,6 @@ def decode(
         raise CodecError(f"{type_name}: invalid: {type(exc).__name__}: {exc}") from None
 
 
-def peek_type(payload: bytes | bytearray | memoryview) -> str | None:
-    """The message type name of a payload, or None if it is not a valid envelope (cheap check)."""
-    try:
-        env = decode_envelope(payload)
-    except CodecError:
-        return None
-    return env.get("type") if isinstance(env.get("type"), str) else None
-
-
 def envelope_header(
     payload: bytes | bytearray | memoryview, max_bytes: int = DEFAULT_MAX_BYTES
 ) -> tuple[str, int | None]:

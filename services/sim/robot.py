@@ -50,6 +50,8 @@ class RobotInterface:
         self._load_masses = model.body_mass[self._load_bodies].copy()
         self._load_mass = float(self._load_masses.sum())
         # Sensor and TCP are sites of the hand: the TCP in the sensor frame is the model's constant.
+        if model.site_bodyid[self.ids.ft_site] != model.site_bodyid[self.ids.tcp_site]:
+            raise ValueError("the F/T sensor and the TCP must be sites of one body (the hand)")
         self._T_s_tcp = se3.inverse(_site_in_body(model, self.ids.ft_site)) @ _site_in_body(model, self.ids.tcp_site)
         self._T_s_tcp.flags.writeable = False
         # For the reflex's cheap bound (tcp_wrench_bounds).
