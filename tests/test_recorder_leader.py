@@ -186,17 +186,23 @@ def _stop(p: subprocess.Popen) -> None:
             p.wait()
 
 
+STALL_RETRIES = 2  # a fresh-clone CI run on a 2-core host once stalled twice in a row (0.8 and 2.2 s)
+
+
 def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
-    """One retry, on fresh sims, where a loop ended on libfranka's network timeout, the
-    follower's loop stopped reporting or the leader's loop never became ready: libfranka ends a
-    motion when no robot state arrives for 1 s, and a franky-sim that shares a loaded 2-core host
-    with three other real-time processes can stall that long (or, seen twice, for good, with a
-    loop blocked on it). Any other end, or a second stall, fails the test."""
-    try:
-        _leader_drives_follower(procs, franky_sims)
-    except LoopStalled as first:
-        print(f"\nfirst run: {first}; once more on fresh sims")
-        _leader_drives_follower(procs, franky_sims)
+    """Up to STALL_RETRIES retries, on fresh sims, where a loop ended on libfranka's network
+    timeout, the follower's loop stopped reporting or the leader's loop never became ready:
+    libfranka ends a motion when no robot state arrives for 1 s, and a franky-sim that shares a
+    loaded 2-core host with three other real-time processes can stall that long (or, seen twice,
+    for good, with a loop blocked on it). Any other end, or a stall on every try, fails the test."""
+    for attempt in range(STALL_RETRIES + 1):
+        try:
+            _leader_drives_follower(procs, franky_sims)
+            return
+        except LoopStalled as stalled:
+            if attempt == STALL_RETRIES:
+                raise
+            print(f"\nrun {attempt + 1}: {stalled}; once more on fresh sims")
 
 
 def _leader_drives_follower(procs, franky_sims):
