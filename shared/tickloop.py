@@ -93,13 +93,9 @@ TIMING_FIELDS = (
 )
 
 
-def percentile(a: np.ndarray, q: float) -> float:
-    """np.percentile that reads 0 for an empty window (the first ticks)."""
-    return float(np.percentile(a, q)) if len(a) else 0.0
-
-
 def percentiles(a: np.ndarray, qs: tuple[float, ...]) -> list[float]:
-    """`percentile` at several q in one pass (one sort of the window, not one each)."""
+    """np.percentile at each q in one pass (one sort of the window), 0 for an empty window (the
+    first ticks)."""
     return [float(v) for v in np.percentile(a, qs)] if len(a) else [0.0] * len(qs)
 
 
