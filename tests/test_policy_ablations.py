@@ -127,6 +127,30 @@ def test_fixed_k_keeps_d_and_fixed_k_force_keeps_the_force():
     )
 
 
+def test_fixed_k_with_d_kept_is_at_least_as_stiff_as_every_label_in_every_direction():
+    """Why Table 3's `fixed_k` fails by pressing too hard and never by losing contact: the labels
+    keep k_max off the contact axis and k_low <= k_max on it, and the fixed K is k_max everywhere,
+    so K_fixed - K_label is positive semidefinite. With d kept, the fixed spring pushes at least
+    as hard at every pose error, and k_max / k_low times harder along d."""
+    from services.recorder.labels import compliance_labels
+    from shared.compliance import stiffness_and_damping
+
+    rng = np.random.default_rng(7)
+    directions = rng.normal(size=(200, 6))
+    magnitudes = rng.uniform(0.0, 40.0, size=(200, 1)) * [[0.15] * 3 + [1.0] * 3]  # Nm, N: below f_min to the clip
+    k, d = compliance_labels(directions / np.linalg.norm(directions, axis=1, keepdims=True) * magnitudes)
+    K_fixed = np.diag(ablations.FIXED_K)
+    ratios = []
+    for ki, di in zip(k, d):
+        K_label, _ = stiffness_and_damping(ki, di)
+        assert np.linalg.eigvalsh(K_fixed - K_label).min() > -1e-9
+        push_label, push_fixed = K_label[3:, 3:] @ di[3:], K_fixed[3:, 3:] @ di[3:]
+        assert np.linalg.norm(push_fixed) >= np.linalg.norm(push_label) - 1e-9
+        ratios.append(np.linalg.norm(push_fixed) / max(np.linalg.norm(push_label), 1e-12))
+    # Above the rule's f_max (15 N) the contact axis is at k_min = 200 N/m: 2.5x the push.
+    assert max(ratios) == pytest.approx(ablations.FIXED_K[3] / 200.0)
+
+
 def test_position_stiffness_is_the_stiffest_the_safety_layer_passes():
     limits = SafetyLimits()
     np.testing.assert_array_equal(ablations.POSITION_K, limits.k_max)

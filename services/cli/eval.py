@@ -35,7 +35,7 @@ ablation, and felt no contact most of that time); timeout; other.
 `--table` runs every task for every policy given (the paper's Table 1, success rate; erase
 reports the erased fraction) and its two ablations (Table 2: erase with the CompVLA outputs,
 without the virtual displacement, as stiff position control; Table 3: pivot with variable
-vs fixed K). A policy that has no plan for a task (the scripted operator) shows n/a there.
+vs fixed K, under both readings: d kept, and the force kept). A policy that has no plan for a task (the scripted operator) shows n/a there.
 
 With `--out DIR`: results.json (every run and episode), profiles/*.csv (10 Hz, one per
 episode) and plots/*.png (success per method and task; force, stiffness and displacement of
@@ -80,7 +80,7 @@ CONTACT_N = 1.0  # N
 KEPT_CONTACT = 0.5
 CONTACT_RICH = ("erase", "pivot", "cup_dispense")
 ERASE_ABLATIONS = ("none", "no_virtual", "position")
-PIVOT_ABLATIONS = ("none", "fixed_k")
+PIVOT_ABLATIONS = ("none", "fixed_k", "fixed_k_force")  # Table 3 under both readings of Fixed K
 ABLATION_TITLES = {
     "none": "predicted k, d (none)",
     "no_virtual": "w/o virtual (no_virtual)",
@@ -556,7 +556,7 @@ def format_tables(runs: dict[tuple[str, str, str], RunResult], policies: list[st
         parts.append(
             _table(
                 "Table 3: pivot, variable vs fixed stiffness (success rate)",
-                ["method"] + ["variable K (none)", ABLATION_TITLES["fixed_k"]],
+                ["method", "variable K (none)"] + [ABLATION_TITLES[a] for a in PIVOT_ABLATIONS if a != "none"],
                 rows,
             )
         )

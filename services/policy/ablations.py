@@ -18,6 +18,10 @@ the compliance channels (stiffness, displacement) replaced (the motion is never 
   along d is k_fixed |d|, so the pressing force scales by k_fixed / k_predicted on the contact
   axis (an erase label of 8 N at k = 350 N/m presses 11.4 N at 500 N/m). The other reading,
   which keeps the predicted force and fixes only the stiffness, is ``fixed_k_force``.
+  The labels (App. B) keep k_max off the contact axis and k_low <= k_max along it, so this K is
+  at least as stiff as every label in every direction: with d kept it presses at least as hard
+  at any pose error and cannot lose a contact the predicted k keeps; it fails by pressing too
+  hard.
 - ``fixed_k_force``: k fixed as in ``fixed_k`` and d rescaled per space so that the spring
   along d keeps the predicted k_1 |d| (d' = d k_1 / k_fixed_1): the same pressing force, the
   stiffness of the fixed gains against any disturbance.
