@@ -4,8 +4,8 @@ Exactly the product path: `compvla up` (the controller with the MuJoCo FR3 in it
 policy service, the gateway) and then `compvla run "erase the whiteboard" --task erase`
 through the gateway's REST API, followed to its outcome; then the stack is stopped. The policy
 is the erase task's scripted policy (services/policy/plans.py): the shipped learned checkpoints
-erase fewer than 90% of the letters (docs/performance.md; `compvla up --policy compvla:DIR` runs
-them on this path). From the observed TCP pose and the scene's board it lowers the eraser onto the board, presses
+succeed on fewer than 90% of the demo's scenes (docs/performance.md; `compvla up --policy
+compvla:DIR` runs them on this path). From the observed TCP pose and the scene's board it lowers the eraser onto the board, presses
 with a virtual displacement along the soft TCP z axis and wipes the letters.
 """
 
