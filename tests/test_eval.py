@@ -157,11 +157,13 @@ def test_table_runs_the_grid_and_both_ablations(capsys):
     captured = capsys.readouterr()
     assert rc == 0, captured.out + captured.err
     out = captured.out
-    for title in ("Table 1", "Table 2: erase", "Table 3: pivot", "position control (position)", "fixed K (fixed_k)", "(fixed_k_force)"):
+    titles = ("Table 1", "Table 2: erase", "Table 3: pivot", "position control (position)", "fixed K (fixed_k)")
+    for title in (*titles, "(fixed_k_force)"):
         assert title in out, out
     table = json.loads(out.strip().splitlines()[-1])["table"]
     cells = {(c["task"], c["ablation"]): c for c in table}
-    assert set(cells) >= {("erase", "none"), ("erase", "no_virtual"), ("erase", "position"), ("pivot", "fixed_k"), ("pivot", "fixed_k_force")}
+    ablated = {("erase", "no_virtual"), ("erase", "position"), ("pivot", "fixed_k"), ("pivot", "fixed_k_force")}
+    assert set(cells) >= {("erase", "none"), *ablated}
     assert all(set(c) == FIGURES for c in table)
     assert cells[("erase", "none")]["metric_mean"] == 1.0
     assert cells[("erase", "position")]["metric_mean"] < 1.0  # the script's plan with no press erases nothing

@@ -141,7 +141,7 @@ def test_fixed_k_with_d_kept_is_at_least_as_stiff_as_every_label_in_every_direct
     k, d = compliance_labels(directions / np.linalg.norm(directions, axis=1, keepdims=True) * magnitudes)
     K_fixed = np.diag(ablations.FIXED_K)
     ratios = []
-    for ki, di in zip(k, d):
+    for ki, di in zip(k, d, strict=True):
         K_label, _ = stiffness_and_damping(ki, di)
         assert np.linalg.eigvalsh(K_fixed - K_label).min() > -1e-9
         push_label, push_fixed = K_label[3:, 3:] @ di[3:], K_fixed[3:, 3:] @ di[3:]

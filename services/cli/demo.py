@@ -5,8 +5,9 @@ policy service, the gateway) and then `compvla run "erase the whiteboard" --task
 through the gateway's REST API, followed to its outcome; then the stack is stopped. The policy
 is the erase task's scripted policy (services/policy/plans.py): the shipped learned checkpoints
 succeed on fewer than 90% of the demo's scenes (docs/performance.md; `compvla up --policy
-compvla:DIR` runs them on this path). From the observed TCP pose and the scene's board it lowers the eraser onto the board, presses
-with a virtual displacement along the soft TCP z axis and wipes the letters.
+compvla:DIR` runs them on this path). From the observed TCP pose and the scene's board it
+lowers the eraser onto the board, presses with a virtual displacement along the soft TCP z axis
+and wipes the letters.
 """
 
 from __future__ import annotations

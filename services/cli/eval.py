@@ -35,7 +35,8 @@ ablation, and felt no contact most of that time); timeout; other.
 `--table` runs every task for every policy given (the paper's Table 1, success rate; erase
 reports the erased fraction) and its two ablations (Table 2: erase with the CompVLA outputs,
 without the virtual displacement, as stiff position control; Table 3: pivot with variable
-vs fixed K, under both readings: d kept, and the force kept). A policy that has no plan for a task (the scripted operator) shows n/a there.
+vs fixed K, under both readings: d kept, and the force kept). A policy that has no plan for a
+task (the scripted operator) shows n/a there.
 
 With `--out DIR`: results.json (every run and episode), profiles/*.csv (10 Hz, one per
 episode) and plots/*.png (success per method and task; force, stiffness and displacement of
