@@ -28,7 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from shared import chunks
+from shared import chunks, se3
 from shared.messages import MAX_HORIZON, MotionChunk, RobotState, SceneObjects, TaskStatus
 
 # --- the planned chunk ------------------------------------------------------------------------
@@ -114,6 +114,55 @@ def to_motion_chunk(
         stiffness=plan.stiffness,
         displacement=plan.displacement,
     )
+
+
+# --- where a learned chunk starts -------------------------------------------------------------
+
+# How far the reference carried on from the previous chunk may lie from the measured TCP before a
+# chunk starts from the measured pose instead (a blocked arm, a hold, a new episode).
+ANCHOR_MAX_M = 0.05  # m
+ANCHOR_MAX_RAD = 0.35  # rad
+
+
+class ReferenceAnchor:
+    """Where a learned policy's twists are integrated from: the reference its previous chunk
+    commands at the new observation's stamp, not the measured TCP pose.
+
+    Why: the controller pulls the TCP to the virtual target X_ref Exp(d) (paper, Sec. 4), so
+    in free space the measured pose settles a displacement d away from the reference. A chunk
+    integrated from the measured pose starts the reference there, and the next chunk's d moves
+    it again: an unopposed d turns into a drift of up to |d| a chunk (a learned policy's small
+    free-space d of a few mm climbed 0.5-2.2 cm/s; docs/performance.md). Carrying the reference
+    on keeps d a displacement from the reference, as the labels define it. The measured pose
+    is the start when there is no previous chunk of this episode covering the stamp, or when
+    the carried reference lies more than ANCHOR_MAX_M / ANCHOR_MAX_RAD from the measured pose.
+    """
+
+    def __init__(self) -> None:
+        self._prev: tuple[int, np.ndarray, np.ndarray, float] | None = None  # stamp, start, twists, dt
+
+    def reset(self) -> None:
+        self._prev = None
+
+    def start(self, stamp_ns: int, measured: np.ndarray) -> np.ndarray:
+        """The start pose (4, 4) for a chunk planned at `stamp_ns` with the TCP at `measured`."""
+        if self._prev is None:
+            return measured
+        stamp0, start, twists, dt = self._prev
+        tau = (stamp_ns - stamp0) * 1e-9
+        if not 0.0 <= tau <= len(twists) * dt:
+            return measured
+        k = min(int(tau / dt), len(twists) - 1)
+        knot = se3.integrate_body_twists(start, twists[:k], dt)[-1] if k else start
+        carried = knot @ se3.exp_se3(twists[k] * (tau - k * dt))
+        err = se3.inverse(measured) @ carried
+        if np.linalg.norm(err[:3, 3]) > ANCHOR_MAX_M or np.linalg.norm(se3.log_so3(err[:3, :3])) > ANCHOR_MAX_RAD:
+            return measured
+        return carried
+
+    def planned(self, stamp_ns: int, plan: PlannedChunk) -> None:
+        """Remember the chunk planned at `stamp_ns`: the next one starts on its reference."""
+        self._prev = (stamp_ns, np.array(plan.start), np.array(plan.twists), float(plan.dt))
 
 
 # --- what a backend sees and offers ---------------------------------------------------------

@@ -20,6 +20,7 @@ from shared.episode import (
     Observation,
     PlannedChunk,
     PolicyBackend,
+    ReferenceAnchor,
     to_motion_chunk,
 )
 from shared.keys import Keys
@@ -260,3 +261,67 @@ def test_an_acknowledgement_may_overtake_its_start_and_only_a_sim_resets():
     assert "b1" not in acks and "c1" in acks  # the newest `keep`
     acks.forget("c1")
     assert not EpisodeStart.begin("c1", acks).acknowledged
+
+
+def _tcp_down() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # TCP z pointing down
+    T[:3, 3] = [0.5, 0.0, 0.3]
+    return T
+
+
+def _plan(start: np.ndarray, twist) -> PlannedChunk:
+    return PlannedChunk(
+        start=start,
+        twists=np.tile(np.asarray(twist, float), (T, 1)),
+        dt=0.1,
+        gripper=np.zeros(T),
+        stiffness=np.full((T, 6), 500.0),
+        displacement=np.zeros((T, 6)),
+    )
+
+
+def test_reference_anchor_carries_the_previous_chunks_reference_on():
+    down = _tcp_down()
+    anchor = ReferenceAnchor()
+    assert anchor.start(0, down) is down  # nothing planned yet: the measured pose
+    plan = _plan(down, [0.0, 0.0, 0.2, 0.0, 0.0, 0.02])  # 2 cm/s along TCP z, turning 0.2 rad/s
+    anchor.planned(1_000_000_000, plan)
+    poses = se3.integrate_body_twists(down, plan.twists, plan.dt)
+    np.testing.assert_allclose(anchor.start(1_200_000_000, down), poses[1], atol=1e-12)  # on a knot
+    half = poses[2] @ se3.exp_se3(plan.twists[3] * 0.05)  # between knots: the screw the twist traces
+    np.testing.assert_allclose(anchor.start(1_350_000_000, down), half, atol=1e-12)
+    assert anchor.start(900_000_000, down) is down  # before the chunk
+    assert anchor.start(1_000_000_000 + int(T * 0.1e9) + 1, down) is down  # past its end
+    anchor.reset()
+    assert anchor.start(1_200_000_000, down) is down
+
+
+def test_reference_anchor_falls_back_to_the_measured_pose_far_from_the_reference():
+    from shared.episode import ANCHOR_MAX_M
+
+    down = _tcp_down()
+    anchor = ReferenceAnchor()
+    anchor.planned(0, _plan(down, np.zeros(6)))
+    blocked = down.copy()
+    blocked[2, 3] += ANCHOR_MAX_M + 0.005  # the arm held 5.5 cm off its reference
+    assert anchor.start(100_000_000, blocked) is blocked
+    near = down.copy()
+    near[2, 3] += ANCHOR_MAX_M - 0.005
+    np.testing.assert_allclose(anchor.start(100_000_000, near), down, atol=1e-12)
+
+
+def test_a_free_space_displacement_drifts_from_the_measured_pose_and_not_from_the_carried_reference():
+    """Why the anchor exists: in free space the TCP settles at X_ref Exp(d). Chunks integrated from
+    the measured pose walk the reference by d each chunk; carried on, the reference stays."""
+    d = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -0.005])  # 5 mm along -TCP z (up), no twist
+    down = _tcp_down()
+    for carried in (False, True):
+        anchor, tcp = ReferenceAnchor(), down
+        for i in range(10):  # one second of chunks
+            start = anchor.start(i * 100_000_000, tcp) if carried else tcp
+            plan = _plan(start, np.zeros(6))
+            anchor.planned(i * 100_000_000, plan)
+            tcp = start @ se3.exp_se3(d)  # settled on the virtual target
+        rise = tcp[2, 3] - down[2, 3]
+        assert rise == pytest.approx(0.005 if carried else 0.05, abs=1e-9), carried

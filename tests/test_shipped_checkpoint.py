@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from shared import se3
+
 pytest.importorskip("torch")
 pytest.importorskip("lerobot")
 
@@ -79,3 +81,25 @@ def test_the_multitask_checkpoint_plans_by_its_instruction():
     a, b = plans["erase"], plans["pivot"]
     moved = np.abs(a.twists - b.twists).max()
     assert moved > 1e-3 or np.abs(a.stiffness - b.stiffness).max() > 1.0, moved
+
+
+def test_a_learned_chunk_starts_on_the_previous_chunks_reference():
+    """The second chunk of an episode is integrated from the reference the first commands at the
+    second observation (shared.episode.ReferenceAnchor), not from the measured TCP pose; a new
+    episode starts from the measured pose again."""
+    import torch
+
+    from services.policy.model_backend import load_model_backend
+
+    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / "compvla-small"), "cpu")
+    obs = observe(backend, "cup_dispense")
+    backend.start_episode("cup_dispense", obs.instruction)
+    torch.manual_seed(0)
+    first = backend.infer(obs)
+    np.testing.assert_allclose(first.start[:3, 3], obs.state.tcp_pose[:3], atol=1e-12)
+    later = dataclasses.replace(obs, state=obs.state.model_copy(update={"stamp_ns": obs.state.stamp_ns + 200_000_000}))
+    second = backend.infer(later)  # 0.2 s on, the TCP measured where it was
+    carried = se3.integrate_body_twists(first.start, first.twists, first.dt)[1]  # the first chunk's reference at 0.2 s
+    np.testing.assert_allclose(second.start, carried, atol=1e-9)
+    backend.start_episode("cup_dispense", obs.instruction)
+    np.testing.assert_allclose(backend.infer(later).start[:3, 3], obs.state.tcp_pose[:3], atol=1e-12)

@@ -28,7 +28,7 @@ import torch
 
 from shared import dataset as ds
 from shared import se3
-from shared.episode import BackendBase, Observation, PlannedChunk
+from shared.episode import BackendBase, Observation, PlannedChunk, ReferenceAnchor
 
 log = logging.getLogger("compvla.policy")
 
@@ -105,10 +105,12 @@ class CompVLABackend(BackendBase):
         shapes = [config.input_features[ds.image_key(c)].shape for c in self.cameras]
         self.camera_size = (int(shapes[0][2]), int(shapes[0][1])) if shapes else None
         self.name = self.kind
+        self.anchor = ReferenceAnchor()  # each chunk starts on the previous one's reference
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
     def start_episode(self, task: str, instruction: str, selected=None) -> None:
         self.policy.reset()
+        self.anchor.reset()
 
     def policy_name(self) -> str:
         return self._variant
@@ -138,14 +140,16 @@ class CompVLABackend(BackendBase):
     @torch.inference_mode()
     def infer(self, obs: Observation) -> PlannedChunk:
         out = self._run(obs.images, _state(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
-        return PlannedChunk(
-            start=se3.pose_to_matrix(obs.state.tcp_pose),
+        plan = PlannedChunk(
+            start=self.anchor.start(obs.state.stamp_ns, se3.pose_to_matrix(obs.state.tcp_pose)),
             twists=out["twists"][0],
             dt=self.config.chunk_dt,
             gripper=out["gripper"][0],
             stiffness=out["stiffness"][0],
             displacement=out["displacement"][0],
         )
+        self.anchor.planned(obs.state.stamp_ns, plan)
+        return plan
 
 
 class Pi0Backend(CompVLABackend):
