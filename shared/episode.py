@@ -28,7 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from shared import chunks, se3
+from shared import chunks, limits, se3
 from shared.messages import MAX_HORIZON, MotionChunk, RobotState, SceneObjects, TaskStatus
 
 # --- the planned chunk ------------------------------------------------------------------------
@@ -122,31 +122,47 @@ def to_motion_chunk(
 # chunk starts from the measured pose instead (a blocked arm, a hold, a new episode).
 ANCHOR_MAX_M = 0.05  # m
 ANCHOR_MAX_RAD = 0.35  # rad
+# From this contact force on, a chunk starts from the measured pose: in contact the labels'
+# reference is the measured TCP pose and d is what presses (the labels' f_min, App. B).
+CONTACT_N = limits.LABEL_RULE_P[2]  # N
+
+
+ANCHOR_MODES = ("measured", "carried", "contact")
 
 
 class ReferenceAnchor:
-    """Where a learned policy's twists are integrated from: the reference its previous chunk
-    commands at the new observation's stamp, not the measured TCP pose.
+    """Where a learned policy's twists are integrated from, by `mode`: `measured`, the measured
+    TCP pose (the paper, App. A: "integrated from the current TCP pose"; the default); `carried`,
+    the reference its previous chunk commands at the new observation's stamp; `contact`, carried
+    in free space and measured in contact.
 
-    Why: the controller pulls the TCP to the virtual target X_ref Exp(d) (paper, Sec. 4), so
+
+    Why carry: the controller pulls the TCP to the virtual target X_ref Exp(d) (paper, Sec. 4), so
     in free space the measured pose settles a displacement d away from the reference. A chunk
     integrated from the measured pose starts the reference there, and the next chunk's d moves
     it again: an unopposed d turns into a drift of up to |d| a chunk (a learned policy's small
     free-space d of a few mm climbed 0.5-2.2 cm/s; docs/performance.md). Carrying the reference
-    on keeps d a displacement from the reference, as the labels define it. The measured pose
-    is the start when there is no previous chunk of this episode covering the stamp, or when
-    the carried reference lies more than ANCHOR_MAX_M / ANCHOR_MAX_RAD from the measured pose.
+    on keeps d a displacement from the reference, as the labels define it; but a reference
+    carried on into a rigid surface presses on top of d (measured in docs/performance.md).
+    `contact` starts from the measured pose from CONTACT_N on, where the labels' reference is
+    the measured pose. Carried modes start from the measured pose too when there is no previous
+    chunk of this episode covering the stamp, or when the carried reference lies more than
+    ANCHOR_MAX_M / ANCHOR_MAX_RAD from the measured pose.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, mode: str = "measured") -> None:
+        if mode not in ANCHOR_MODES:
+            raise ValueError(f"unknown anchor {mode!r}; valid anchors: {', '.join(ANCHOR_MODES)}")
+        self.mode = mode
         self._prev: tuple[int, np.ndarray, np.ndarray, float] | None = None  # stamp, start, twists, dt
 
     def reset(self) -> None:
         self._prev = None
 
-    def start(self, stamp_ns: int, measured: np.ndarray) -> np.ndarray:
-        """The start pose (4, 4) for a chunk planned at `stamp_ns` with the TCP at `measured`."""
-        if self._prev is None:
+    def start(self, stamp_ns: int, measured: np.ndarray, force_n: float = 0.0) -> np.ndarray:
+        """The start pose (4, 4) for a chunk planned at `stamp_ns` with the TCP at `measured`,
+        feeling a contact force of `force_n` N."""
+        if self.mode == "measured" or self._prev is None or (self.mode == "contact" and force_n >= CONTACT_N):
             return measured
         stamp0, start, twists, dt = self._prev
         tau = (stamp_ns - stamp0) * 1e-9

@@ -283,7 +283,7 @@ def _plan(start: np.ndarray, twist) -> PlannedChunk:
 
 def test_reference_anchor_carries_the_previous_chunks_reference_on():
     down = _tcp_down()
-    anchor = ReferenceAnchor()
+    anchor = ReferenceAnchor("carried")
     assert anchor.start(0, down) is down  # nothing planned yet: the measured pose
     plan = _plan(down, [0.0, 0.0, 0.2, 0.0, 0.0, 0.02])  # 2 cm/s along TCP z, turning 0.2 rad/s
     anchor.planned(1_000_000_000, plan)
@@ -301,7 +301,7 @@ def test_reference_anchor_falls_back_to_the_measured_pose_far_from_the_reference
     from shared.episode import ANCHOR_MAX_M
 
     down = _tcp_down()
-    anchor = ReferenceAnchor()
+    anchor = ReferenceAnchor("carried")
     anchor.planned(0, _plan(down, np.zeros(6)))
     blocked = down.copy()
     blocked[2, 3] += ANCHOR_MAX_M + 0.005  # the arm held 5.5 cm off its reference
@@ -317,7 +317,7 @@ def test_a_free_space_displacement_drifts_from_the_measured_pose_and_not_from_th
     d = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -0.005])  # 5 mm along -TCP z (up), no twist
     down = _tcp_down()
     for carried in (False, True):
-        anchor, tcp = ReferenceAnchor(), down
+        anchor, tcp = ReferenceAnchor("carried"), down
         for i in range(10):  # one second of chunks
             start = anchor.start(i * 100_000_000, tcp) if carried else tcp
             plan = _plan(start, np.zeros(6))
@@ -325,3 +325,22 @@ def test_a_free_space_displacement_drifts_from_the_measured_pose_and_not_from_th
             tcp = start @ se3.exp_se3(d)  # settled on the virtual target
         rise = tcp[2, 3] - down[2, 3]
         assert rise == pytest.approx(0.005 if carried else 0.05, abs=1e-9), carried
+
+
+def test_reference_anchor_modes():
+    from shared.episode import CONTACT_N
+
+    down = _tcp_down()
+    plan = _plan(down, [0.0, 0.0, 0.0, 0.0, 0.0, 0.02])
+    carried_pose = se3.integrate_body_twists(down, plan.twists, plan.dt)[0]
+    for mode, free, touching in (
+        ("measured", down, down),
+        ("carried", carried_pose, carried_pose),
+        ("contact", carried_pose, down),
+    ):
+        anchor = ReferenceAnchor(mode)
+        anchor.planned(0, plan)
+        np.testing.assert_allclose(anchor.start(100_000_000, down, force_n=0.0), free, atol=1e-12)
+        np.testing.assert_allclose(anchor.start(100_000_000, down, force_n=CONTACT_N), touching, atol=1e-12)
+    with pytest.raises(ValueError, match="unknown anchor 'ref'; valid anchors: measured, carried, contact"):
+        ReferenceAnchor("ref")

@@ -16,7 +16,6 @@ from fixtures.processes import block_imports_prelude
 
 from shared import se3
 from shared.codec import decode
-from shared.episode import PlannedChunk, ReferenceAnchor
 from shared.messages import (
     CameraFrame,
     MotionChunk,
@@ -77,18 +76,6 @@ class Observations:
         self.thread.join(2)
         for pub in (self.state_pub, self.scene_pub, *self.cam_pubs.values()):
             pub.close()
-
-
-def planned_of(c: MotionChunk) -> PlannedChunk:
-    """The plan a received chunk was made from (its start pose and twists)."""
-    return PlannedChunk(
-        start=se3.pose_to_matrix(c.start_pose),
-        twists=c.twists,
-        dt=c.dt,
-        gripper=c.gripper,
-        stiffness=c.stiffness,
-        displacement=c.displacement,
-    )
 
 
 def health(session, keys, service="policy") -> ServiceHealth | None:
@@ -174,14 +161,10 @@ def test_compvla_service_observations_in_chunks_out(procs, tiny_checkpoint):
             # 2. Complete, fresh observations: valid chunks stamped with a published state.
             obs.cameras = list(CAMERAS)
             assert wait_until(lambda: len(chunks) >= 3, timeout=30), [s.reason for s in statuses[-3:]]
-            anchor = ReferenceAnchor()
             for c in chunks[:3]:
                 assert c.obs_stamp_ns in obs.states, "obs_stamp_ns must be the stamp of a published RobotState"
                 state = obs.states[c.obs_stamp_ns]
-                # the first from the observed TCP pose, each later one on the previous chunk's reference
-                expected = anchor.start(c.obs_stamp_ns, se3.pose_to_matrix(state.tcp_pose))
-                np.testing.assert_allclose(se3.pose_to_matrix(c.start_pose), expected, atol=1e-9)
-                anchor.planned(c.obs_stamp_ns, planned_of(c))
+                np.testing.assert_allclose(c.start_pose, state.tcp_pose, atol=1e-12)
                 assert (c.T, c.dt, c.task_id, c.policy) == (25, 0.1, "ep1", f"compvla:{path.name}")
                 assert c.stamp_ns >= c.obs_stamp_ns
                 poses = se3.integrate_body_twists(se3.pose_to_matrix(c.start_pose), c.twists, c.dt)
@@ -263,13 +246,10 @@ def test_pi0_baseline_service_chunks_are_motion_executed_stiff(procs, tiny_pi0_c
             assert wait_until(lambda: len(chunks) >= 2, timeout=120), (
                 service.stderr.read() if service.poll() is not None else "no chunks"
             )
-            anchor = ReferenceAnchor()
             for c in chunks[:2]:
                 assert c.policy == f"pi0:{path.name}" and c.T == 25 and c.dt == 0.1
                 assert c.obs_stamp_ns in obs.states
-                expected = anchor.start(c.obs_stamp_ns, se3.pose_to_matrix(obs.states[c.obs_stamp_ns].tcp_pose))
-                np.testing.assert_allclose(se3.pose_to_matrix(c.start_pose), expected, atol=1e-9)
-                anchor.planned(c.obs_stamp_ns, planned_of(c))
+                np.testing.assert_allclose(c.start_pose, obs.states[c.obs_stamp_ns].tcp_pose, atol=1e-12)
                 np.testing.assert_array_equal(c.stiffness, np.tile(POSITION_K, (25, 1)))
                 np.testing.assert_array_equal(c.displacement, np.zeros((25, 6)))
                 poses = se3.integrate_body_twists(se3.pose_to_matrix(c.start_pose), c.twists, c.dt)

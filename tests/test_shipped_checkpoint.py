@@ -83,15 +83,15 @@ def test_the_multitask_checkpoint_plans_by_its_instruction():
     assert moved > 1e-3 or np.abs(a.stiffness - b.stiffness).max() > 1.0, moved
 
 
-def test_a_learned_chunk_starts_on_the_previous_chunks_reference():
-    """The second chunk of an episode is integrated from the reference the first commands at the
-    second observation (shared.episode.ReferenceAnchor), not from the measured TCP pose; a new
-    episode starts from the measured pose again."""
+def test_a_learned_chunk_starts_on_the_previous_chunks_reference_when_carried():
+    """`--anchor carried`: the second chunk of an episode is integrated from the reference the
+    first commands at the second observation (shared.episode.ReferenceAnchor), not from the
+    measured TCP pose; a new episode starts from the measured pose again."""
     import torch
 
     from services.policy.model_backend import load_model_backend
 
-    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / "compvla-small"), "cpu")
+    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / "compvla-small"), "cpu", anchor="carried")
     obs = observe(backend, "cup_dispense")
     backend.start_episode("cup_dispense", obs.instruction)
     torch.manual_seed(0)

@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.episode import PolicyBackend
+from shared.episode import ANCHOR_MODES, PolicyBackend
 from shared.messages import CHUNK_DT_S
 
 # A new chunk every chunk step, as `compvla-policy serve`, counted in the loop's 1 kHz ticks.
@@ -210,13 +210,13 @@ def _num(x: float) -> float | None:
 # --- policies ---------------------------------------------------------------------------------
 
 
-def load_policy(spec: str, device: str | None = None) -> PolicyBackend:
+def load_policy(spec: str, device: str | None = None, anchor: str = "measured") -> PolicyBackend:
     """The policy backend of `spec` (services/policy/serve.py `load_backend`, the one spec parser),
     or an EvalError saying what is wrong with it."""
     from services.policy.serve import load_backend
 
     try:
-        return load_backend(spec, device)
+        return load_backend(spec, device, anchor)
     except ImportError as exc:
         raise EvalError(f"policy {spec} needs the policy stack (pip install 'compvla[policy]'): {exc}") from exc
     except ValueError as exc:
@@ -711,6 +711,13 @@ def add_arguments(ev) -> None:
     ev.add_argument("--seed", type=int, default=0, metavar="S", help="episode i runs scene seed S + i (default 0)")
     ev.add_argument("--ablation", choices=ABLATIONS, default="none", help="serve-time ablation (paper Sec. 5.3)")
     ev.add_argument(
+        "--anchor",
+        choices=ANCHOR_MODES,
+        default="measured",
+        help="where a learned model's chunks start: the measured TCP pose (the paper's, default), the "
+        "previous chunk's reference carried on, or carried in free space and measured in contact",
+    )
+    ev.add_argument(
         "--perturb",
         action="store_true",
         help="displace every episode's scene within its task's declared uncertainty (Task.uncertain: "
@@ -767,10 +774,12 @@ def run_eval(args, out=None, progress=None) -> int:
         journal = None
         if args.out:
             settings = {"perturb": bool(getattr(args, "perturb", False)), "max_seconds": args.max_seconds}
+            if getattr(args, "anchor", "measured") != "measured":  # journals of the default stay as they were
+                settings["anchor"] = args.anchor
             journal = EpisodeJournal(Path(args.out), settings, progress=progress)
         runners = {}
         for spec in policies:
-            backend = load_policy(spec, args.device)
+            backend = load_policy(spec, args.device, getattr(args, "anchor", "measured"))
             backend.warmup()
             if not args.table:
                 reason = backend.check_task(args.task)

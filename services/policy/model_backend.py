@@ -63,7 +63,7 @@ class CompVLABackend(BackendBase):
     kind = "compvla"
     variant = "compvla"  # CompVLAConfig.variant of the checkpoints this spec serves
 
-    def __init__(self, path: str, device: str | None = None) -> None:
+    def __init__(self, path: str, device: str | None = None, anchor: str = "measured") -> None:
         from lerobot.configs import FeatureType, PreTrainedConfig
         from lerobot.policies.factory import make_pre_post_processors
 
@@ -105,7 +105,7 @@ class CompVLABackend(BackendBase):
         shapes = [config.input_features[ds.image_key(c)].shape for c in self.cameras]
         self.camera_size = (int(shapes[0][2]), int(shapes[0][1])) if shapes else None
         self.name = self.kind
-        self.anchor = ReferenceAnchor()  # each chunk starts on the previous one's reference
+        self.anchor = ReferenceAnchor(anchor)  # where each chunk's twists are integrated from
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
     def start_episode(self, task: str, instruction: str, selected=None) -> None:
@@ -141,7 +141,11 @@ class CompVLABackend(BackendBase):
     def infer(self, obs: Observation) -> PlannedChunk:
         out = self._run(obs.images, _state(obs.state.tcp_pose, obs.state.gripper_width), obs.instruction)
         plan = PlannedChunk(
-            start=self.anchor.start(obs.state.stamp_ns, se3.pose_to_matrix(obs.state.tcp_pose)),
+            start=self.anchor.start(
+                obs.state.stamp_ns,
+                se3.pose_to_matrix(obs.state.tcp_pose),
+                float(np.linalg.norm(obs.state.wrench_tcp[3:])),
+            ),
             twists=out["twists"][0],
             dt=self.config.chunk_dt,
             gripper=out["gripper"][0],
@@ -161,8 +165,8 @@ class Pi0Backend(CompVLABackend):
     predicts_compliance = False
 
 
-def load_model_backend(kind: str, path: str, device: str | None = None):
+def load_model_backend(kind: str, path: str, device: str | None = None, anchor: str = "measured"):
     backends = {"compvla": CompVLABackend, "pi0": Pi0Backend}
     if kind not in backends:
         raise ValueError(f"unknown model spec {kind!r}: use compvla:CHECKPOINT_DIR or pi0:CHECKPOINT_DIR")
-    return backends[kind](path, device)
+    return backends[kind](path, device, anchor)

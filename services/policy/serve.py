@@ -101,9 +101,10 @@ def parse_spec(spec: str) -> tuple[str, str]:
     return kind, path
 
 
-def load_backend(spec: str, device: str | None = None) -> PolicyBackend:
+def load_backend(spec: str, device: str | None = None, anchor: str = "measured") -> PolicyBackend:
     """`scripted`, `replay:DATASET`, `compvla:DIR` or `pi0:DIR` (the pi0 baseline, model_backend.py);
-    a ValueError for a bad spec or directory, an ImportError for a model spec without torch."""
+    a ValueError for a bad spec or directory, an ImportError for a model spec without torch.
+    `anchor`: where a model's chunks start (shared.episode.ReferenceAnchor)."""
     kind, path = parse_spec(spec)
     if kind == "scripted":
         from .scripted import ScriptedBackend
@@ -115,7 +116,7 @@ def load_backend(spec: str, device: str | None = None) -> PolicyBackend:
         return ReplayBackend(path)
     from .model_backend import load_model_backend
 
-    return load_model_backend(kind, path, device)
+    return load_model_backend(kind, path, device, anchor)
 
 
 # --- the newest observations -----------------------------------------------------------------
