@@ -241,7 +241,9 @@ def test_lerobot_train_finds_the_compvla_plugin(dataset, tmp_path, discovery):
 def infer_erase(backend, images):
     """One chunk from `backend` for the erase instruction seen in `images`, the TCP pointing down:
     25 finite twists."""
-    state = SimpleNamespace(tcp_pose=np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0]), gripper_width=0.04)
+    state = SimpleNamespace(
+        stamp_ns=0, tcp_pose=np.array([0.45, 0.0, 0.25, 0.0, 1.0, 0.0, 0.0]), wrench_tcp=np.zeros(6), gripper_width=0.04
+    )
     chunk = backend.infer(SimpleNamespace(images=images, instruction="erase the whiteboard", state=state))
     assert chunk.twists.shape == (25, 6) and np.isfinite(chunk.twists).all()
     return chunk
