@@ -122,11 +122,9 @@ def to_motion_chunk(
 # chunk starts from the measured pose instead (a blocked arm, a hold, a new episode).
 ANCHOR_MAX_M = 0.05  # m
 ANCHOR_MAX_RAD = 0.35  # rad
-# From this contact force on, a chunk starts from the measured pose: in contact the labels'
-# reference is the measured TCP pose and d is what presses (the labels' f_min, App. B).
-CONTACT_N = limits.LABEL_RULE_P[2]  # N
-
-
+# From this contact force on, `contact` starts a chunk from the measured pose: in contact the
+# labels' reference is the measured TCP pose and d is what presses (the labels' f_min, App. B).
+ANCHOR_CONTACT_N = limits.LABEL_RULE_P[2]  # N
 ANCHOR_MODES = ("measured", "carried", "contact")
 
 
@@ -136,7 +134,6 @@ class ReferenceAnchor:
     the reference its previous chunk commands at the new observation's stamp; `contact`, carried
     in free space and measured in contact.
 
-
     Why carry: the controller pulls the TCP to the virtual target X_ref Exp(d) (paper, Sec. 4), so
     in free space the measured pose settles a displacement d away from the reference. A chunk
     integrated from the measured pose starts the reference there, and the next chunk's d moves
@@ -144,7 +141,7 @@ class ReferenceAnchor:
     free-space d of a few mm climbed 0.5-2.2 cm/s; docs/performance.md). Carrying the reference
     on keeps d a displacement from the reference, as the labels define it; but a reference
     carried on into a rigid surface presses on top of d (measured in docs/performance.md).
-    `contact` starts from the measured pose from CONTACT_N on, where the labels' reference is
+    `contact` starts from the measured pose from ANCHOR_CONTACT_N on, where the labels' reference is
     the measured pose. Carried modes start from the measured pose too when there is no previous
     chunk of this episode covering the stamp, or when the carried reference lies more than
     ANCHOR_MAX_M / ANCHOR_MAX_RAD from the measured pose.
@@ -162,7 +159,7 @@ class ReferenceAnchor:
     def start(self, stamp_ns: int, measured: np.ndarray, force_n: float = 0.0) -> np.ndarray:
         """The start pose (4, 4) for a chunk planned at `stamp_ns` with the TCP at `measured`,
         feeling a contact force of `force_n` N."""
-        if self.mode == "measured" or self._prev is None or (self.mode == "contact" and force_n >= CONTACT_N):
+        if self.mode == "measured" or self._prev is None or (self.mode == "contact" and force_n >= ANCHOR_CONTACT_N):
             return measured
         stamp0, start, twists, dt = self._prev
         tau = (stamp_ns - stamp0) * 1e-9
@@ -178,6 +175,8 @@ class ReferenceAnchor:
 
     def planned(self, stamp_ns: int, plan: PlannedChunk) -> None:
         """Remember the chunk planned at `stamp_ns`: the next one starts on its reference."""
+        if self.mode == "measured":  # never read back
+            return
         self._prev = (stamp_ns, np.array(plan.start), np.array(plan.twists), float(plan.dt))
 
 

@@ -328,7 +328,7 @@ def test_a_free_space_displacement_drifts_from_the_measured_pose_and_not_from_th
 
 
 def test_reference_anchor_modes():
-    from shared.episode import CONTACT_N
+    from shared.episode import ANCHOR_CONTACT_N
 
     down = _tcp_down()
     plan = _plan(down, [0.0, 0.0, 0.0, 0.0, 0.0, 0.02])
@@ -341,6 +341,6 @@ def test_reference_anchor_modes():
         anchor = ReferenceAnchor(mode)
         anchor.planned(0, plan)
         np.testing.assert_allclose(anchor.start(100_000_000, down, force_n=0.0), free, atol=1e-12)
-        np.testing.assert_allclose(anchor.start(100_000_000, down, force_n=CONTACT_N), touching, atol=1e-12)
+        np.testing.assert_allclose(anchor.start(100_000_000, down, force_n=ANCHOR_CONTACT_N), touching, atol=1e-12)
     with pytest.raises(ValueError, match="unknown anchor 'ref'; valid anchors: measured, carried, contact"):
         ReferenceAnchor("ref")
