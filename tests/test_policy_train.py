@@ -383,3 +383,34 @@ def test_chunk_queries_decode_only_the_current_frames_images(tmp_path, monkeypat
         for key, value in x.items():
             assert torch.equal(value, y[key]) if isinstance(value, torch.Tensor) else value == y[key], key
     assert after[1]["action"].shape == (25, 26) and after[2]["action_is_pad"].sum() == 24  # the episode's end pads
+
+
+def test_small_preset_trains_saves_reloads_and_serves_the_same_chunk(erase_demos, tmp_path):
+    """The small preset through lerobot-train on a recorded dataset; its checkpoint saved again
+    and reloaded through the serve path plans the very chunk the first load plans."""
+    import shutil
+
+    import torch
+
+    from services.policy.model_backend import load_model_backend
+
+    _, dataset = erase_demos
+    out = tmp_path / "small"
+    r = train(dataset, out, "--preset", "small", "--steps", "2", "--batch-size", "4", "--log-freq", "1")
+    history = losses(r.stdout + r.stderr)
+    assert history and all(np.isfinite(history)), history
+    ckpt = out.joinpath(*CHECKPOINT)
+    first = load_model_backend("compvla", str(ckpt), "cpu")
+    assert first.config.preset == "small"
+    resaved = tmp_path / "resaved"
+    first.policy.save_pretrained(resaved)
+    for f in ckpt.glob("policy_*"):  # the processors (normalisation statistics, tokenizer) as trained
+        shutil.copy(f, resaved / f.name)
+    second = load_model_backend("compvla", str(resaved), "cpu")
+    images = {cam: np.full((224, 224, 3), 128, dtype=np.uint8) for cam in first.cameras}
+    torch.manual_seed(0)
+    a = infer_erase(first, images)
+    torch.manual_seed(0)
+    b = infer_erase(second, images)
+    for field in ("twists", "gripper", "stiffness", "displacement"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
