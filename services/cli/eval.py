@@ -772,14 +772,15 @@ def run_eval(args, out=None, progress=None) -> int:
             if t not in TASKS:
                 raise EvalError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
         journal = None
+        anchor = getattr(args, "anchor", "measured")
         if args.out:
             settings = {"perturb": bool(getattr(args, "perturb", False)), "max_seconds": args.max_seconds}
-            if getattr(args, "anchor", "measured") != "measured":  # journals of the default stay as they were
-                settings["anchor"] = args.anchor
+            if anchor != "measured":  # journals of the default stay as they were
+                settings["anchor"] = anchor
             journal = EpisodeJournal(Path(args.out), settings, progress=progress)
         runners = {}
         for spec in policies:
-            backend = load_policy(spec, args.device, getattr(args, "anchor", "measured"))
+            backend = load_policy(spec, args.device, anchor)
             backend.warmup()
             if not args.table:
                 reason = backend.check_task(args.task)
