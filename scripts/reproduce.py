@@ -2,7 +2,7 @@
 
     python scripts/reproduce.py [--work DIR] [--tasks erase,pivot,cup_dispense,pick_place]
                                 [--demos 100] [--steps N] [--episodes 20] [--stages S1,S2,...]
-                                [--redo STAGE] [--jobs 2] [--dry-run]
+                                [--max-seconds 20] [--redo STAGE] [--jobs 2] [--dry-run]
 
 (`make reproduce` runs it with the defaults into runs/reproduce.) Stages, in order:
 
@@ -13,9 +13,13 @@
   (every task, each frame labelled with its episode's instruction: one multi-task dataset; PNG
   frames, which a data loader on two cores reads fast enough, unlike AV1 video);
 - `train_compvla`, `train_pi0`: `compvla-policy train --preset small` (lerobot-train), CompVLA
-  and the pi0 baseline of the same backbone, on that dataset;
-- `eval`: `compvla eval --table` with both checkpoints on held-out seeds with `--perturb`:
-  Table 1 and its two ablations (Tables 2 and 3), results.json and plots.
+  and the pi0 baseline of the same backbone, on that dataset; with `--jobs` >= 2 both at once,
+  the cores shared between them (OMP_NUM_THREADS);
+- `eval`: the cells of `compvla eval --table` (Table 1, and Tables 2 and 3's ablations of CompVLA)
+  with both checkpoints on held-out seeds with `--perturb` and `--max-seconds`, `--jobs` cells at
+  a time, each into WORK/eval/cells/ with its own journal; the journals are then joined into
+  WORK/eval/episodes.jsonl and `compvla eval --table` writes the tables, results.json and plots
+  from it without running an episode again.
 
 Every stage is resumable: a finished stage is skipped (`--redo STAGE` runs it again), the
 recorder skips the episodes it has, training resumes from its last checkpoint, the evaluation
@@ -33,6 +37,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -41,6 +46,7 @@ TASKS = ("erase", "pivot", "cup_dispense", "pick_place")
 STAGES = ("demos", "convert", "train_compvla", "train_pi0", "eval")
 DEMO_SEED = 1000  # demonstrations' first scene seed; the evaluation runs seeds 0.. (held out)
 CAMERAS, CAMERA_SIZE, CAMERA_HZ = "front,wrist", "64x64", 10  # the small preset's inputs
+POLICIES = ("compvla", "pi0")
 
 
 class ReproduceError(Exception):
@@ -60,9 +66,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--demos", type=int, default=100, help="demonstrations per task (default 100, the paper's)")
     p.add_argument("--steps", type=int, default=None, help="training steps per model (default: the small recipe's)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell (default 20)")
+    p.add_argument(
+        "--max-seconds", type=float, default=20.0, help="sim time limit of an evaluation episode (default 20)"
+    )
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma list of stages to run ({', '.join(STAGES)})")
     p.add_argument("--redo", action="append", default=[], metavar="STAGE", help="run STAGE even if it is done")
-    p.add_argument("--jobs", type=int, default=2, help="demonstration recordings at a time (default 2)")
+    p.add_argument(
+        "--jobs", type=int, default=2, help="recordings, trainings or evaluation cells at a time (default 2)"
+    )
     p.add_argument("--device", default=None, help="torch device for training and evaluation (default: cuda if any)")
     p.add_argument("--dry-run", action="store_true", help="print each stage's commands, run nothing")
     args = p.parse_args(argv)
@@ -85,6 +96,8 @@ def check_args(args: argparse.Namespace) -> None:
             raise ReproduceError(f"--{flag} must be >= 1, got {getattr(args, flag)}")
     if args.steps is not None and args.steps < 1:
         raise ReproduceError(f"--steps must be >= 1, got {args.steps}")
+    if not args.max_seconds > 0:
+        raise ReproduceError(f"--max-seconds must be positive, got {args.max_seconds}")
     work = args.work
     if work.exists() and not work.is_dir():
         raise ReproduceError(f"--work {work}: exists and is not a directory")
@@ -99,8 +112,13 @@ class Stages:
     def __init__(self, work: Path) -> None:
         self.path = work / "stages.json"
         self.done: dict[str, dict] = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self._lock = threading.Lock()  # two trainings may finish at once
 
     def mark(self, stage: str, seconds: float, output: Path) -> None:
+        with self._lock:
+            self._mark(stage, seconds, output)
+
+    def _mark(self, stage: str, seconds: float, output: Path) -> None:
         self.done[stage] = {"seconds": round(seconds, 1), "bytes": du(output), "output": str(output)}
         self.done[stage]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -162,16 +180,79 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
             cmd.append("--resume")
         return [cmd + device], run
     if stage == "eval":
-        out = w / "eval"
-        runs = w / "runs"
-        base = [_bin("compvla"), "eval", "--table", "--policy", f"compvla:{checkpoint(runs / 'compvla')}",
-                "--policy", f"pi0:{checkpoint(runs / 'pi0')}", "--episodes", str(args.episodes), "--seed", "0",
-                "--perturb", *device]  # fmt: skip
-        if set(args.tasks) == set(TASKS):
-            return [[*base, "--out", str(out)]], out
-        # the table of a subset: its tasks' cells, each task's results in a folder of its own
-        return [[*base, "--task", task, "--out", str(out / task)] for task in args.tasks], out
+        return eval_cells(args), w / "eval"
     raise ReproduceError(f"unknown stage {stage!r}")
+
+
+def _policy_spec(args: argparse.Namespace, name: str) -> str:
+    return f"{name}:{checkpoint(args.work / 'runs' / name)}"
+
+
+def _eval_common(args: argparse.Namespace) -> list[str]:
+    """The options every cell and the table share: a journal is taken only under the same settings."""
+    device = ["--device", args.device] if args.device else []
+    return [
+        "--episodes",
+        str(args.episodes),
+        "--seed",
+        "0",
+        "--perturb",
+        "--max-seconds",
+        str(args.max_seconds),
+        *device,
+    ]
+
+
+def eval_cells(args: argparse.Namespace) -> list[list[str]]:
+    """One `compvla eval` a cell of the table, each into its own WORK/eval/cells/ folder (journal).
+
+    Tables 2 and 3 ablate the compliance expert, so their cells run for CompVLA only (pi0's are
+    n/a in the table, as `compvla eval --table` reports them)."""
+    from services.cli.eval import table_plan
+
+    cells = []
+    for name in POLICIES:
+        for task, ablation in table_plan(args.tasks):
+            if ablation != "none" and name != "compvla":
+                continue
+            out = args.work / "eval" / "cells" / f"{name}_{task}_{ablation}"
+            cells.append([_bin("compvla"), "eval", "--task", task, "--ablation", ablation,
+                          "--policy", _policy_spec(args, name), *_eval_common(args), "--out", str(out)])  # fmt: skip
+    return cells
+
+
+def eval_tables(args: argparse.Namespace) -> list[tuple[list[str], Path]]:
+    """`compvla eval --table` over the joined journal: the whole table, or one a task for a subset."""
+    out = args.work / "eval"
+    base = [_bin("compvla"), "eval", "--table", *(a for n in POLICIES for a in ("--policy", _policy_spec(args, n))),
+            *_eval_common(args)]  # fmt: skip
+    if set(args.tasks) == set(TASKS):
+        return [([*base, "--out", str(out)], out)]
+    return [([*base, "--task", task, "--out", str(out / task)], out / task) for task in args.tasks]
+
+
+def join_journals(cells: Path, out: Path, task: str | None = None) -> int:
+    """Every episode of the cells' journals (of `task`, or all) into OUT/episodes.jsonl, once each.
+
+    A cell's cut-off last line (a crash) is left out: its cell ran again before this join, so the
+    episode is in the journal whole. Returns the number of episodes in OUT's journal."""
+    seen: dict[tuple, str] = {}
+    for path in sorted(cells.glob("*/episodes.jsonl")) + [out / "episodes.jsonl"]:
+        if not path.is_file():
+            continue
+        for line in path.read_text().splitlines():
+            try:
+                e = json.loads(line)
+                key = (e["policy"], e["task"], e["ablation"], int(e["episode"]["seed"]))
+            except (ValueError, KeyError, TypeError):
+                continue
+            if task is None or e["task"] == task:
+                seen.setdefault(key, line)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "episodes.jsonl.tmp"
+    tmp.write_text("".join(f"{line}\n" for line in seen.values()))
+    tmp.replace(out / "episodes.jsonl")
+    return len(seen)
 
 
 def check_inputs(stage: str, args: argparse.Namespace) -> None:
@@ -187,32 +268,65 @@ def check_inputs(stage: str, args: argparse.Namespace) -> None:
                 raise ReproduceError(f"eval: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
 
 
-def run_stage(stage: str, args: argparse.Namespace, fresh: bool = False) -> Path:
-    """`fresh`: the stage's earlier output is stale (an evaluation of models trained since)."""
+def prepare(stage: str, args: argparse.Namespace, fresh: bool = False) -> tuple[list[list[str]], Path]:
+    """A stage's commands and output, its stale output removed first.
+
+    `fresh`: the stage's earlier output is stale (an evaluation of models trained since)."""
     cmds, output = commands(stage, args)
     if stage == "eval" and fresh and output.exists():
-        shutil.rmtree(output)  # its journal holds episodes of other checkpoints
+        shutil.rmtree(output)  # its journals hold episodes of other checkpoints
     if stage == "convert" and output.exists():
         shutil.rmtree(output)  # a converter interrupted half-way leaves a dataset it cannot append to
     if stage.startswith("train_") and output.exists() and "--resume" not in cmds[0]:
         shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
-    parallel = args.jobs if stage == "demos" else 1
-    pending = list(cmds)
-    running: list[tuple[subprocess.Popen, list[str]]] = []
-    while pending or running:
-        while pending and len(running) < parallel:
-            cmd = pending.pop(0)
-            print(f"[{stage}] $ {shlex.join(cmd)}", flush=True)
-            running.append((subprocess.Popen(cmd, cwd=ROOT), cmd))
-        for proc, cmd in list(running):
-            if proc.poll() is not None:
-                running.remove((proc, cmd))
+    return cmds, output
+
+
+def threads_env(parallel: int) -> dict[str, str] | None:
+    """The environment of `parallel` torch processes at once: the cores shared out, not oversubscribed."""
+    if parallel < 2:
+        return None
+    return {**os.environ, "OMP_NUM_THREADS": str(max(1, (os.cpu_count() or 1) // parallel))}
+
+
+def run_commands(tagged: list[tuple[str, list[str]]], parallel: int, on_done=None) -> None:
+    """Run (stage, command) pairs `parallel` at a time; `on_done(stage)` when a stage's last one ends.
+
+    A command that fails stops the others and raises, naming its stage."""
+    env = threads_env(min(parallel, len(tagged)))
+    pending = list(tagged)
+    running: list[tuple[subprocess.Popen, str, list[str]]] = []
+    try:
+        while pending or running:
+            while pending and len(running) < parallel:
+                stage, cmd = pending.pop(0)
+                print(f"[{stage}] $ {shlex.join(cmd)}", flush=True)
+                running.append((subprocess.Popen(cmd, cwd=ROOT, env=env), stage, cmd))
+            for proc, stage, cmd in list(running):
+                if proc.poll() is None:
+                    continue
+                running.remove((proc, stage, cmd))
                 if proc.returncode != 0:
-                    for other, _ in running:
-                        other.terminate()
                     raise ReproduceError(f"{stage}: {shlex.join(cmd[:3])} ... exited with {proc.returncode}")
-        time.sleep(0.2)
-    return output
+                left = [s for s, _ in pending] + [s for _, s, _ in running]
+                if on_done is not None and stage not in left:
+                    on_done(stage)
+            time.sleep(0.2)
+    finally:
+        for proc, _, _ in running:  # on failure or Ctrl-C: nothing left running on its own
+            proc.terminate()
+        for proc, _, _ in running:
+            proc.wait()
+
+
+def run_eval_tables(args: argparse.Namespace) -> None:
+    """Join the cells' journals and let `compvla eval --table` write the tables from them."""
+    cells = args.work / "eval" / "cells"
+    for cmd, out in eval_tables(args):
+        task = None if out == args.work / "eval" else out.name
+        n = join_journals(cells, out, task)
+        print(f"[eval] {n} episode(s) joined into {out / 'episodes.jsonl'}", flush=True)
+        run_commands([("eval", cmd)], 1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,31 +334,52 @@ def main(argv: list[str] | None = None) -> int:
         args = parse_args(argv)
         stages = Stages(args.work)
         t_all = time.monotonic()
-        trained = False  # a model trained in this invocation: its evaluation starts afresh
+        todo = []
         for stage in [s for s in STAGES if s in args.stages]:
             if stage in stages.done and stage not in args.redo:
                 rec = stages.done[stage]
                 print(f"[{stage}] done already ({rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB): skipped")
-                continue
-            if args.dry_run:
+            else:
+                todo.append(stage)
+        if args.dry_run:
+            for stage in todo:
                 for cmd in commands(stage, args)[0]:
                     print(f"[{stage}] would run: {shlex.join(cmd)}")
-                continue
-            check_inputs(stage, args)
+                if stage == "eval":
+                    for cmd, _ in eval_tables(args):
+                        print(f"[eval] would run (after joining the cells' journals): {shlex.join(cmd)}")
+            return 0
+        trained = False  # a model trained in this invocation: its evaluation starts afresh
+        while todo:
+            # the two trainings share the machine when --jobs allows; every other stage runs alone
+            group = [s for s in todo if s.startswith("train_")] if todo[0].startswith("train_") else [todo[0]]
+            group = group if args.jobs >= 2 else group[:1]
+            for stage in group:
+                check_inputs(stage, args)
             t0 = time.monotonic()
-            print(f"[{stage}] starting", flush=True)
-            output = run_stage(stage, args, fresh=trained or stage in args.redo)
-            trained = trained or stage.startswith("train_")
-            stages.mark(stage, time.monotonic() - t0, output)
-            rec = stages.done[stage]
-            print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {output}", flush=True)
-        if not args.dry_run:
-            print(f"\n{'stage':14s} {'wall s':>8s} {'MB':>9s}  output")
-            for stage in STAGES:
-                if stage in stages.done:
-                    r = stages.done[stage]
-                    print(f"{stage:14s} {r['seconds']:8.0f} {r['bytes'] / 1e6:9.1f}  {r['output']}")
-            print(f"this run: {time.monotonic() - t_all:.0f} s; results: {args.work / 'eval'}")
+            tagged, outputs = [], {}
+            for stage in group:
+                print(f"[{stage}] starting", flush=True)
+                cmds, outputs[stage] = prepare(stage, args, fresh=trained or stage in args.redo)
+                tagged += [(stage, cmd) for cmd in cmds]
+
+            def finished(stage: str, t0=t0, outputs=outputs) -> None:
+                if stage == "eval":
+                    run_eval_tables(args)
+                stages.mark(stage, time.monotonic() - t0, outputs[stage])
+                rec = stages.done[stage]
+                print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {outputs[stage]}")
+
+            parallel = args.jobs if group[0] in ("demos", "eval") else len(group)
+            run_commands(tagged, parallel, on_done=finished)
+            trained = trained or group[0].startswith("train_")
+            todo = [s for s in todo if s not in group]
+        print(f"\n{'stage':14s} {'wall s':>8s} {'MB':>9s}  output")
+        for stage in STAGES:
+            if stage in stages.done:
+                r = stages.done[stage]
+                print(f"{stage:14s} {r['seconds']:8.0f} {r['bytes'] / 1e6:9.1f}  {r['output']}")
+        print(f"this run: {time.monotonic() - t_all:.0f} s; results: {args.work / 'eval'}", flush=True)
         return 0
     except ReproduceError as exc:
         print(f"reproduce: {exc}", file=sys.stderr)

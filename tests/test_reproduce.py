@@ -54,8 +54,14 @@ def test_dry_run_names_every_command_with_held_out_seeds(tmp_path):
     demos = [ln for ln in lines if ln.startswith("[demos] would run")]
     assert len(demos) == 4 and all("--episodes 7 --seed 1000" in ln and "--camera-size 64x64" in ln for ln in demos)
     assert any("[train_pi0] would run" in ln and "--baseline pi0" in ln and "--steps 50" in ln for ln in lines)
-    (ev,) = [ln for ln in lines if ln.startswith("[eval] would run")]
-    assert "--table" in ev and "--seed 0" in ev and "--perturb" in ev and "--episodes 20" in ev
+    cells = [ln for ln in lines if ln.startswith("[eval] would run: ")]
+    (table,) = [ln for ln in lines if ln.startswith("[eval] would run (after joining")]
+    # Table 1's 4 tasks for both policies, Tables 2 and 3's 4 ablations for CompVLA alone
+    assert len(cells) == 12 and sum("--policy pi0:" in ln for ln in cells) == 4
+    assert {ln.split("--ablation ")[1].split()[0] for ln in cells if "--policy pi0:" in ln} == {"none"}
+    for ln in [*cells, table]:
+        assert "--seed 0" in ln and "--perturb" in ln and "--episodes 20" in ln and "--max-seconds 20.0" in ln
+    assert "--table" in table and "--policy compvla:" in table and "--policy pi0:" in table
     assert not (tmp_path / "w").exists()
 
 
