@@ -76,3 +76,61 @@ def test_demos_and_convert_run_and_are_skipped_when_done(tmp_path):
     assert info["features"]["observation.images.wrist"]["shape"][:2] == [64, 64]
     r = reproduce("--work", str(w), "--tasks", "erase", "--demos", "1", "--stages", "demos,convert")
     assert r.returncode == 0 and r.stdout.count("done already") == 2, r.stdout
+
+
+def test_the_whole_chain_runs_from_nothing_and_builds_the_table_from_the_cells_journals(tmp_path):
+    """Every stage on a tiny scale: one demonstration, two training steps a model, one episode a cell."""
+    w = tmp_path / "w"
+    args = ["--work", str(w), "--tasks", "erase", "--demos", "1", "--steps", "2", "--episodes", "1",
+            "--max-seconds", "0.5", "--device", "cpu"]  # fmt: skip
+    r = reproduce(*args)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert set(json.loads((w / "stages.json").read_text())) == {"demos", "convert", "train_compvla", "train_pi0",
+                                                                "eval"}  # fmt: skip
+    # both trainings ran at once (--jobs 2): each started before the other finished
+    out = r.stdout
+    assert out.index("[train_pi0] starting") < out.index("[train_compvla] finished")
+    cells = sorted(p.name for p in (w / "eval" / "cells").iterdir())
+    assert cells == ["compvla_erase_no_virtual", "compvla_erase_none", "compvla_erase_position", "pi0_erase_none"]
+    journal = [json.loads(ln) for ln in (w / "eval" / "erase" / "episodes.jsonl").read_text().splitlines()]
+    assert len(journal) == 4
+    # the table ran no episode again: each was taken from the joined journal
+    assert r.stderr.count("recorded in") == 4, r.stderr[-3000:]
+    results = json.loads((w / "eval" / "erase" / "results.json").read_text())
+    ran = {(x["policy"].split(":")[0], x["ablation"]) for x in results["runs"] if not x["unsupported"]}
+    assert ran == {("compvla", "none"), ("compvla", "no_virtual"), ("compvla", "position"), ("pi0", "none")}
+    assert "Table 2" in out and "4 episode(s) joined" in out
+    r = reproduce(*args)
+    assert r.returncode == 0 and r.stdout.count("done already") == 5, r.stdout
+
+
+def _load_script():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce_script", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_joining_keeps_each_episode_once_and_skips_a_cut_off_line(tmp_path):
+    mod = _load_script()
+    cells, out = tmp_path / "cells", tmp_path / "eval"
+
+    def line(policy, task, seed):
+        return json.dumps({"policy": policy, "task": task, "ablation": "none", "settings": {},
+                           "episode": {"seed": seed}})  # fmt: skip
+
+    (cells / "a").mkdir(parents=True)
+    (cells / "b").mkdir()
+    (cells / "a" / "episodes.jsonl").write_text(f"{line('p', 'erase', 0)}\n{line('p', 'erase', 1)}\n")
+    (cells / "b" / "episodes.jsonl").write_text(f"{line('p', 'pivot', 0)}\n{line('p', 'pivot', 1)[:30]}")
+    out.mkdir()
+    (out / "episodes.jsonl").write_text(f"{line('p', 'erase', 1)}\n")  # joined before
+    assert mod.join_journals(cells, out) == 3
+    keys = [
+        (e["task"], e["episode"]["seed"])
+        for e in map(json.loads, (out / "episodes.jsonl").read_text().split("\n")[:-1])
+    ]
+    assert sorted(keys) == [("erase", 0), ("erase", 1), ("pivot", 0)]
+    assert mod.join_journals(cells, tmp_path / "erase_only", task="erase") == 2
