@@ -14,8 +14,9 @@ must follow the face's normal as it turns, giving along it and holding across it
 failure is the drift: the fingers leave the face as it turns. Declared randomisation
 (`randomisation`): where the fixture stands along x, the height of the base plate that box
 and fixture stand on, and the box's length (all `uncertain`: `--perturb` re-draws them, so a
-replayed push meets the face off its demonstrated arc, by an offset that changes as the face
-turns: (dx + 2 dhalf) cos(tilt) + dz sin(tilt) along the face normal, up to +-5 cm); the box's
+replayed push meets the face off its demonstrated arc, by an offset along the face normal of
+dx cos(tilt) + dz sin(tilt) + 2 dhalf (the edge moved by dx, dz; the face, perpendicular to the
+box's long axis, moved by the length's change at every tilt), up to +-5 cm); the box's
 y and its mass (a heavier box takes a harder push). A push that yields along the normal
 (the demonstrations' own k and d: 200 N/m over 8-9 cm) absorbs that offset within the
 clamp's hold; the same push with a stiff 500 N/m spring slips the clamp when d is kept
