@@ -188,7 +188,7 @@ def test_small_preset_trains_with_its_cpu_recipe(dataset, tmp_path):
     r = run([script("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(tmp_path / "run"), "--dry-run",
              "--preset", "small", "--lr", "1e-3", "--batch-size", "8"])  # fmt: skip
     cmd = r.stdout.split("lerobot-train ", 1)[1].split()
-    assert "--policy.optimizer_lr=0.001" in cmd and "--batch_size=8" in cmd and "--steps=8000" in cmd
+    assert "--policy.optimizer_lr=0.001" in cmd and "--batch_size=8" in cmd and "--steps=6000" in cmd
 
 
 def test_bad_dataset_and_output_dirs_are_clear_errors(dataset, tmp_path):

@@ -147,14 +147,15 @@ def _repo_id(root: Path) -> str:
 # Training recipes per preset; an option given on the command line wins. paper (and tiny, whose
 # runs are tests): the paper's App. A.1 (batch 32, 100000 steps; AdamW at 2.5e-5, 1000 warmup
 # steps, cosine decay to 2.5e-6 over 30000: CompVLAConfig's optimiser fields). small: trained from
-# scratch on a CPU within an hour, not fine-tuned from pi0, so a 10x higher peak rate, a short
-# warmup and the cosine over the whole run; batch 16 (a step ~225 ms: benchmarks/policy.py); the
-# batches loaded in the training process (a loader worker beside the trainer on two cores slows
-# each update by more than the loading it takes over).
+# scratch on a CPU within an hour (6000 steps: 45.5 min of a quiet 2-core host; 8000 took 67), not
+# fine-tuned from pi0, so a 10x higher peak rate, a short warmup and the cosine over the whole
+# run; batch 16 (a step ~225 ms: benchmarks/policy.py); the batches loaded in the training
+# process (a loader worker beside the trainer on two cores slows each update by more than the
+# loading it takes over).
 RECIPES: dict[str, dict[str, float | int | None]] = {
     "paper": {"steps": 100_000, "batch_size": 32},
     "tiny": {"steps": 100_000, "batch_size": 32},
-    "small": {"steps": 8_000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 300, "decay_lr": 3e-5, "num_workers": 0},
+    "small": {"steps": 6_000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 300, "decay_lr": 3e-5, "num_workers": 0},
 }
 
 
