@@ -37,7 +37,6 @@ import shlex
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -112,13 +111,8 @@ class Stages:
     def __init__(self, work: Path) -> None:
         self.path = work / "stages.json"
         self.done: dict[str, dict] = json.loads(self.path.read_text()) if self.path.is_file() else {}
-        self._lock = threading.Lock()  # two trainings may finish at once
 
     def mark(self, stage: str, seconds: float, output: Path) -> None:
-        with self._lock:
-            self._mark(stage, seconds, output)
-
-    def _mark(self, stage: str, seconds: float, output: Path) -> None:
         self.done[stage] = {"seconds": round(seconds, 1), "bytes": du(output), "output": str(output)}
         self.done[stage]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.path.parent.mkdir(parents=True, exist_ok=True)
