@@ -2,7 +2,8 @@
 
     python scripts/reproduce.py [--work DIR] [--tasks erase,pivot,cup_dispense,pick_place]
                                 [--demos 100] [--steps N] [--episodes 20] [--stages S1,S2,...]
-                                [--max-seconds 20] [--redo STAGE] [--jobs 2] [--dry-run]
+                                [--max-seconds 20] [--candidates 4] [--select-episodes 5]
+                                [--redo STAGE] [--jobs 2] [--dry-run]
 
 (`make reproduce` runs it with the defaults into runs/reproduce.) Stages, in order:
 
@@ -14,18 +15,23 @@
   frames, which a data loader on two cores reads fast enough, unlike AV1 video);
 - `train_compvla`, `train_pi0`: `compvla-policy train --preset small` (lerobot-train), CompVLA
   and the pi0 baseline of the same backbone, on that dataset; with `--jobs` >= 2 both at once,
-  the cores shared between them (OMP_NUM_THREADS);
+  the cores shared between them (OMP_NUM_THREADS); a checkpoint every 500 steps;
+- `select`: each model's checkpoint for the table, chosen on validation scenes of its own (seeds
+  500.., apart from the demonstrations' and the evaluation's): `--candidates` checkpoints from the
+  run's second half, the last among them, each run `--select-episodes` episodes a task with
+  `--perturb`; the best mean of the tasks' metrics wins (a tie: the later step). The scores and
+  the choice go to WORK/select/selected.json;
 - `eval`: the cells of `compvla eval --table` (Table 1, and Tables 2 and 3's ablations of CompVLA)
-  with both checkpoints on held-out seeds with `--perturb` and `--max-seconds`, `--jobs` cells at
-  a time, each into WORK/eval/cells/ with its own journal; the journals are then joined into
-  WORK/eval/episodes.jsonl and `compvla eval --table` writes the tables, results.json and plots
-  from it without running an episode again.
+  with both selected checkpoints (the last ones without a selection) on held-out seeds with
+  `--perturb` and `--max-seconds`, `--jobs` cells at a time, each into WORK/eval/cells/ with its
+  own journal; the journals are then joined into WORK/eval/episodes.jsonl and `compvla eval
+  --table` writes the tables, results.json and plots from it without running an episode again.
 
-Every stage is resumable: a finished stage is skipped (`--redo STAGE` runs it again), the
-recorder skips the episodes it has, training resumes from its last checkpoint, the evaluation
-from its episode journal (WORK/eval/episodes.jsonl; started afresh when redone or when a model
-was trained in the same invocation). The time and the
-output size of each stage go to WORK/stages.json and are printed as a table at the end.
+Every stage is resumable: a finished stage is skipped, the recorder skips the episodes it has,
+training resumes from its last checkpoint, the selection and the evaluation from their cells'
+episode journals. `--redo STAGE` runs a stage again from nothing; a stage that runs makes every
+stage after it run again from nothing too (its inputs changed). The time and the output size of
+each stage go to WORK/stages.json and are printed as a table at the end.
 """
 
 from __future__ import annotations
@@ -42,8 +48,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ("erase", "pivot", "cup_dispense", "pick_place")
-STAGES = ("demos", "convert", "train_compvla", "train_pi0", "eval")
+STAGES = ("demos", "convert", "train_compvla", "train_pi0", "select", "eval")
 DEMO_SEED = 1000  # demonstrations' first scene seed; the evaluation runs seeds 0.. (held out)
+SELECT_SEED = 500  # validation scenes for choosing a checkpoint: neither trained on nor evaluated
+SAVE_FREQ = 500  # steps between checkpoints
 CAMERAS, CAMERA_SIZE, CAMERA_HZ = "front,wrist", "64x64", 10  # the small preset's inputs
 POLICIES = ("compvla", "pi0")
 
@@ -68,6 +76,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--max-seconds", type=float, default=20.0, help="sim time limit of an evaluation episode (default 20)"
     )
+    p.add_argument(
+        "--candidates", type=int, default=4, help="checkpoints a model's selection compares (default 4; 1: the last)"
+    )
+    p.add_argument(
+        "--select-episodes", type=int, default=5, help="validation episodes a task and checkpoint (default 5)"
+    )
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma list of stages to run ({', '.join(STAGES)})")
     p.add_argument("--redo", action="append", default=[], metavar="STAGE", help="run STAGE even if it is done")
     p.add_argument(
@@ -90,11 +104,19 @@ def check_args(args: argparse.Namespace) -> None:
         bad = [s for s in getattr(args, flag) if s not in STAGES]
         if bad:
             raise ReproduceError(f"--{flag}: unknown stage(s) {bad}; the stages are {', '.join(STAGES)}")
-    for flag in ("demos", "episodes", "jobs"):
+    for flag in ("demos", "episodes", "jobs", "candidates", "select_episodes"):
         if getattr(args, flag) < 1:
-            raise ReproduceError(f"--{flag} must be >= 1, got {getattr(args, flag)}")
+            raise ReproduceError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     if args.steps is not None and args.steps < 1:
         raise ReproduceError(f"--steps must be >= 1, got {args.steps}")
+    validation = range(SELECT_SEED, SELECT_SEED + args.select_episodes)
+    held = (("evaluation's", range(args.episodes)), ("demonstrations'", range(DEMO_SEED, DEMO_SEED + args.demos)))
+    for name, seeds in held:
+        if set(validation) & set(seeds):
+            raise ReproduceError(
+                f"--select-episodes {args.select_episodes}: validation seeds {validation.start}-{validation.stop - 1}"
+                f" overlap the {name} seeds {seeds.start}-{seeds.stop - 1}"
+            )
     if not args.max_seconds > 0:
         raise ReproduceError(f"--max-seconds must be positive, got {args.max_seconds}")
     work = args.work
@@ -127,8 +149,53 @@ def du(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else 0
 
 
-def checkpoint(run: Path) -> Path:
-    return run / "checkpoints" / "last" / "pretrained_model"
+def checkpoint(run: Path, step: int | None = None) -> Path:
+    """A training run's checkpoint at `step` (lerobot's zero-padded folder), or its last."""
+    return run / "checkpoints" / ("last" if step is None else f"{step:06d}") / "pretrained_model"
+
+
+def final_steps(args: argparse.Namespace) -> int:
+    from services.policy.train import RECIPES
+
+    return int(args.steps if args.steps is not None else RECIPES["small"]["steps"])
+
+
+def save_freq(args: argparse.Namespace) -> int:
+    """Every SAVE_FREQ steps (a resume loses no more), denser on a short run so it has checkpoints to choose from."""
+    return min(SAVE_FREQ, max(1, final_steps(args) // 4))
+
+
+def saved_steps(run: Path) -> list[int]:
+    """The steps of a run's saved checkpoints, in order."""
+    folder = run / "checkpoints"
+    if not folder.is_dir():
+        return []
+    found = (p for p in folder.iterdir() if p.name.isdigit() and (p / "pretrained_model" / "config.json").is_file())
+    return sorted(int(p.name) for p in found)
+
+
+def candidate_steps(saved: list[int], n: int) -> list[int]:
+    """The `n` checkpoints a selection compares: the last, and the saved ones nearest to n - 1 more
+    evenly spaced back to the run's half way (earlier ones have not yet learned the tasks)."""
+    if not saved:
+        return []
+    last = saved[-1]
+    targets = [last * (1.0 - i / (2 * (n - 1))) for i in range(n)] if n > 1 else [last]
+    return sorted({min(saved, key=lambda s, t=t: (abs(s - t), -s)) for t in targets})
+
+
+def selection_path(args: argparse.Namespace) -> Path:
+    return args.work / "select" / "selected.json"
+
+
+def model_checkpoint(args: argparse.Namespace, name: str) -> Path:
+    """The checkpoint the table evaluates: the select stage's choice, else the last one."""
+    path = selection_path(args)
+    if path.is_file():
+        chosen = json.loads(path.read_text()).get(name)
+        if chosen is not None:
+            return Path(chosen["checkpoint"])
+    return checkpoint(args.work / "runs" / name)
 
 
 def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Path]:
@@ -165,7 +232,7 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
     if stage in ("train_compvla", "train_pi0"):
         run = w / "runs" / stage.removeprefix("train_")
         cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
-        cmd += ["--save-freq", "500"]  # resume loses <= 500 steps
+        cmd += ["--save-freq", str(save_freq(args))]
         if stage == "train_pi0":
             cmd += ["--baseline", "pi0"]
         if args.steps is not None:
@@ -173,28 +240,77 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
         if (run / "checkpoints" / "last" / "pretrained_model" / "train_config.json").is_file():
             cmd.append("--resume")
         return [cmd + device], run
+    if stage == "select":
+        return select_cells(args), w / "select"
     if stage == "eval":
         return eval_cells(args), w / "eval"
     raise ReproduceError(f"unknown stage {stage!r}")
 
 
 def _policy_spec(args: argparse.Namespace, name: str) -> str:
-    return f"{name}:{checkpoint(args.work / 'runs' / name)}"
+    return f"{name}:{model_checkpoint(args, name)}"
 
 
-def _eval_common(args: argparse.Namespace) -> list[str]:
+def _eval_common(args: argparse.Namespace, episodes: int | None = None, seed: int = 0) -> list[str]:
     """The options every cell and the table share: a journal is taken only under the same settings."""
     device = ["--device", args.device] if args.device else []
-    return [
-        "--episodes",
-        str(args.episodes),
-        "--seed",
-        "0",
-        "--perturb",
-        "--max-seconds",
-        str(args.max_seconds),
-        *device,
-    ]
+    n = args.episodes if episodes is None else episodes
+    return ["--episodes", str(n), "--seed", str(seed), "--perturb", "--max-seconds", str(args.max_seconds), *device]
+
+
+def candidates(args: argparse.Namespace, name: str) -> list[int]:
+    """The steps the selection of model `name` compares: of its saved checkpoints, or (before it
+    has trained: a dry run) of those its training will save."""
+    saved = saved_steps(args.work / "runs" / name)
+    if not saved:
+        final, every = final_steps(args), save_freq(args)
+        saved = sorted({*range(every, final + 1, every), final})
+    return candidate_steps(saved, args.candidates)
+
+
+def select_cells(args: argparse.Namespace) -> list[list[str]]:
+    """One `compvla eval` a model, candidate checkpoint and task on the validation seeds, each into
+    WORK/select/cells/<model>_<step>_<task> (its own journal)."""
+    cells = []
+    for name in POLICIES:
+        for step in candidates(args, name):
+            spec = f"{name}:{checkpoint(args.work / 'runs' / name, step)}"
+            for task in args.tasks:
+                out = args.work / "select" / "cells" / f"{name}_{step:06d}_{task}"
+                cells.append([_bin("compvla"), "eval", "--task", task, "--policy", spec,
+                              *_eval_common(args, args.select_episodes, SELECT_SEED), "--out", str(out)])  # fmt: skip
+    return cells
+
+
+def choose_checkpoints(args: argparse.Namespace) -> dict:
+    """Score every candidate from its cells' results (the mean over tasks of each task's mean
+    metric), keep the best of each model (a tie: the later step), write WORK/select/selected.json
+    and print the scores."""
+    chosen = {}
+    for name in POLICIES:
+        scores: dict[int, dict[str, float]] = {}
+        for step in candidates(args, name):
+            per_task = {}
+            for task in args.tasks:
+                path = args.work / "select" / "cells" / f"{name}_{step:06d}_{task}" / "results.json"
+                try:
+                    per_task[task] = float(json.loads(path.read_text())["runs"][0]["metric_mean"])
+                except (OSError, ValueError, KeyError, IndexError) as exc:
+                    msg = f"select: no result for {name} step {step} on {task} in {path}: {exc}"
+                    raise ReproduceError(msg) from exc
+            scores[step] = {**per_task, "mean": sum(per_task.values()) / len(per_task)}
+        best = max(scores, key=lambda st: (round(scores[st]["mean"], 9), st))
+        chosen[name] = {"step": best, "checkpoint": str(checkpoint(args.work / "runs" / name, best)),
+                        "scores": {str(st): sc for st, sc in scores.items()}}  # fmt: skip
+        print(f"[select] {name}: " + ", ".join(f"step {st} {sc['mean']:.3f}" for st, sc in scores.items())
+              + f" -> step {best}", flush=True)  # fmt: skip
+    record = {"seed": SELECT_SEED, "episodes": args.select_episodes, "tasks": args.tasks, **chosen}
+    path = selection_path(args)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(path)
+    return record
 
 
 def eval_cells(args: argparse.Namespace) -> list[list[str]]:
@@ -256,21 +372,27 @@ def check_inputs(stage: str, args: argparse.Namespace) -> None:
         raise ReproduceError(f"convert: no demonstrations in {w / 'demos'}: run the demos stage first")
     if stage.startswith("train_") and not (w / "dataset" / "meta" / "info.json").is_file():
         raise ReproduceError(f"{stage}: no dataset in {w / 'dataset'}: run the convert stage first")
+    if stage == "select":
+        for name in POLICIES:
+            if not saved_steps(w / "runs" / name):
+                raise ReproduceError(f"select: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
     if stage == "eval":
-        for name in ("compvla", "pi0"):
-            if not (checkpoint(w / "runs" / name) / "config.json").is_file():
+        for name in POLICIES:
+            if not (model_checkpoint(args, name) / "config.json").is_file():
                 raise ReproduceError(f"eval: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
 
 
 def prepare(stage: str, args: argparse.Namespace, fresh: bool = False) -> tuple[list[list[str]], Path]:
     """A stage's commands and output, its stale output removed first.
 
-    `fresh`: the stage's earlier output is stale (an evaluation of models trained since)."""
-    cmds, output = commands(stage, args)
-    if stage == "eval" and fresh and output.exists():
-        shutil.rmtree(output)  # its journals hold episodes of other checkpoints
-    if stage == "convert" and output.exists():
-        shutil.rmtree(output)  # a converter interrupted half-way leaves a dataset it cannot append to
+    `fresh`: the stage's earlier output is stale (redone, or a stage before it ran since)."""
+    output = commands(stage, args)[1]
+    if output.exists() and (fresh or stage == "convert"):
+        # a converter interrupted half-way also leaves a dataset it cannot append to
+        shutil.rmtree(output)
+    cmds = commands(stage, args)[0]
+    if stage.startswith("train_"):
+        selection_path(args).unlink(missing_ok=True)  # it chose among this model's earlier checkpoints
     if stage.startswith("train_") and output.exists() and "--resume" not in cmds[0]:
         shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
     return cmds, output
@@ -323,6 +445,11 @@ def run_eval_tables(args: argparse.Namespace) -> None:
         run_commands([("eval", cmd)], 1)
 
 
+def _rank(stage: str) -> int:
+    """A stage's place in the order; the two trainings share theirs (neither is the other's input)."""
+    return STAGES.index("train_compvla") if stage.startswith("train_") else STAGES.index(stage)
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = parse_args(argv)
@@ -330,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
         t_all = time.monotonic()
         todo = []
         for stage in [s for s in STAGES if s in args.stages]:
-            if stage in stages.done and stage not in args.redo:
+            stale = any(_rank(t) < _rank(stage) for t in todo)  # a stage before it runs: its inputs change
+            if stage in stages.done and stage not in args.redo and not stale:
                 rec = stages.done[stage]
                 print(f"[{stage}] done already ({rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB): skipped")
             else:
@@ -340,10 +468,12 @@ def main(argv: list[str] | None = None) -> int:
                 for cmd in commands(stage, args)[0]:
                     print(f"[{stage}] would run: {shlex.join(cmd)}")
                 if stage == "eval":
+                    if "select" in todo:
+                        print("[eval] (each model's checkpoint: the one the select stage chooses)")
                     for cmd, _ in eval_tables(args):
                         print(f"[eval] would run (after joining the cells' journals): {shlex.join(cmd)}")
             return 0
-        trained = False  # a model trained in this invocation: its evaluation starts afresh
+        ran: set[int] = set()  # the ranks of the stages run in this invocation: those after them start afresh
         while todo:
             # the two trainings share the machine when --jobs allows; every other stage runs alone
             group = [s for s in todo if s.startswith("train_")] if todo[0].startswith("train_") else [todo[0]]
@@ -354,19 +484,22 @@ def main(argv: list[str] | None = None) -> int:
             tagged, outputs = [], {}
             for stage in group:
                 print(f"[{stage}] starting", flush=True)
-                cmds, outputs[stage] = prepare(stage, args, fresh=trained or stage in args.redo)
+                fresh = stage in args.redo or any(r < _rank(stage) for r in ran)
+                cmds, outputs[stage] = prepare(stage, args, fresh=fresh)
                 tagged += [(stage, cmd) for cmd in cmds]
 
             def finished(stage: str, t0=t0, outputs=outputs) -> None:
+                if stage == "select":
+                    choose_checkpoints(args)
                 if stage == "eval":
                     run_eval_tables(args)
                 stages.mark(stage, time.monotonic() - t0, outputs[stage])
                 rec = stages.done[stage]
                 print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {outputs[stage]}")
 
-            parallel = args.jobs if group[0] in ("demos", "eval") else len(group)
+            parallel = args.jobs if group[0] in ("demos", "select", "eval") else len(group)
             run_commands(tagged, parallel, on_done=finished)
-            trained = trained or group[0].startswith("train_")
+            ran |= {_rank(s) for s in group}
             todo = [s for s in todo if s not in group]
         print(f"\n{'stage':14s} {'wall s':>8s} {'MB':>9s}  output")
         for stage in STAGES:

@@ -24,6 +24,10 @@ def reproduce(*args, timeout=600):
         (["--demos", "0"], "--demos must be >= 1"),
         (["--episodes", "0"], "--episodes must be >= 1"),
         (["--steps", "-5"], "--steps must be >= 1"),
+        (["--candidates", "0"], "--candidates must be >= 1"),
+        (["--select-episodes", "0"], "--select-episodes must be >= 1"),
+        (["--episodes", "501"], "validation seeds 500-504 overlap the evaluation's seeds 0-500"),
+        (["--select-episodes", "600"], "overlap the demonstrations' seeds 1000-1099"),
     ],
 )
 def test_bad_input_is_refused_naming_it(tmp_path, args, message):
@@ -43,8 +47,10 @@ def test_each_stage_needs_the_one_before_it(tmp_path):
     for stage, before in (("convert", "demos"), ("train_compvla", "convert"), ("train_pi0", "convert")):
         r = reproduce("--work", w, "--stages", stage)
         assert r.returncode == 2 and f"run the {before} stage first" in r.stderr, r.stderr
-    r = reproduce("--work", w, "--stages", "eval")
-    assert r.returncode == 2 and "no compvla checkpoint" in r.stderr and "run train_compvla first" in r.stderr
+    for stage in ("select", "eval"):
+        r = reproduce("--work", w, "--stages", stage)
+        assert r.returncode == 2 and f"{stage}: no compvla checkpoint" in r.stderr, r.stderr
+        assert "run train_compvla first" in r.stderr
 
 
 def test_dry_run_names_every_command_with_held_out_seeds(tmp_path):
@@ -62,7 +68,26 @@ def test_dry_run_names_every_command_with_held_out_seeds(tmp_path):
     for ln in [*cells, table]:
         assert "--seed 0" in ln and "--perturb" in ln and "--episodes 20" in ln and "--max-seconds 20.0" in ln
     assert "--table" in table and "--policy compvla:" in table and "--policy pi0:" in table
+    # validation: 50 steps save every 12; the candidates are the last and those nearest 3/4 and 1/2 of it
+    select = [ln for ln in lines if ln.startswith("[select] would run: ")]
+    assert len(select) == 2 * 3 * 4 and all("--seed 500 " in ln and "--episodes 5 " in ln for ln in select)
+    steps = {ln.split("/checkpoints/")[1].split("/")[0] for ln in select}
+    assert steps == {"000024", "000036", "000050"}
     assert not (tmp_path / "w").exists()
+
+
+def test_a_stage_run_again_runs_the_ones_after_it(tmp_path):
+    w = tmp_path / "w"
+    w.mkdir()
+    done = {"seconds": 1.0, "bytes": 0, "output": "x", "finished": "now"}
+    stages = ("demos", "convert", "train_compvla", "train_pi0", "select", "eval")
+    (w / "stages.json").write_text(json.dumps({s: done for s in stages}))
+    r = reproduce("--work", str(w), "--dry-run")
+    assert r.returncode == 0 and r.stdout.count("done already") == 6 and "would run" not in r.stdout, r.stdout
+    r = reproduce("--work", str(w), "--dry-run", "--redo", "train_pi0")
+    ran = {ln.split("]")[0][1:] for ln in r.stdout.splitlines() if "would run" in ln}
+    # the other training is not the redone one's input: it stays done
+    assert ran == {"train_pi0", "select", "eval"} and "[train_compvla] done already" in r.stdout, r.stdout
 
 
 def test_demos_and_convert_run_and_are_skipped_when_done(tmp_path):
@@ -78,15 +103,16 @@ def test_demos_and_convert_run_and_are_skipped_when_done(tmp_path):
     assert r.returncode == 0 and r.stdout.count("done already") == 2, r.stdout
 
 
+@pytest.mark.timeout(600)  # six stages of real processes: a few minutes on a loaded 2-core host
 def test_the_whole_chain_runs_from_nothing_and_builds_the_table_from_the_cells_journals(tmp_path):
     """Every stage on a tiny scale: one demonstration, two training steps a model, one episode a cell."""
     w = tmp_path / "w"
     args = ["--work", str(w), "--tasks", "erase", "--demos", "1", "--steps", "2", "--episodes", "1",
-            "--max-seconds", "0.5", "--device", "cpu"]  # fmt: skip
+            "--select-episodes", "1", "--max-seconds", "0.5", "--device", "cpu"]  # fmt: skip
     r = reproduce(*args)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert set(json.loads((w / "stages.json").read_text())) == {"demos", "convert", "train_compvla", "train_pi0",
-                                                                "eval"}  # fmt: skip
+                                                                "select", "eval"}  # fmt: skip
     # both trainings ran at once (--jobs 2): each started before the other finished
     out = r.stdout
     assert out.index("[train_pi0] starting") < out.index("[train_compvla] finished")
@@ -100,8 +126,16 @@ def test_the_whole_chain_runs_from_nothing_and_builds_the_table_from_the_cells_j
     ran = {(x["policy"].split(":")[0], x["ablation"]) for x in results["runs"] if not x["unsupported"]}
     assert ran == {("compvla", "none"), ("compvla", "no_virtual"), ("compvla", "position"), ("pi0", "none")}
     assert "Table 2" in out and "4 episode(s) joined" in out
+    # two steps save two checkpoints: the selection ran both of each model on the validation seed
+    assert sorted(p.name for p in (w / "select" / "cells").iterdir()) == [
+        "compvla_000001_erase", "compvla_000002_erase", "pi0_000001_erase", "pi0_000002_erase"]  # fmt: skip
+    chosen = json.loads((w / "select" / "selected.json").read_text())
+    assert chosen["seed"] == 500 and set(chosen["compvla"]["scores"]) == {"1", "2"}
+    for name in ("compvla", "pi0"):
+        assert {x["policy"] for x in results["runs"] if x["policy"].startswith(name)} == {
+            f"{name}:{chosen[name]['checkpoint']}"}  # fmt: skip
     r = reproduce(*args)
-    assert r.returncode == 0 and r.stdout.count("done already") == 5, r.stdout
+    assert r.returncode == 0 and r.stdout.count("done already") == 6, r.stdout
 
 
 def _load_script():
@@ -134,3 +168,35 @@ def test_joining_keeps_each_episode_once_and_skips_a_cut_off_line(tmp_path):
     ]
     assert sorted(keys) == [("erase", 0), ("erase", 1), ("pivot", 0)]
     assert mod.join_journals(cells, tmp_path / "erase_only", task="erase") == 2
+
+
+def test_candidates_are_the_last_checkpoint_and_evenly_back_to_half_way():
+    mod = _load_script()
+    saved = list(range(500, 6001, 500))
+    assert mod.candidate_steps(saved, 4) == [3000, 4000, 5000, 6000]
+    assert mod.candidate_steps(saved, 3) == [3000, 4500, 6000]
+    assert mod.candidate_steps(saved, 1) == [6000]
+    assert mod.candidate_steps([1, 2], 4) == [1, 2]
+    assert mod.candidate_steps([], 4) == []
+
+
+def test_the_best_mean_over_tasks_is_chosen_and_a_tie_goes_to_the_later_step(tmp_path, capsys):
+    mod = _load_script()
+    args = mod.parse_args(["--work", str(tmp_path), "--tasks", "erase,pivot", "--candidates", "2"])
+    metrics = {("compvla", 3000): (0.9, 0.6), ("compvla", 6000): (0.7, 0.2), ("pi0", 3000): (0.1, 0.0),
+               ("pi0", 6000): (0.0, 0.1)}  # fmt: skip
+    for (name, step), values in metrics.items():
+        (tmp_path / "runs" / name / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True)
+        (tmp_path / "runs" / name / "checkpoints" / f"{step:06d}" / "pretrained_model" / "config.json").write_text("{}")
+        for task, m in zip(("erase", "pivot"), values, strict=True):
+            cell = tmp_path / "select" / "cells" / f"{name}_{step:06d}_{task}"
+            cell.mkdir(parents=True)
+            (cell / "results.json").write_text(json.dumps({"runs": [{"metric_mean": m}]}))
+    record = mod.choose_checkpoints(args)
+    assert record["compvla"]["step"] == 3000 and record["compvla"]["scores"]["3000"]["mean"] == pytest.approx(0.75)
+    assert record["pi0"]["step"] == 6000  # 0.05 each: the later one
+    assert mod.model_checkpoint(args, "compvla") == tmp_path / "runs/compvla/checkpoints/003000/pretrained_model"
+    assert "compvla: step 3000 0.750, step 6000 0.450 -> step 3000" in capsys.readouterr().out
+    (tmp_path / "select" / "cells" / "pi0_006000_pivot" / "results.json").unlink()
+    with pytest.raises(mod.ReproduceError, match="no result for pi0 step 6000 on pivot"):
+        mod.choose_checkpoints(args)
