@@ -224,7 +224,13 @@ class PolicyBackend(Protocol):
         `start_episode(..., selected=)`; None: nothing to choose."""
         ...
 
-    def start_episode(self, task: str, instruction: str, selected: SceneChoice | None = None) -> None: ...
+    def start_episode(
+        self, task: str, instruction: str, selected: SceneChoice | None = None, seed: int | None = None
+    ) -> None:
+        """A new episode of `task`. `seed`: the episode's scene seed where an evaluation knows it; a
+        backend that samples (a learned model's flow noise) draws from it, so the episode plans the
+        same chunks in every run, whatever ran before it in the process."""
+        ...
 
     def warmup(self) -> None: ...
 
@@ -258,7 +264,9 @@ class BackendBase(ABC):
     def select(self, episode: int, task: str) -> SceneChoice | None:
         return None
 
-    def start_episode(self, task: str, instruction: str, selected: SceneChoice | None = None) -> None:
+    def start_episode(
+        self, task: str, instruction: str, selected: SceneChoice | None = None, seed: int | None = None
+    ) -> None:
         return None
 
     def warmup(self) -> None:

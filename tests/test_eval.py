@@ -255,8 +255,8 @@ def test_perturb_displaces_the_scene_and_replays_the_same_demonstration(demos):
     from services.policy.replay import ReplayBackend
 
     class Recording(ReplayBackend):
-        def start_episode(self, task, instruction, selected=None):
-            super().start_episode(task, instruction, selected)
+        def start_episode(self, task, instruction, selected=None, seed=None):
+            super().start_episode(task, instruction, selected, seed)
             self.made, self.first_ns = [], None
 
         def infer(self, obs):

@@ -103,3 +103,23 @@ def test_a_learned_chunk_starts_on_the_previous_chunks_reference_when_carried():
     np.testing.assert_allclose(second.start, carried, atol=1e-9)
     backend.start_episode("cup_dispense", obs.instruction)
     np.testing.assert_allclose(backend.infer(later).start[:3, 3], obs.state.tcp_pose[:3], atol=1e-12)
+
+
+def test_an_episode_seed_plans_the_same_chunk_whatever_was_drawn_before():
+    """`compvla eval` passes each episode's scene seed: the flow's noise is drawn from it, so an
+    evaluation reruns (or resumes) to the same chunks; another seed draws other noise."""
+    import torch
+
+    from services.policy.model_backend import load_model_backend
+
+    backend = load_model_backend("compvla", str(ROOT / "checkpoints" / "compvla-small"), "cpu")
+    obs = observe(backend, "erase")
+    backend.start_episode("erase", obs.instruction, seed=3)
+    first = backend.infer(obs)
+    torch.rand(1000)  # whatever else the process drew in between
+    backend.start_episode("erase", obs.instruction, seed=3)
+    again = backend.infer(obs)
+    np.testing.assert_array_equal(first.twists, again.twists)
+    np.testing.assert_array_equal(first.stiffness, again.stiffness)
+    backend.start_episode("erase", obs.instruction, seed=4)
+    assert np.abs(backend.infer(obs).twists - first.twists).max() > 0

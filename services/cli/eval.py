@@ -280,7 +280,7 @@ class EpisodeRunner:
             ctrl.restart()
             loop = ControlLoop(SimInprocBackend(env=env), ctrl, clock="lockstep")
             instruction = env.task.instruction
-            backend.start_episode(task, instruction, demo)
+            backend.start_episode(task, instruction, demo, seed=seed)
             limit = min(env.task.time_limit_s, self.max_seconds or math.inf)
             reason, seq, peak, max_step = "", 0, 0.0, 0.0
             prev_tau = np.zeros(7)

@@ -108,8 +108,13 @@ class CompVLABackend(BackendBase):
         self.anchor = ReferenceAnchor(anchor)  # where each chunk's twists are integrated from
         self._variant = f"{self.kind}:{checkpoint_label(root)}"
 
-    def start_episode(self, task: str, instruction: str, selected=None) -> None:
+    def start_episode(self, task: str, instruction: str, selected=None, seed: int | None = None) -> None:
         self.policy.reset()
+        if seed is not None:
+            # The flow's noise comes from torch's generator: seeded by the episode, an evaluation's
+            # episode plans the same chunks in every run (the same checkpoint's pick_place scored
+            # 25% and 15% on the same seeds before), a resumed one included.
+            torch.manual_seed(seed)
         self.anchor.reset()
 
     def policy_name(self) -> str:

@@ -160,7 +160,9 @@ class ReplayBackend(BackendBase):
             return f"replay:{self.path} has no demonstration of task {task or '(none)'!r} (it has: {have})"
         return None
 
-    def start_episode(self, task: str, instruction: str, selected: Demonstration | None = None) -> None:
+    def start_episode(
+        self, task: str, instruction: str, selected: Demonstration | None = None, seed: int | None = None
+    ) -> None:
         """Replays `selected` (from `select`), else the task's next demonstration (serve mode)."""
         if selected is not None:
             self.demo = selected

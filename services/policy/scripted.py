@@ -34,7 +34,7 @@ class ScriptedBackend(BackendBase):
             return f"no scripted policy for task {task or '(none)'!r} yet (scripted tasks: {known})"
         return None
 
-    def start_episode(self, task: str, instruction: str, selected=None) -> None:
+    def start_episode(self, task: str, instruction: str, selected=None, seed: int | None = None) -> None:
         self._task, self._plan = task, None
 
     def policy_name(self) -> str:
