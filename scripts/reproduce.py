@@ -258,6 +258,11 @@ def _eval_common(args: argparse.Namespace, episodes: int | None = None, seed: in
     return ["--episodes", str(n), "--seed", str(seed), "--perturb", "--max-seconds", str(args.max_seconds), *device]
 
 
+def select_cell(args: argparse.Namespace, name: str, step: int, task: str) -> Path:
+    """WORK/select/cells/<model>_<step>_<task>: one candidate's validation episodes of one task."""
+    return args.work / "select" / "cells" / f"{name}_{step:06d}_{task}"
+
+
 def candidates(args: argparse.Namespace, name: str) -> list[int]:
     """The steps the selection of model `name` compares: of its saved checkpoints, or (before it
     has trained: a dry run) of those its training will save."""
@@ -276,7 +281,7 @@ def select_cells(args: argparse.Namespace) -> list[list[str]]:
         for step in candidates(args, name):
             spec = f"{name}:{checkpoint(args.work / 'runs' / name, step)}"
             for task in args.tasks:
-                out = args.work / "select" / "cells" / f"{name}_{step:06d}_{task}"
+                out = select_cell(args, name, step, task)
                 cells.append([_bin("compvla"), "eval", "--task", task, "--policy", spec,
                               *_eval_common(args, args.select_episodes, SELECT_SEED), "--out", str(out)])  # fmt: skip
     return cells
@@ -292,7 +297,7 @@ def choose_checkpoints(args: argparse.Namespace) -> dict:
         for step in candidates(args, name):
             per_task = {}
             for task in args.tasks:
-                path = args.work / "select" / "cells" / f"{name}_{step:06d}_{task}" / "results.json"
+                path = select_cell(args, name, step, task) / "results.json"
                 try:
                     per_task[task] = float(json.loads(path.read_text())["runs"][0]["metric_mean"])
                 except (OSError, ValueError, KeyError, IndexError) as exc:
@@ -390,11 +395,11 @@ def prepare(stage: str, args: argparse.Namespace, fresh: bool = False) -> tuple[
     if output.exists() and (fresh or stage == "convert"):
         # a converter interrupted half-way also leaves a dataset it cannot append to
         shutil.rmtree(output)
-    cmds = commands(stage, args)[0]
+    cmds = commands(stage, args)[0]  # after the removal: whether training resumes depends on it
     if stage.startswith("train_"):
         selection_path(args).unlink(missing_ok=True)  # it chose among this model's earlier checkpoints
-    if stage.startswith("train_") and output.exists() and "--resume" not in cmds[0]:
-        shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
+        if output.exists() and "--resume" not in cmds[0]:
+            shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
     return cmds, output
 
 
