@@ -6,6 +6,7 @@
     compvla-policy serve --policy replay:DATASET_DIR [--ablation none|no_virtual|position|fixed_k]
     compvla-policy train --dataset DATASET_DIR --out RUN_DIR [--preset paper|small|tiny] [--baseline pi0] ...
     compvla-policy loss-curve RUN_DIR [--log TRAIN_LOG] [--out PNG]
+    compvla-policy average RUN/checkpoints/STEP ... --out DIR  (one checkpoint, the mean of their weights)
 
 The server itself is `services/policy/serve.py`, training is lerobot-train (`services/policy/train.py`);
 torch is imported only for model specs and training.
@@ -68,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_service_arguments(s)
 
-    from . import loss_curve, train
+    from . import average, loss_curve, train
 
     def documented(name: str, module, **kw) -> argparse.ArgumentParser:
         """A subcommand whose description is its module's docstring, kept as written."""
@@ -88,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("run", metavar="RUN_DIR", help="the run directory of compvla-policy train (its --out)")
     c.add_argument("--log", metavar="FILE", default=None, help="rebuild the rows from this saved lerobot-train log")
     c.add_argument("--out", metavar="PNG", default=None, help="where to draw it (default: RUN_DIR/loss.png)")
+    a = documented("average", average, help="average the weights of several checkpoints of one run")
+    average.add_average_arguments(a)
     return p
 
 
@@ -110,6 +113,17 @@ def main(argv: list[str] | None = None) -> int:
             print(f"compvla-policy loss-curve: {draw_run(args.run, args.log, args.out)}")
         except LossCurveError as exc:
             return refuse("compvla-policy loss-curve", exc)
+        return 0
+    if args.command == "average":
+        from .average import AverageError, average
+
+        if extra:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        try:
+            out = average(args.checkpoints, args.out)
+            print(f"compvla-policy average: the mean of {len(args.checkpoints)} checkpoints -> {out}")
+        except AverageError as exc:
+            return refuse("compvla-policy average", exc)
         return 0
     if extra:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
