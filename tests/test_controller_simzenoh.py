@@ -73,7 +73,9 @@ def test_sim_backend_lockstep_tracks_a_move(procs):
     sim = start_sim(procs, "lockstep")
     with session_scope() as s:
         wait_alive(s, sim)
-        backend = SimZenohBackend(s, KEYS, clock="lockstep")
+        # What is under test is lockstep's one step per tick, not the 20 ms deadline, which a loaded
+        # host can miss (a missed reply holds that tick on the last state and shifts the stamps).
+        backend = SimZenohBackend(s, KEYS, clock="lockstep", deadline_s=1.0)
         loop = ControlLoop(backend, EdgeController(), clock="lockstep")
         t_wall = time.monotonic()
         ts, pos, taus, want, t_move, end_ns, P0 = run_move(loop, backend, ticks_for=5000)
