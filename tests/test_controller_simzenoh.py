@@ -124,3 +124,52 @@ def test_sim_backend_realtime_holds_smoothly(procs):
     assert not loop.controller.safety.faults, loop.controller.safety.faults
     assert np.linalg.norm(P1[:3, 3] - P0[:3, 3]) < 0.003
     assert backend.misses < 0.5 * st.ticks  # the 1 kHz state stream arrives (on 2 shared cores, not every ms)
+
+
+def test_a_step_reply_later_than_the_deadline_holds_the_tick_and_counts_a_miss():
+    """A sim stand-in on the real zenoh session answers `…/sim/step` late once: that tick keeps
+    the last state (zero-order hold) and counts a miss; the next reply is taken as it comes."""
+    import threading
+
+    from shared.codec import decode, encode
+    from shared.messages import JointTorqueCommand, RobotState
+
+    delays = {3: 0.3}  # the 3rd step query: answered after 300 ms, past the 50 ms deadline
+    answered = []
+
+    def on_step(query):
+        cmd = decode(query.payload.to_bytes(), JointTorqueCommand)
+        n = len(answered) + 1
+        answered.append(cmd.seq)
+
+        def reply():
+            time.sleep(delays.get(n, 0.0))
+            state = RobotState(
+                stamp_ns=10**12 + n * 1_000_000,
+                q=np.zeros(7),
+                dq=np.zeros(7),
+                tau_measured=np.zeros(7),
+                tcp_pose=[0.5, 0, 0.2, 1, 0, 0, 0],
+                tcp_twist=np.zeros(6),
+                wrench_tcp=np.zeros(6),
+                gripper_width=0.04,
+                mode="test",
+            )
+            query.reply(KEYS.sim("step"), encode(state))
+
+        threading.Thread(target=reply).start()  # the reply comes from elsewhere, as the sim's physics thread's
+
+    with session_scope() as s:
+        queryable = s.declare_queryable(KEYS.sim("step"), on_step)
+        try:
+            backend = SimZenohBackend(s, KEYS, clock="lockstep", deadline_s=0.05)  # step 1: the connect
+            stamps = [backend.now_ns()]
+            for _ in range(3):  # steps 2, 3 (late), 4
+                backend.write(np.zeros(7), 0.04)
+                stamps.append(backend.now_ns())
+        finally:
+            queryable.undeclare()
+    assert backend.misses == 1 and backend.exchanges == 3
+    ms = [(t - 10**12) // 1_000_000 for t in stamps]
+    assert ms == [1, 2, 2, 4]  # the late step held the tick on step 2's state; step 4's came next
+    assert backend.error() is None  # one late reply is not a stale sim

@@ -38,6 +38,8 @@ from .backends import JointReading
 LOCKSTEP_DEADLINE_S = 0.02
 REALTIME_DEADLINE_S = 0.003
 STALE_FAULT_S = 0.5
+# The error reply zenoh itself gives a query that no queryable answered in time (not the sim's).
+ZENOH_TIMEOUT = "Timeout"
 
 
 class SimZenohBackend:
@@ -111,7 +113,10 @@ class SimZenohBackend:
             for reply in self.session.get(self.keys.sim("step"), payload=encode(cmd), timeout=timeout_s):
                 if reply.ok is not None:
                     return decode(reply.ok.payload.to_bytes(), RobotState)
-                self._error = f"sim: {reply.err.payload.to_bytes().decode(errors='replace')[:200]}"
+                reason = reply.err.payload.to_bytes().decode(errors="replace")
+                if reason == ZENOH_TIMEOUT:
+                    return None  # late, not wrong: the tick holds and counts a miss; a sim gone stays stale
+                self._error = f"sim: {reason[:200]}"
         except CodecError as exc:
             self._error = f"sim: bad state reply: {exc}"
         return None
