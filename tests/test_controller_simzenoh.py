@@ -135,6 +135,7 @@ def test_a_step_reply_later_than_the_deadline_holds_the_tick_and_counts_a_miss()
     from shared.messages import JointTorqueCommand, RobotState
 
     delays = {3: 0.3}  # the 3rd step query: answered after 300 ms, past the 50 ms deadline
+    refusals = {5: "sim/step needs --clock lockstep"}  # the 5th: the sim's own error reply
     answered = []
 
     def on_step(query):
@@ -143,6 +144,8 @@ def test_a_step_reply_later_than_the_deadline_holds_the_tick_and_counts_a_miss()
         answered.append(cmd.seq)
 
         def reply():
+            if n in refusals:
+                return query.reply_err(refusals[n].encode())
             time.sleep(delays.get(n, 0.0))
             state = RobotState(
                 stamp_ns=10**12 + n * 1_000_000,
@@ -167,9 +170,11 @@ def test_a_step_reply_later_than_the_deadline_holds_the_tick_and_counts_a_miss()
             for _ in range(3):  # steps 2, 3 (late), 4
                 backend.write(np.zeros(7), 0.04)
                 stamps.append(backend.now_ns())
+            assert backend.error() is None  # one late reply is not a fault
+            backend.write(np.zeros(7), 0.04)  # step 5: refused by the sim
         finally:
             queryable.undeclare()
-    assert backend.misses == 1 and backend.exchanges == 3
     ms = [(t - 10**12) // 1_000_000 for t in stamps]
     assert ms == [1, 2, 2, 4]  # the late step held the tick on step 2's state; step 4's came next
-    assert backend.error() is None  # one late reply is not a stale sim
+    assert backend.misses == 2 and backend.exchanges == 4
+    assert backend.error() == "sim: sim/step needs --clock lockstep"  # the sim's own error is one
