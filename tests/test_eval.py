@@ -198,6 +198,13 @@ def test_the_ablation_cells_are_na_for_a_policy_that_predicts_no_compliance(caps
         (["--task", "erase", "--policy", "scripted", "--policy", "scripted"], "give one --policy"),
         (["--policy", "scripted"], "give --task TASK (or --table"),
         (["--task", "erase", "--episodes", "0"], "--episodes must be at least 1"),
+        (["--task", "pivot", "--shift", "box_half_x"], "give NAME=DELTA"),
+        (["--task", "pivot", "--shift", "height=0.01"], "pivot has no parameter 'height'; it has lip_x, plate"),
+        (["--task", "pivot", "--shift", "box_half_x=-1cm"], "DELTA '-1cm' is not a number"),
+        (["--task", "pivot", "--shift", "plate=0.01", "--shift", "plate=0.02"], "plate is shifted twice"),
+        (["--table", "--shift", "plate=0.01"], "give it with --task, not --table"),
+        (["--task", "pivot", "--shift", "plate=0.01", "--perturb"], "--shift and --perturb are exclusive"),
+        (["--task", "erase", "--shift", "height=0.5"], "erase height: "),  # the first episode's scene refuses it
     ],
 )
 def test_clear_errors(args, message, capsys):
@@ -320,6 +327,26 @@ def test_pivot_a_fixed_stiffness_slips_the_fixture_where_the_demonstrated_compli
     assert peaks["none"] < FIXTURE_HOLD_N - 3.0
     assert not fixed.success and fixed.reason == "pressed too hard: the fixture's clamp slipped"
     assert failure_mode(fixed.reason, fixed.safety_stop, fixed.contact_kept) == "safety_stop"
+
+
+def test_pivot_a_fixed_stiffness_with_the_force_kept_loses_a_face_the_demonstrated_compliance_follows(tmp_path):
+    """The drift failure: where the pushed face stands 4 cm farther along its normal than the
+    demonstrated arc (the box 4 cm shorter, `--shift box_half_x=-0.02`), the demonstration's own
+    k and d (200 N/m along the normal over 8-9 cm of d) follow it and pivot the box; the fixed K of
+    (30 Nm/rad, 500 N/m) with the force kept (d shortened to 3-3.6 cm) loses the contact."""
+    from demos_support import convert_demos, record_demos
+
+    from services.cli.eval import EpisodeRunner
+    from services.policy.replay import ReplayBackend
+
+    ds = convert_demos(record_demos(tmp_path / "mcap", task="pivot", seeds=(2002,), cameras=()), tmp_path / "ds")
+    runner = EpisodeRunner(ReplayBackend(ds), f"replay:{ds}", shift={"box_half_x": -0.02})
+    own = runner.run("pivot", 0, "none")
+    fixed = runner.run("pivot", 0, "fixed_k_force")
+    was, now = own.perturbation["box_half_x"]
+    assert now == pytest.approx(was - 0.02) and fixed.perturbation == own.perturbation
+    assert own.success, own.reason
+    assert not fixed.success and fixed.failure_mode == "lost_contact", (fixed.reason, fixed.contact_kept)
 
 
 @pytest.mark.parametrize(

@@ -70,6 +70,33 @@ def test_perturb_redraws_only_the_uncertain_parameters_and_keeps_the_start(name)
         e.close()
 
 
+def test_shift_displaces_named_parameters_by_fixed_amounts_and_refuses_what_it_cannot():
+    """`SimEnv(shift=...)` (`compvla eval --shift`): the seed's scene with named parameters moved
+    by exact amounts (what follows from them rebuilt), the rest and the arm's start unchanged."""
+    from services.sim.tasks.base import SceneShiftError
+
+    base = SimEnv("pivot", 5, cameras=())
+    short = SimEnv("pivot", 5, cameras=(), shift={"box_half_x": -0.015})
+    was = base.task.params["box_half_x"]
+    assert short.perturbation == {"box_half_x": (was, pytest.approx(was - 0.015, abs=1e-12))}
+    assert {p: v for p, v in short.task.params.items() if p != "box_half_x"} == {
+        p: v for p, v in base.task.params.items() if p != "box_half_x"
+    }
+    size = short.model.geom("pivot_box").size[0]
+    assert size == pytest.approx(was - 0.015) and base.model.geom("pivot_box").size[0] == pytest.approx(was)
+    assert short.task.box_center0[0] == pytest.approx(base.task.box_center0[0] - 0.015)  # derived again
+    np.testing.assert_allclose(short.robot.tcp_pose(), base.robot.tcp_pose(), atol=1e-9)
+    with pytest.raises(SceneShiftError, match="pivot has no parameter 'height'; its declared parameters: lip_x"):
+        SimEnv("pivot", 5, cameras=(), shift={"height": 0.01})
+    lo, hi = TASKS["pivot"].randomisation["box_half_x"]
+    with pytest.raises(SceneShiftError, match=rf"outside the admissible \[{lo - (hi - lo):g}, {hi + (hi - lo):g}\]"):
+        SimEnv("pivot", 5, cameras=(), shift={"box_half_x": -(was - lo) - (hi - lo) - 1e-3})
+    with pytest.raises(ValueError, match="exclusive"):
+        SimEnv("pivot", 5, cameras=(), shift={"plate": 0.001}, perturb=0)
+    for e in (base, short):
+        e.close()
+
+
 def test_the_scene_estimate_is_off_by_a_constant_bounded_error():
     errors = []
     for s in range(10):

@@ -27,6 +27,8 @@ i mod N of that task in its own scene seed (services/policy/replay.py). `--pertu
 episode i's scene within its task's declared uncertainty (`SimEnv(perturb=i)`: the task's
 `uncertain` parameters re-drawn, the arm's start and the demonstration unchanged), what a
 learned policy's pose error does to a trajectory that is executed as it was demonstrated.
+`--shift NAME=DELTA` instead displaces named declared parameters by exact amounts
+(`SimEnv(shift=...)`, `Task.shift`): a sensitivity sweep's deterministic perturbation.
 
 Failure modes (`FAILURE_MODES`, counted per run): the robot's safety stop or the task's own
 "pressed too hard"; lost contact (the policy meant to press, by its own k and d before any
@@ -44,7 +46,7 @@ each run's first episode) when matplotlib is installed (`pip install matplotlib`
 `dev` and `all` extras). With `--json` the last stdout line is one JSON object of the figures.
 
 Resuming: with `--out DIR` every finished episode is appended to DIR/episodes.jsonl at once, and
-a run into the same DIR with the same `--perturb` and `--max-seconds` takes the episodes recorded
+a run into the same DIR with the same `--perturb` (or `--shift`) and `--max-seconds` takes the episodes recorded
 there (policy spec, task, ablation and seed match) instead of running them again, so an
 interrupted grid goes on where it stopped. A line cut off by a crash is dropped with a warning
 (that episode runs again); a journal written with other options is refused.
@@ -230,13 +232,20 @@ class EpisodeRunner:
     """Runs episodes of one policy backend; the EdgeController (and its kinematics) is built once."""
 
     def __init__(
-        self, backend: PolicyBackend, spec: str, *, max_seconds: float | None = None, perturb: bool = False
+        self,
+        backend: PolicyBackend,
+        spec: str,
+        *,
+        max_seconds: float | None = None,
+        perturb: bool = False,
+        shift: dict[str, float] | None = None,
     ) -> None:
         from services.controller.core import EdgeController
 
         self.backend, self.spec = backend, spec
         self.max_seconds = max_seconds
         self.perturb = perturb  # displace each episode's scene within its task's declared uncertainty
+        self.shift = dict(shift or {})  # or displace named parameters by fixed amounts (`Task.shift`)
         self.controller = EdgeController()
 
     def run(
@@ -273,6 +282,7 @@ class EpisodeRunner:
             seed,
             cameras=tuple(backend.cameras),
             perturb=episode if self.perturb else None,
+            shift=self.shift or None,
             options=SceneOptions(width=size[0], height=size[1]) if size else None,
         )
         t_wall = time.perf_counter()
@@ -723,6 +733,14 @@ def add_arguments(ev) -> None:
         help="displace every episode's scene within its task's declared uncertainty (Task.uncertain: "
         "erase's board height and tilt, ...); a replay keeps its demonstration",
     )
+    ev.add_argument(
+        "--shift",
+        action="append",
+        default=None,
+        metavar="NAME=DELTA",
+        help="displace the task's declared parameter NAME by DELTA (SI units, rad) from every episode's "
+        "seed (a replay's: its demonstration's), e.g. box_half_x=-0.02; repeatable; a sweep's --perturb",
+    )
     ev.add_argument("--table", action="store_true", help="run the paper's Table 1 grid and its two ablations")
     ev.add_argument(
         "--out", metavar="DIR", default=None,
@@ -746,9 +764,39 @@ def add_arguments(ev) -> None:
     ev.add_argument("--device", default=None, help="torch device for model policies (default: cuda when present)")
 
 
+def parse_shift(items: list[str] | None, task: str | None, *, table: bool) -> dict[str, float]:
+    """`--shift NAME=DELTA ...` -> {name: delta}, each NAME one of `task`'s declared parameters."""
+    from services.sim.tasks import task_class
+
+    if not items:
+        return {}
+    if table or not task:
+        raise EvalError("--shift names one task's parameters: give it with --task, not --table")
+    declared = task_class(task).randomisation
+    shift: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise EvalError(f"--shift {item!r}: give NAME=DELTA, e.g. box_half_x=-0.02")
+        if name not in declared:
+            raise EvalError(f"--shift {item!r}: {task} has no parameter {name!r}; it has {', '.join(declared)}")
+        if name in shift:
+            raise EvalError(f"--shift {item!r}: {name} is shifted twice")
+        try:
+            delta = float(value)
+        except ValueError:
+            raise EvalError(f"--shift {item!r}: DELTA {value!r} is not a number") from None
+        if not math.isfinite(delta):
+            raise EvalError(f"--shift {item!r}: DELTA must be finite")
+        shift[name] = delta
+    return shift
+
+
 def run_eval(args, out=None, progress=None) -> int:
     """`compvla eval` with parsed `args`; tables to `out` (stdout), progress to `progress` (stderr)."""
     from services.sim.tasks import TASKS
+    from services.sim.tasks.base import SceneShiftError
 
     out, progress = out or sys.stdout, progress or sys.stderr
 
@@ -771,12 +819,17 @@ def run_eval(args, out=None, progress=None) -> int:
         for t in tasks:
             if t not in TASKS:
                 raise EvalError(f"unknown task {t!r}; valid tasks: {', '.join(TASKS)}")
+        shift = parse_shift(getattr(args, "shift", None), args.task, table=args.table)
+        if shift and getattr(args, "perturb", False):
+            raise EvalError("--shift and --perturb are exclusive: a scene is shifted or re-drawn, not both")
         journal = None
         anchor = getattr(args, "anchor", "measured")
         if args.out:
             settings = {"perturb": bool(getattr(args, "perturb", False)), "max_seconds": args.max_seconds}
             if anchor != "measured":  # journals of the default stay as they were
                 settings["anchor"] = anchor
+            if shift:
+                settings["shift"] = shift
             journal = EpisodeJournal(Path(args.out), settings, progress=progress)
         runners = {}
         for spec in policies:
@@ -787,7 +840,7 @@ def run_eval(args, out=None, progress=None) -> int:
                 if reason:
                     raise EvalError(f"policy {spec} cannot run task {args.task!r}: {reason}")
             runners[spec] = EpisodeRunner(
-                backend, spec, max_seconds=args.max_seconds, perturb=bool(getattr(args, "perturb", False))
+                backend, spec, max_seconds=args.max_seconds, perturb=bool(getattr(args, "perturb", False)), shift=shift
             )
     except EvalError as exc:
         print(f"compvla eval: {exc}", file=progress)
@@ -795,12 +848,16 @@ def run_eval(args, out=None, progress=None) -> int:
     cells = table_plan(tasks) if args.table else [(args.task, args.ablation)]
     t0 = time.perf_counter()
     runs: dict[tuple[str, str, str], RunResult] = {}
-    for spec, runner in runners.items():
-        for task, ablation in cells:
-            runs[(spec, task, ablation)] = run_policy(
-                runner, task, ablation, args.episodes, args.seed, progress=progress, rrd=getattr(args, "rrd", None),
-                journal=journal,
-            )  # fmt: skip
+    try:
+        for spec, runner in runners.items():
+            for task, ablation in cells:
+                runs[(spec, task, ablation)] = run_policy(
+                    runner, task, ablation, args.episodes, args.seed, progress=progress,
+                    rrd=getattr(args, "rrd", None), journal=journal,
+                )  # fmt: skip
+    except SceneShiftError as exc:  # found at the first seed whose scene it cannot shift
+        print(f"compvla eval: --shift: {exc} (the episodes before it are kept in --out's journal)", file=progress)
+        return 2
     ordered = list(runs.values())
     if args.table:
         print(format_tables(runs, policies, tasks), file=out)
@@ -813,6 +870,7 @@ def run_eval(args, out=None, progress=None) -> int:
             "seed": args.seed,
             "max_seconds": args.max_seconds,
             "perturb": bool(getattr(args, "perturb", False)),
+            **({"shift": shift} if shift else {}),
             "wall_s": round(time.perf_counter() - t0, 2),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }

@@ -34,6 +34,7 @@ class SimEnv:
         camera_hz: float = 10.0,
         cameras: tuple[str, ...] = CAMERAS,
         perturb: int | None = None,
+        shift: dict[str, float] | None = None,
     ) -> None:
         unknown = set(cameras) - set(CAMERAS)
         if unknown:
@@ -50,16 +51,24 @@ class SimEnv:
         self.cameras = tuple(cameras)
         self._renderer: CameraRenderer | None = None
         self.task_id = ""
-        self.reset(task, seed, perturb=perturb)
+        self.reset(task, seed, perturb=perturb, shift=shift)
 
     # --- lifecycle ----------------------------------------------------------------------
     def reset(
-        self, task: str | None = None, seed: int | None = None, task_id: str = "", perturb: int | None = None
+        self,
+        task: str | None = None,
+        seed: int | None = None,
+        task_id: str = "",
+        perturb: int | None = None,
+        shift: dict[str, float] | None = None,
     ) -> RobotState:
         """A fresh scene of `task` from `seed`. `perturb` (an integer) re-draws the task's uncertain
         parameters (`Task.uncertain`, inside their declared bounds) from its own stream: the
         seed's scene displaced as far as the task declares it can be, the arm's start unchanged.
+        `shift` (name -> delta, `Task.shift`) instead displaces named parameters by fixed amounts.
         What changed is in `self.perturbation` (name -> (seed's value, perturbed value))."""
+        if perturb is not None and shift:
+            raise ValueError("perturb and shift are exclusive: a scene is re-drawn or shifted, not both")
         name = task or self.task.name
         cls = task_class(name)
         self.seed = int(seed if seed is not None else getattr(self, "seed", 0))
@@ -67,6 +76,8 @@ class SimEnv:
         self.perturbation: dict[str, tuple[float, float]] = {}
         if perturb is not None:
             self.perturbation = self.task.perturb(np.random.default_rng([self.seed, PERTURB_STREAM, int(perturb)]))
+        if shift:
+            self.perturbation = self.task.shift(shift)
         # The perception error of this episode (its own stream: the scene is the seed's either way).
         noise = np.random.default_rng([self.seed, PERCEPTION_STREAM])
         self._scene_bias = np.eye(4)

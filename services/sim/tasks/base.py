@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
@@ -12,6 +13,10 @@ from shared.fr3 import GRIPPER_MAX_M
 
 # The FR3 hand's home orientation: TCP z pointing down, hand x along the base y axis.
 TCP_DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+class SceneShiftError(ValueError):
+    """A `Task.shift` that names no declared parameter or lands outside the admissible range."""
 
 
 @dataclass
@@ -55,6 +60,37 @@ class Task(ABC):
             lo, hi = self.randomisation[name]
             old, self.params[name] = self.params[name], float(rng.uniform(lo, hi))
             changed[name] = (old, self.params[name])
+        self.derive()
+        return changed
+
+    @classmethod
+    def shift_range(cls, name: str) -> tuple[float, float]:
+        """Where `shift` may take parameter `name`: its declared bounds widened by their width."""
+        lo, hi = cls.randomisation[name]
+        return lo - (hi - lo), hi + (hi - lo)
+
+    def shift(self, deltas: dict[str, float]) -> dict[str, tuple[float, float]]:
+        """Displace declared parameters by fixed amounts from the seed's values (before `build`):
+        a sweep's deterministic `perturb`. A shifted value may leave the declared bounds by at most
+        their width on either side (a sensitivity study looks past the declared uncertainty; a
+        box of negative length is no scene); returns name -> (seed's value, shifted value)."""
+        changed = {}
+        for name, delta in deltas.items():
+            if name not in self.randomisation:
+                raise SceneShiftError(
+                    f"{self.name} has no parameter {name!r}; its declared parameters: {', '.join(self.randomisation)}"
+                )
+            lo, hi = self.randomisation[name]
+            old, new = self.params[name], self.params[name] + float(delta)
+            low, high = self.shift_range(name)
+            if not (math.isfinite(new) and low - 1e-12 <= new <= high + 1e-12):
+                raise SceneShiftError(
+                    f"{self.name} {name}: {old:g} shifted by {delta:g} is {new:g}, outside the admissible "
+                    f"[{low:g}, {high:g}] (the declared [{lo:g}, {hi:g}] widened by its width)"
+                )
+            changed[name] = (old, new)
+        for name, (_, new) in changed.items():
+            self.params[name] = new
         self.derive()
         return changed
 
