@@ -21,7 +21,8 @@ y and its mass (a heavier box takes a harder push). A push that yields along the
 (the demonstrations' own k and d: 200 N/m over 8-9 cm) absorbs that offset within the
 clamp's hold; the same push with a stiff 500 N/m spring slips the clamp when d is kept
 (up to the controller's 40 N spring bound) and leaves the face when the force is kept and
-the face stands farther than its 3 cm of d.
+the face stands farther than its 3 cm of d (`benchmarks/pivot_offset.py` measures both against
+the face's offset, set exactly with `compvla eval --shift box_half_x=...`).
 """
 
 from __future__ import annotations
