@@ -3,7 +3,7 @@
     python scripts/reproduce.py [--work DIR] [--tasks erase,pivot,cup_dispense,pick_place]
                                 [--demos 100] [--steps N] [--episodes 20] [--stages S1,S2,...]
                                 [--max-seconds 20] [--candidates 4] [--select-episodes 5]
-                                [--redo STAGE] [--jobs 2] [--dry-run]
+                                [--train-seeds 1000,...] [--redo STAGE] [--jobs 2] [--dry-run]
 
 (`make reproduce` runs it with the defaults into runs/reproduce.) Stages, in order:
 
@@ -15,12 +15,15 @@
   frames, which a data loader on two cores reads fast enough, unlike AV1 video);
 - `train_compvla`, `train_pi0`: `compvla-policy train --preset small` (lerobot-train), CompVLA
   and the pi0 baseline of the same backbone, on that dataset; with `--jobs` >= 2 both at once,
-  the cores shared between them (OMP_NUM_THREADS); a checkpoint every 500 steps;
+  the cores shared between them (OMP_NUM_THREADS); a checkpoint every 500 steps; each model once
+  per `--train-seeds` seed (lerobot's `seed`; default 1000, lerobot's own: WORK/runs/<model>,
+  another seed S: WORK/runs/<model>_s<S>), `--jobs` runs at a time;
 - `select`: each model's checkpoint for the table, chosen on validation scenes of its own (seeds
   500.., apart from the demonstrations' and the evaluation's): `--candidates` checkpoints from the
   run's second half, the last among them, each run `--select-episodes` episodes a task with
-  `--perturb`; the best mean of the tasks' metrics wins (a tie: the later step). The scores and
-  the choice go to WORK/select/selected.json;
+  `--perturb`; the best mean of the tasks' metrics wins (a tie: the later step), over every
+  training seed's candidates (on CPU one seed's checkpoints can erase 10% where another's erase
+  90%). The scores and the choice go to WORK/select/selected.json;
 - `eval`: the cells of `compvla eval --table` (Table 1, and Tables 2 and 3's ablations of CompVLA)
   with both selected checkpoints (the last ones without a selection) on held-out seeds with
   `--perturb` and `--max-seconds`, `--jobs` cells at a time, each into WORK/eval/cells/ with its
@@ -54,6 +57,7 @@ SELECT_SEED = 500  # validation scenes for choosing a checkpoint: neither traine
 SAVE_FREQ = 500  # steps between checkpoints
 CAMERAS, CAMERA_SIZE, CAMERA_HZ = "front,wrist", "64x64", 10  # the small preset's inputs
 POLICIES = ("compvla", "pi0")
+TRAIN_SEED = 1000  # lerobot's default seed: its run is WORK/runs/<model>, another seed's WORK/runs/<model>_s<seed>
 
 
 class ReproduceError(Exception):
@@ -83,6 +87,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--select-episodes", type=int, default=5, help="validation episodes a task and checkpoint (default 5)"
     )
     p.add_argument("--stages", default=",".join(STAGES), help=f"comma list of stages to run ({', '.join(STAGES)})")
+    p.add_argument(
+        "--train-seeds",
+        default=str(TRAIN_SEED),
+        metavar="S1,S2,...",
+        help=f"training seeds, one run of each model per seed; select chooses among them all (default {TRAIN_SEED})",
+    )
     p.add_argument("--redo", action="append", default=[], metavar="STAGE", help="run STAGE even if it is done")
     p.add_argument(
         "--jobs", type=int, default=2, help="recordings, trainings or evaluation cells at a time (default 2)"
@@ -92,8 +102,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     args.tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     args.stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    args.train_seeds = parse_seeds(args.train_seeds)
     check_args(args)
     return args
+
+
+def parse_seeds(text: str) -> list[int]:
+    """`--train-seeds 1000,2` -> [1000, 2]: whole numbers >= 0, each once, at least one."""
+    seeds = []
+    for item in (t.strip() for t in text.split(",")):
+        if not item.isdigit():
+            raise ReproduceError(f"--train-seeds {text!r}: {item!r} is not a seed (a whole number >= 0)")
+        if int(item) in seeds:
+            raise ReproduceError(f"--train-seeds {text!r}: seed {int(item)} is given twice")
+        seeds.append(int(item))
+    return seeds
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -134,13 +157,22 @@ class Stages:
         self.path = work / "stages.json"
         self.done: dict[str, dict] = json.loads(self.path.read_text()) if self.path.is_file() else {}
 
-    def mark(self, stage: str, seconds: float, output: Path) -> None:
-        self.done[stage] = {"seconds": round(seconds, 1), "bytes": du(output), "output": str(output)}
+    def mark(self, stage: str, seconds: float, output: Path | list[Path], **extra) -> None:
+        outputs = output if isinstance(output, list) else [output]
+        self.done[stage] = {"seconds": round(seconds, 1), "bytes": sum(du(o) for o in outputs),
+                            "output": ", ".join(map(str, outputs)), **extra}  # fmt: skip
         self.done[stage]["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.done, indent=1))
         tmp.replace(self.path)  # never a half-written record
+
+    def finished(self, stage: str, args: argparse.Namespace) -> bool:
+        """Whether `stage` is recorded done as `args` would run it (a training: for the same seeds)."""
+        rec = self.done.get(stage)
+        if rec is None:
+            return False
+        return not stage.startswith("train_") or rec.get("train_seeds", [TRAIN_SEED]) == args.train_seeds
 
 
 def du(path: Path) -> int:
@@ -152,6 +184,12 @@ def du(path: Path) -> int:
 def checkpoint(run: Path, step: int | None = None) -> Path:
     """A training run's checkpoint at `step` (lerobot's zero-padded folder), or its last."""
     return run / "checkpoints" / ("last" if step is None else f"{step:06d}") / "pretrained_model"
+
+
+def train_runs(args: argparse.Namespace, name: str) -> list[tuple[int, Path]]:
+    """(seed, run folder) of each of model `name`'s trainings, in `--train-seeds` order."""
+    runs = args.work / "runs"
+    return [(seed, runs / (name if seed == TRAIN_SEED else f"{name}_s{seed}")) for seed in args.train_seeds]
 
 
 def final_steps(args: argparse.Namespace) -> int:
@@ -195,14 +233,13 @@ def model_checkpoint(args: argparse.Namespace, name: str) -> Path:
         chosen = json.loads(path.read_text()).get(name)
         if chosen is not None:
             return Path(chosen["checkpoint"])
-    return checkpoint(args.work / "runs" / name)
+    return checkpoint(train_runs(args, name)[0][1])
 
 
-def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Path]:
+def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Path | list[Path]]:
     """The commands of a stage (run in parallel for demos, one after the other otherwise) and its output."""
     w = args.work
     demos, dataset = w / "demos", w / "dataset"
-    device = ["--device", args.device] if args.device else []
     if stage == "demos":
         return [
             [
@@ -230,21 +267,29 @@ def commands(stage: str, args: argparse.Namespace) -> tuple[list[list[str]], Pat
         cmd = [_bin("compvla-recorder"), "convert", str(demos), str(dataset), "--cameras", CAMERAS, "--images"]
         return [cmd], dataset
     if stage in ("train_compvla", "train_pi0"):
-        run = w / "runs" / stage.removeprefix("train_")
-        cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
-        cmd += ["--save-freq", str(save_freq(args))]
-        if stage == "train_pi0":
-            cmd += ["--baseline", "pi0"]
-        if args.steps is not None:
-            cmd += ["--steps", str(args.steps)]
-        if (run / "checkpoints" / "last" / "pretrained_model" / "train_config.json").is_file():
-            cmd.append("--resume")
-        return [cmd + device], run
+        runs = train_runs(args, stage.removeprefix("train_"))
+        return [train_command(args, stage, seed, run) for seed, run in runs], [run for _, run in runs]
     if stage == "select":
         return select_cells(args), w / "select"
     if stage == "eval":
         return eval_cells(args), w / "eval"
     raise ReproduceError(f"unknown stage {stage!r}")
+
+
+def train_command(args: argparse.Namespace, stage: str, seed: int, run: Path) -> list[str]:
+    """`compvla-policy train` of one training stage and seed into `run` (resumed where it has a checkpoint)."""
+    dataset = args.work / "dataset"
+    cmd = [_bin("compvla-policy"), "train", "--dataset", str(dataset), "--out", str(run), "--preset", "small"]
+    cmd += ["--save-freq", str(save_freq(args))]
+    if stage == "train_pi0":
+        cmd += ["--baseline", "pi0"]
+    if args.steps is not None:
+        cmd += ["--steps", str(args.steps)]
+    if seed != TRAIN_SEED:
+        cmd += ["--seed", str(seed)]
+    if (run / "checkpoints" / "last" / "pretrained_model" / "train_config.json").is_file():
+        cmd.append("--resume")
+    return cmd + (["--device", args.device] if args.device else [])
 
 
 def _policy_spec(args: argparse.Namespace, name: str) -> str:
@@ -258,15 +303,15 @@ def _eval_common(args: argparse.Namespace, episodes: int | None = None, seed: in
     return ["--episodes", str(n), "--seed", str(seed), "--perturb", "--max-seconds", str(args.max_seconds), *device]
 
 
-def select_cell(args: argparse.Namespace, name: str, step: int, task: str) -> Path:
-    """WORK/select/cells/<model>_<step>_<task>: one candidate's validation episodes of one task."""
-    return args.work / "select" / "cells" / f"{name}_{step:06d}_{task}"
+def select_cell(args: argparse.Namespace, run: Path, step: int, task: str) -> Path:
+    """WORK/select/cells/<run>_<step>_<task>: one candidate's validation episodes of one task."""
+    return args.work / "select" / "cells" / f"{run.name}_{step:06d}_{task}"
 
 
-def candidates(args: argparse.Namespace, name: str) -> list[int]:
-    """The steps the selection of model `name` compares: of its saved checkpoints, or (before it
+def candidates(args: argparse.Namespace, run: Path) -> list[int]:
+    """The steps the selection compares of training `run`: of its saved checkpoints, or (before it
     has trained: a dry run) of those its training will save."""
-    saved = saved_steps(args.work / "runs" / name)
+    saved = saved_steps(run)
     if not saved:
         final, every = final_steps(args), save_freq(args)
         saved = sorted({*range(every, final + 1, every), final})
@@ -278,37 +323,50 @@ def select_cells(args: argparse.Namespace) -> list[list[str]]:
     WORK/select/cells/<model>_<step>_<task> (its own journal)."""
     cells = []
     for name in POLICIES:
-        for step in candidates(args, name):
-            spec = f"{name}:{checkpoint(args.work / 'runs' / name, step)}"
+        for run, step in ((r, step) for _, r in train_runs(args, name) for step in candidates(args, r)):
+            spec = f"{name}:{checkpoint(run, step)}"
             for task in args.tasks:
-                out = select_cell(args, name, step, task)
+                out = select_cell(args, run, step, task)
                 cells.append([_bin("compvla"), "eval", "--task", task, "--policy", spec,
                               *_eval_common(args, args.select_episodes, SELECT_SEED), "--out", str(out)])  # fmt: skip
     return cells
 
 
+def candidate_label(seed: int, step: int) -> str:
+    """A candidate's key in selected.json: its step, and its training seed where not the default."""
+    return str(step) if seed == TRAIN_SEED else f"s{seed}/{step}"
+
+
 def choose_checkpoints(args: argparse.Namespace) -> dict:
-    """Score every candidate from its cells' results (the mean over tasks of each task's mean
-    metric), keep the best of each model (a tie: the later step), write WORK/select/selected.json
-    and print the scores."""
+    """Score every candidate of every training seed from its cells' results (the mean over tasks
+    of each task's mean metric), keep the best of each model (a tie: the later step, then the
+    seed given first), write WORK/select/selected.json and print the scores."""
     chosen = {}
     for name in POLICIES:
-        scores: dict[int, dict[str, float]] = {}
-        for step in candidates(args, name):
-            per_task = {}
-            for task in args.tasks:
-                path = select_cell(args, name, step, task) / "results.json"
-                try:
-                    per_task[task] = float(json.loads(path.read_text())["runs"][0]["metric_mean"])
-                except (OSError, ValueError, KeyError, IndexError) as exc:
-                    msg = f"select: no result for {name} step {step} on {task} in {path}: {exc}"
-                    raise ReproduceError(msg) from exc
-            scores[step] = {**per_task, "mean": sum(per_task.values()) / len(per_task)}
-        best = max(scores, key=lambda st: (round(scores[st]["mean"], 9), st))
-        chosen[name] = {"step": best, "checkpoint": str(checkpoint(args.work / "runs" / name, best)),
-                        "scores": {str(st): sc for st, sc in scores.items()}}  # fmt: skip
-        print(f"[select] {name}: " + ", ".join(f"step {st} {sc['mean']:.3f}" for st, sc in scores.items())
-              + f" -> step {best}", flush=True)  # fmt: skip
+        scores: dict[tuple[int, int], dict[str, float]] = {}
+        for seed, run in train_runs(args, name):
+            for step in candidates(args, run):
+                per_task = {}
+                for task in args.tasks:
+                    path = select_cell(args, run, step, task) / "results.json"
+                    try:
+                        per_task[task] = float(json.loads(path.read_text())["runs"][0]["metric_mean"])
+                    except (OSError, ValueError, KeyError, IndexError) as exc:
+                        which = f"step {step}" if seed == TRAIN_SEED else f"seed {seed} step {step}"
+                        msg = f"select: no result for {name} {which} on {task} in {path}: {exc}"
+                        raise ReproduceError(msg) from exc
+                scores[(seed, step)] = {**per_task, "mean": sum(per_task.values()) / len(per_task)}
+        order = {seed: i for i, seed in enumerate(args.train_seeds)}
+        seed, step = max(scores, key=lambda k: (round(scores[k]["mean"], 9), k[1], -order[k[0]]))
+        run = dict(train_runs(args, name))[seed]
+        chosen[name] = {"step": step, "train_seed": seed, "checkpoint": str(checkpoint(run, step)),
+                        "scores": {candidate_label(*k): sc for k, sc in scores.items()}}  # fmt: skip
+
+        def said(k: tuple[int, int]) -> str:
+            return f"step {k[1]}" if k[0] == TRAIN_SEED else f"seed {k[0]} step {k[1]}"
+
+        print(f"[select] {name}: " + ", ".join(f"{said(k)} {sc['mean']:.3f}" for k, sc in scores.items())
+              + f" -> {said((seed, step))}", flush=True)  # fmt: skip
     record = {"seed": SELECT_SEED, "episodes": args.select_episodes, "tasks": args.tasks, **chosen}
     path = selection_path(args)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -379,27 +437,30 @@ def check_inputs(stage: str, args: argparse.Namespace) -> None:
         raise ReproduceError(f"{stage}: no dataset in {w / 'dataset'}: run the convert stage first")
     if stage == "select":
         for name in POLICIES:
-            if not saved_steps(w / "runs" / name):
-                raise ReproduceError(f"select: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
+            for _, run in train_runs(args, name):
+                if not saved_steps(run):
+                    raise ReproduceError(f"select: no {name} checkpoint in {run}: run train_{name} first")
     if stage == "eval":
         for name in POLICIES:
             if not (model_checkpoint(args, name) / "config.json").is_file():
                 raise ReproduceError(f"eval: no {name} checkpoint in {w / 'runs' / name}: run train_{name} first")
 
 
-def prepare(stage: str, args: argparse.Namespace, fresh: bool = False) -> tuple[list[list[str]], Path]:
-    """A stage's commands and output, its stale output removed first.
+def prepare(stage: str, args: argparse.Namespace, fresh: bool = False) -> tuple[list[list[str]], Path | list[Path]]:
+    """A stage's commands and output (a training's: one run a seed), its stale output removed first.
 
     `fresh`: the stage's earlier output is stale (redone, or a stage before it ran since)."""
     output = commands(stage, args)[1]
-    if output.exists() and (fresh or stage == "convert"):
-        # a converter interrupted half-way also leaves a dataset it cannot append to
-        shutil.rmtree(output)
+    for out in output if isinstance(output, list) else [output]:
+        if out.exists() and (fresh or stage == "convert"):
+            # a converter interrupted half-way also leaves a dataset it cannot append to
+            shutil.rmtree(out)
     cmds = commands(stage, args)[0]  # after the removal: whether training resumes depends on it
     if stage.startswith("train_"):
         selection_path(args).unlink(missing_ok=True)  # it chose among this model's earlier checkpoints
-        if output.exists() and "--resume" not in cmds[0]:
-            shutil.rmtree(output)  # stopped before its first checkpoint: nothing to resume from
+        for cmd, run in zip(cmds, output, strict=True):
+            if run.exists() and "--resume" not in cmd:
+                shutil.rmtree(run)  # stopped before its first checkpoint: nothing to resume from
     return cmds, output
 
 
@@ -463,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         todo = []
         for stage in [s for s in STAGES if s in args.stages]:
             stale = any(_rank(t) < _rank(stage) for t in todo)  # a stage before it runs: its inputs change
-            if stage in stages.done and stage not in args.redo and not stale:
+            if stages.finished(stage, args) and stage not in args.redo and not stale:
                 rec = stages.done[stage]
                 print(f"[{stage}] done already ({rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB): skipped")
             else:
@@ -498,11 +559,12 @@ def main(argv: list[str] | None = None) -> int:
                     choose_checkpoints(args)
                 if stage == "eval":
                     run_eval_tables(args)
-                stages.mark(stage, time.monotonic() - t0, outputs[stage])
+                extra = {"train_seeds": args.train_seeds} if stage.startswith("train_") else {}
+                stages.mark(stage, time.monotonic() - t0, outputs[stage], **extra)
                 rec = stages.done[stage]
-                print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {outputs[stage]}")
+                print(f"[{stage}] finished in {rec['seconds']:.0f} s, {rec['bytes'] / 1e6:.1f} MB in {rec['output']}")
 
-            parallel = args.jobs if group[0] in ("demos", "select", "eval") else len(group)
+            parallel = args.jobs if group[0] in ("demos", "select", "eval") else min(args.jobs, len(tagged))
             run_commands(tagged, parallel, on_done=finished)
             ran |= {_rank(s) for s in group}
             todo = [s for s in todo if s not in group]

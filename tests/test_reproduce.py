@@ -11,7 +11,7 @@ from compvla_test_support import ROOT
 SCRIPT = str(ROOT / "scripts" / "reproduce.py")
 
 
-def reproduce(*args, timeout=600):
+def reproduce(*args, timeout=840):
     return subprocess.run([sys.executable, SCRIPT, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -28,6 +28,9 @@ def reproduce(*args, timeout=600):
         (["--select-episodes", "0"], "--select-episodes must be >= 1"),
         (["--episodes", "501"], "validation seeds 500-504 overlap the evaluation's seeds 0-500"),
         (["--select-episodes", "600"], "overlap the demonstrations' seeds 1000-1099"),
+        (["--train-seeds", "1000,x"], "--train-seeds '1000,x': 'x' is not a seed"),
+        (["--train-seeds", "2,-1"], "'-1' is not a seed"),
+        (["--train-seeds", "2,3,2"], "seed 2 is given twice"),
     ],
 )
 def test_bad_input_is_refused_naming_it(tmp_path, args, message):
@@ -76,6 +79,34 @@ def test_dry_run_names_every_command_with_held_out_seeds(tmp_path):
     assert not (tmp_path / "w").exists()
 
 
+def test_every_training_seed_trains_each_model_and_the_selection_compares_them_all(tmp_path):
+    w = tmp_path / "w"
+    r = reproduce("--work", str(w), "--dry-run", "--tasks", "erase", "--steps", "50", "--train-seeds", "1000,7")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    for name in ("compvla", "pi0"):
+        train = [ln for ln in lines if ln.startswith(f"[train_{name}] would run")]
+        # lerobot's default seed keeps its run folder and command; another seed its own of both
+        assert len(train) == 2 and f"--out {w}/runs/{name} " in train[0] and "--seed" not in train[0], train
+        assert f"--out {w}/runs/{name}_s7 " in train[1] and "--seed 7" in train[1], train
+        select = [ln for ln in lines if ln.startswith("[select] would run: ") and f"--policy {name}:" in ln]
+        assert len(select) == 2 * 3 and sum(f"{w}/runs/{name}_s7/checkpoints/" in ln for ln in select) == 3
+        assert sum(f"--out {w}/select/cells/{name}_s7_0000" in ln for ln in select) == 3
+
+
+def test_a_training_done_for_other_seeds_runs_again(tmp_path):
+    w = tmp_path / "w"
+    w.mkdir()
+    done = {"seconds": 1.0, "bytes": 0, "output": "x", "finished": "now"}
+    stages = ("demos", "convert", "train_compvla", "train_pi0", "select", "eval")
+    (w / "stages.json").write_text(json.dumps({s: done for s in stages}))  # trained with the default seed
+    r = reproduce("--work", str(w), "--dry-run", "--train-seeds", "1000")
+    assert r.returncode == 0 and r.stdout.count("done already") == 6, r.stdout
+    r = reproduce("--work", str(w), "--dry-run", "--train-seeds", "1000,3")
+    ran = {ln.split("]")[0][1:] for ln in r.stdout.splitlines() if "would run" in ln}
+    assert ran == {"train_compvla", "train_pi0", "select", "eval"}, r.stdout
+
+
 def test_a_stage_run_again_runs_the_ones_after_it(tmp_path):
     w = tmp_path / "w"
     w.mkdir()
@@ -103,12 +134,13 @@ def test_demos_and_convert_run_and_are_skipped_when_done(tmp_path):
     assert r.returncode == 0 and r.stdout.count("done already") == 2, r.stdout
 
 
-@pytest.mark.timeout(600)  # six stages of real processes: a few minutes on a loaded 2-core host
+@pytest.mark.timeout(900)  # six stages of real processes: a few minutes on a loaded 2-core host
 def test_the_whole_chain_runs_from_nothing_and_builds_the_table_from_the_cells_journals(tmp_path):
-    """Every stage on a tiny scale: one demonstration, two training steps a model, one episode a cell."""
+    """Every stage on a tiny scale: one demonstration, two training seeds a model of two steps
+    each, one episode a cell."""
     w = tmp_path / "w"
     args = ["--work", str(w), "--tasks", "erase", "--demos", "1", "--steps", "2", "--episodes", "1",
-            "--select-episodes", "1", "--max-seconds", "0.5", "--device", "cpu"]  # fmt: skip
+            "--select-episodes", "1", "--max-seconds", "0.5", "--device", "cpu", "--train-seeds", "1000,5"]  # fmt: skip
     r = reproduce(*args)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert set(json.loads((w / "stages.json").read_text())) == {"demos", "convert", "train_compvla", "train_pi0",
@@ -126,11 +158,15 @@ def test_the_whole_chain_runs_from_nothing_and_builds_the_table_from_the_cells_j
     ran = {(x["policy"].split(":")[0], x["ablation"]) for x in results["runs"] if not x["unsupported"]}
     assert ran == {("compvla", "none"), ("compvla", "no_virtual"), ("compvla", "position"), ("pi0", "none")}
     assert "Table 2" in out and "4 episode(s) joined" in out
-    # two steps save two checkpoints: the selection ran both of each model on the validation seed
-    assert sorted(p.name for p in (w / "select" / "cells").iterdir()) == [
-        "compvla_000001_erase", "compvla_000002_erase", "pi0_000001_erase", "pi0_000002_erase"]  # fmt: skip
+    # two steps save two checkpoints a run: the selection ran both of each seed's run on the validation seed
+    assert sorted(p.name for p in (w / "select" / "cells").iterdir()) == sorted(
+        f"{run}_00000{step}_erase" for run in ("compvla", "compvla_s5", "pi0", "pi0_s5") for step in (1, 2)
+    )
+    for name in ("compvla", "pi0"):  # the second seed's run trained with lerobot's seed 5
+        assert json.loads((w / "runs" / f"{name}_s5" / "checkpoints" / "last" / "pretrained_model"
+                           / "train_config.json").read_text())["seed"] == 5  # fmt: skip
     chosen = json.loads((w / "select" / "selected.json").read_text())
-    assert chosen["seed"] == 500 and set(chosen["compvla"]["scores"]) == {"1", "2"}
+    assert chosen["seed"] == 500 and set(chosen["compvla"]["scores"]) == {"1", "2", "s5/1", "s5/2"}
     for name in ("compvla", "pi0"):
         assert {x["policy"] for x in results["runs"] if x["policy"].startswith(name)} == {
             f"{name}:{chosen[name]['checkpoint']}"}  # fmt: skip
@@ -199,4 +235,29 @@ def test_the_best_mean_over_tasks_is_chosen_and_a_tie_goes_to_the_later_step(tmp
     assert "compvla: step 3000 0.750, step 6000 0.450 -> step 3000" in capsys.readouterr().out
     (tmp_path / "select" / "cells" / "pi0_006000_pivot" / "results.json").unlink()
     with pytest.raises(mod.ReproduceError, match="no result for pi0 step 6000 on pivot"):
+        mod.choose_checkpoints(args)
+
+
+def test_the_best_candidate_of_any_training_seed_is_chosen_and_a_tie_goes_to_the_seed_given_first(tmp_path, capsys):
+    mod = _load_script()
+    args = mod.parse_args(["--work", str(tmp_path), "--tasks", "erase", "--candidates", "2", "--train-seeds", "1000,2"])
+    metrics = {("compvla", 3000): 0.9, ("compvla", 6000): 0.2, ("compvla_s2", 3000): 0.4, ("compvla_s2", 6000): 1.0,
+               ("pi0", 3000): 0.0, ("pi0", 6000): 0.1, ("pi0_s2", 3000): 0.0, ("pi0_s2", 6000): 0.1}  # fmt: skip
+    for (run, step), m in metrics.items():
+        model = tmp_path / "runs" / run / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        model.mkdir(parents=True)
+        (model / "config.json").write_text("{}")
+        cell = tmp_path / "select" / "cells" / f"{run}_{step:06d}_erase"
+        cell.mkdir(parents=True)
+        (cell / "results.json").write_text(json.dumps({"runs": [{"metric_mean": m}]}))
+    record = mod.choose_checkpoints(args)
+    assert record["compvla"]["step"] == 6000 and record["compvla"]["train_seed"] == 2
+    assert set(record["compvla"]["scores"]) == {"3000", "6000", "s2/3000", "s2/6000"}
+    assert mod.model_checkpoint(args, "compvla") == tmp_path / "runs/compvla_s2/checkpoints/006000/pretrained_model"
+    assert record["pi0"]["train_seed"] == 1000 and record["pi0"]["step"] == 6000  # 0.1 twice at 6000: the first seed
+    out = capsys.readouterr().out
+    assert "compvla: step 3000 0.900, step 6000 0.200, seed 2 step 3000 0.400, seed 2 step 6000 1.000" in out
+    assert "-> seed 2 step 6000" in out
+    (tmp_path / "select" / "cells" / "compvla_s2_003000_erase" / "results.json").unlink()
+    with pytest.raises(mod.ReproduceError, match="no result for compvla seed 2 step 3000 on erase"):
         mod.choose_checkpoints(args)
