@@ -49,18 +49,20 @@ def _run(cmd: list[str], log: Path) -> str:
 
 
 def long_enough_seeds(seeds: range, offsets_m: list[float]) -> list[int]:
-    """Seeds whose box can be shortened by the largest offset within the admissible range."""
+    """Seeds whose scene every offset can shift (`Task.shift`: within the admissible range)."""
     import numpy as np
 
+    from services.sim.tasks.base import SceneShiftError
     from services.sim.tasks.pivot import PivotTask
 
-    low, high = PivotTask.shift_range("box_half_x")
-    keep = []
-    for s in seeds:
-        half = PivotTask(np.random.default_rng(s)).params["box_half_x"]
-        if all(low <= half - o / 2 <= high for o in offsets_m):
-            keep.append(s)
-    return keep
+    def shiftable(seed: int, offset: float) -> bool:
+        try:
+            PivotTask(np.random.default_rng(seed)).shift({"box_half_x": -offset / 2})
+        except SceneShiftError:
+            return False
+        return True
+
+    return [s for s in seeds if all(shiftable(s, o) for o in offsets_m)]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -337,6 +337,11 @@ def candidate_label(seed: int, step: int) -> str:
     return str(step) if seed == TRAIN_SEED else f"s{seed}/{step}"
 
 
+def candidate_name(seed: int, step: int) -> str:
+    """A candidate in words: `step N`, or `seed S step N` for a training seed other than the default."""
+    return f"step {step}" if seed == TRAIN_SEED else f"seed {seed} step {step}"
+
+
 def choose_checkpoints(args: argparse.Namespace) -> dict:
     """Score every candidate of every training seed from its cells' results (the mean over tasks
     of each task's mean metric), keep the best of each model (a tie: the later step, then the
@@ -352,8 +357,7 @@ def choose_checkpoints(args: argparse.Namespace) -> dict:
                     try:
                         per_task[task] = float(json.loads(path.read_text())["runs"][0]["metric_mean"])
                     except (OSError, ValueError, KeyError, IndexError) as exc:
-                        which = f"step {step}" if seed == TRAIN_SEED else f"seed {seed} step {step}"
-                        msg = f"select: no result for {name} {which} on {task} in {path}: {exc}"
+                        msg = f"select: no result for {name} {candidate_name(seed, step)} on {task} in {path}: {exc}"
                         raise ReproduceError(msg) from exc
                 scores[(seed, step)] = {**per_task, "mean": sum(per_task.values()) / len(per_task)}
         order = {seed: i for i, seed in enumerate(args.train_seeds)}
@@ -361,12 +365,8 @@ def choose_checkpoints(args: argparse.Namespace) -> dict:
         run = dict(train_runs(args, name))[seed]
         chosen[name] = {"step": step, "train_seed": seed, "checkpoint": str(checkpoint(run, step)),
                         "scores": {candidate_label(*k): sc for k, sc in scores.items()}}  # fmt: skip
-
-        def said(k: tuple[int, int]) -> str:
-            return f"step {k[1]}" if k[0] == TRAIN_SEED else f"seed {k[0]} step {k[1]}"
-
-        print(f"[select] {name}: " + ", ".join(f"{said(k)} {sc['mean']:.3f}" for k, sc in scores.items())
-              + f" -> {said((seed, step))}", flush=True)  # fmt: skip
+        print(f"[select] {name}: " + ", ".join(f"{candidate_name(*k)} {sc['mean']:.3f}" for k, sc in scores.items())
+              + f" -> {candidate_name(seed, step)}", flush=True)  # fmt: skip
     record = {"seed": SELECT_SEED, "episodes": args.select_episodes, "tasks": args.tasks, **chosen}
     path = selection_path(args)
     path.parent.mkdir(parents=True, exist_ok=True)
