@@ -28,7 +28,7 @@ class Procs:
         self.env = env
         self.procs: list[subprocess.Popen] = []
 
-    def start(self, *args, env=None) -> subprocess.Popen:
+    def start(self, *args, env=None, preexec_fn=None) -> subprocess.Popen:
         p = subprocess.Popen(
             list(args),
             env={**self.env, **(env or {})},
@@ -36,6 +36,7 @@ class Procs:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
+            preexec_fn=preexec_fn,
         )
         self.procs.append(p)
         return p
@@ -66,20 +67,21 @@ def procs(zenoh_env):
 @pytest.fixture
 def franky_sims():
     """`franky_sims()` starts franky-sim's libfranka server on a loopback address of its own
-    (tests/fixtures/franky.py), `franky_sims(n)` n of them at once (a list); the test is skipped,
-    with the server's output, where franky-sim cannot run. Every server is stopped at teardown."""
+    (tests/fixtures/franky.py), `franky_sims(n)` n of them at once (a list), `preexec_fn` as
+    Popen's and `slowdown` as FrankySim's; the test is skipped, with the server's output, where
+    franky-sim cannot run. Every server is stopped at teardown."""
     from fixtures.franky import FrankySim, FrankySimUnavailable, franky_sim_missing, free_loopback_address
 
     started: list[FrankySim] = []
 
-    def start(count: int | None = None):
+    def start(count: int | None = None, preexec_fn=None, slowdown: float = 1.0):
         why = franky_sim_missing()
         if why is not None:
             pytest.skip(why)
         addrs: set[str] = set()
         while len(addrs) < (count or 1):
             addrs.add(free_loopback_address())
-        sims = [FrankySim(a) for a in sorted(addrs)]
+        sims = [FrankySim(a, preexec_fn=preexec_fn, slowdown=slowdown) for a in sorted(addrs)]
         started.extend(sims)
         try:
             for sim in sims:

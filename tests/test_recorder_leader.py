@@ -9,6 +9,7 @@ feedback path is exercised end to end only with zeros; its law is tested by the 
 """
 
 import math
+import os
 import subprocess
 import threading
 import time
@@ -16,7 +17,7 @@ import time
 import numpy as np
 import pytest
 from compvla_test_support import script, wait_until
-from fixtures.processes import interrupt
+from fixtures.processes import interrupt, raised_priority
 
 from services.recorder.leader import (
     EmulatedHand,
@@ -187,14 +188,27 @@ def _stop(p: subprocess.Popen) -> None:
 
 
 STALL_RETRIES = 2  # a fresh-clone CI run on a 2-core host once stalled twice in a row (0.8 and 2.2 s)
+# s a silent follower loop gets to report again before the run counts as stalled: a CI host once
+# starved it for 0.5, 2.0 and 2.4 s on three tries in a row, each cut short as a stall.
+SILENCE_GRACE_S = 10.0
+GAP_S = 0.3  # s between two follower states (100 Hz): its loop was starved
+# Each franky-sim tick takes 2 ms of wall time: two sims and two 1 kHz loops asked ~2.5 of the
+# host's 2 cores and starved each other unevenly; at half rate they ask ~1.3.
+SLOWDOWN = 2.0
 
 
 def test_follower_follows_the_leader_on_two_franky_sims(procs, franky_sims):
-    """Up to STALL_RETRIES retries, on fresh sims, where a loop ended on libfranka's network
-    timeout, the follower's loop stopped reporting or the leader's loop never became ready:
-    libfranka ends a motion when no robot state arrives for 1 s, and a franky-sim that shares a
-    loaded 2-core host with three other real-time processes can stall that long (or, seen twice,
-    for good, with a loop blocked on it). Any other end, or a stall on every try, fails the test."""
+    """The two franky-sims run at half rate (SLOWDOWN) and, with both loops, at a raised priority
+    where the host permits it (`raised_priority`: an edge host runs its loops at real-time
+    priority). A follower loop that falls silent (its process or its sim starved of the CPU) and
+    reports again within SILENCE_GRACE_S goes on; the controller said the silence as a fault
+    meanwhile. Up to STALL_RETRIES retries, on fresh sims, where a loop ended on libfranka's
+    network timeout, the follower's loop stayed silent, the leader's loop never became ready, or
+    the follower failed to follow after its states had stopped for a while: libfranka ends a
+    motion when no robot state arrives for 1 s, a franky-sim that shares a loaded 2-core host
+    with three other real-time processes can stall that long (or, seen twice, for good, with a
+    loop blocked on it), and franky-sim drives a starved follower's arm on with its last torque.
+    Any other end or failure, or a stall on every try, fails the test."""
     for attempt in range(STALL_RETRIES + 1):
         try:
             _leader_drives_follower(procs, franky_sims)
@@ -212,30 +226,40 @@ def _leader_drives_follower(procs, franky_sims):
     from shared.session import session_scope
 
     keys = Keys.for_robot()
-    sims = franky_sims(2)
+    priority = raised_priority()
+    sims = franky_sims(2, preexec_fn=priority, slowdown=SLOWDOWN)
     leader_ip, follower_ip = (sim.addr for sim in sims)
 
     states: list[tuple[float, RobotState]] = []
     targets: list[tuple[float, TeleopTarget]] = []
     statuses: list[ControllerStatus] = []
+    silences: list[str] = []
+
+    def faults(marker: str) -> list[str]:
+        return [f for f in (statuses[-1].faults if statuses else []) if marker in f]
 
     def loop_ended() -> None:
-        """LoopStalled (this run's processes stopped) where the follower or the leader lost its robot's state."""
-        last = statuses[-1] if statuses else None
-        stalled = [f for f in (last.faults if last is not None else []) if "NetworkException" in f]
-        stalled += [f for f in (last.faults if last is not None else []) if "has reported nothing" in f]
+        """LoopStalled (this run's processes stopped) where the follower or the leader lost its
+        robot's state; a follower silence that ends within SILENCE_GRACE_S is noted in `silences`."""
+        if faults("has reported nothing"):
+            first = faults("has reported nothing")[0]
+            wait_until(lambda: not faults("has reported nothing") or faults("NetworkException"), SILENCE_GRACE_S)
+            if not faults("has reported nothing") and not faults("NetworkException"):
+                silences.append(first)
+        stalled = faults("NetworkException") + faults("has reported nothing")
         if leader.poll() is not None:
             stalled += [line.strip() for line in leader_out.lines if "NetworkException" in line]
         if stalled:
             stall("; ".join(stalled))
 
     def stall(why: str) -> None:
-        """Stop this run's processes and sims; LoopStalled (the test retries once)."""
+        """Stop this run's processes and sims; LoopStalled (the test retries on fresh sims)."""
         for p in (leader, follower):
             _stop(p)
         for sim in sims:
             sim.stop()
-        raise LoopStalled(why[:600])
+        load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+        raise LoopStalled(f"{why[:600]} (host load average {load})")
 
     with session_scope() as s:
         subs = [
@@ -243,7 +267,9 @@ def _leader_drives_follower(procs, franky_sims):
             subscribe(s, keys.teleop_target, TeleopTarget, lambda m, _: targets.append((time.monotonic(), m))),
             subscribe(s, keys.controller_status, ControllerStatus, lambda m, _: statuses.append(m)),
         ]
-        follower = procs.start(script("compvla-controller"), "--backend", "fr3", "--robot-ip", follower_ip, "--teleop")
+        follower = procs.start(
+            script("compvla-controller"), "--backend", "fr3", "--robot-ip", follower_ip, "--teleop", preexec_fn=priority
+        )
         follower_out = Output(follower)
         assert wait_until(lambda: len(states) > 10, 60), f"no follower state: {follower_out.text()}"
         leader = procs.start(
@@ -254,6 +280,7 @@ def _leader_drives_follower(procs, franky_sims):
             "--emulate-hand-path",
             "line",
             "--leader-gripper",
+            preexec_fn=priority,
         )
         leader_out = Output(leader)
         started = wait_until(lambda: len(targets) > 10, 60)
@@ -308,34 +335,49 @@ def _leader_drives_follower(procs, franky_sims):
         if i >= 0 and t <= t_last:
             errs.append(np.linalg.norm(st.tcp_pose[:3] - p_tgt[i]))
     errs = np.array(errs)
+    # The follower's states stopped coming for a while: its loop (or this process) was starved.
+    gaps = [f"{dt:.1f} s" for dt in np.diff([t for t, _ in states]) if dt > GAP_S]
     rate = (n_targets - 1) / max(t_last - t_first, 1e-9)
     seqs = np.array([m.seq for _, m in targets])
     print(
         f"\nleader moved {np.linalg.norm(d_leader) * 1e3:.1f} mm, follower {np.linalg.norm(d_follower) * 1e3:.1f} mm; "
         f"follower-target error max {errs.max() * 1e3:.1f} mm, mean {errs.mean() * 1e3:.1f} mm, final "
-        f"{final_err * 1e3:.1f} mm; targets {rate:.0f} Hz; follower period p99 {status_end.period_p99_us:.0f} us"
+        f"{final_err * 1e3:.1f} mm; targets {rate:.0f} Hz; follower period p99 {status_end.period_p99_us:.0f} us; "
+        f"follower state gaps: {gaps or 'none'}; silences gone on: {silences or 'none'}"
     )
     print("".join(line for line in leader_out.lines if "leader stopped" in line or "warn" in line))
-    assert np.linalg.norm(d_leader) > 0.02 and np.linalg.norm(d_follower) > 0.02
-    cos = float(d_leader @ d_follower / (np.linalg.norm(d_leader) * np.linalg.norm(d_follower)))
-    assert cos > 0.95, (
-        f"leader moved {d_leader}, follower {d_follower}; follower statuses: "
-        f"{sorted({(st.mode, *st.faults) for st in statuses})}, last {status_end}; follower: {follower_out.text()}"
-    )
-    assert d_leader[1] > 0.02  # the line runs along base +y
-    assert final_err < 0.015, final_err
-    # while moving the follower trails the newest target by its lag: 15-47 mm seen on 2 cores
-    assert errs.max() < 0.06, errs.max()
-    assert np.all(np.diff(seqs) > 0) and {m.source for _, m in targets} == {f"leader:{leader_ip}"}
-    # A stream, not a speed target: two franky-sims, the leader and the follower share the host's
-    # cores, and a loaded 2-core host delivers ~150 of the 500 Hz asked for.
-    assert rate > 50.0, rate
-    assert abs(target_end.gripper - 0.04) < 0.005  # the leader's hand, as franky-sim starts it
-    assert status_end.mode == "tracking" and not status_end.faults, status_end
-    assert leader.returncode == 0, leader_out.text()
-    assert "leader stopped" in leader_out.text() and "Traceback" not in leader_out.text()
-    assert status_after.mode == "hold" and not status_after.faults, status_after
-    assert follower.poll() is None, follower_out.text()
+
+    def assert_followed() -> None:
+        """The follower followed the leader, and both ended cleanly."""
+        assert np.linalg.norm(d_leader) > 0.02 and np.linalg.norm(d_follower) > 0.02
+        cos = float(d_leader @ d_follower / (np.linalg.norm(d_leader) * np.linalg.norm(d_follower)))
+        assert cos > 0.95, (
+            f"leader moved {d_leader}, follower {d_follower}; follower statuses: "
+            f"{sorted({(st.mode, *st.faults) for st in statuses})}, last {status_end}; follower: {follower_out.text()}"
+        )
+        assert d_leader[1] > 0.02  # the line runs along base +y
+        assert final_err < 0.015, f"final follower-target error {final_err * 1e3:.1f} mm"
+        # while moving the follower trails the newest target by its lag: 15-47 mm seen on 2 cores
+        assert errs.max() < 0.06, f"follower-target error while moving {errs.max() * 1e3:.1f} mm"
+        assert np.all(np.diff(seqs) > 0) and {m.source for _, m in targets} == {f"leader:{leader_ip}"}
+        # A stream, not a speed target: two franky-sims, the leader and the follower share the host's
+        # cores, and a loaded 2-core host delivers ~150 of the 500 Hz asked for.
+        assert rate > 50.0, rate
+        assert abs(target_end.gripper - 0.04) < 0.005  # the leader's hand, as franky-sim starts it
+        assert status_end.mode == "tracking" and not status_end.faults, status_end
+        assert leader.returncode == 0, leader_out.text()
+        assert "leader stopped" in leader_out.text() and "Traceback" not in leader_out.text()
+        assert status_after.mode == "hold" and not status_after.faults, status_after
+        assert follower.poll() is None, follower_out.text()
+
+    try:
+        assert_followed()
+    except AssertionError as failed:
+        if not gaps:
+            raise
+        # franky-sim drives on with the last torque while the loop is starved (an FR3 would stop
+        # on a communication reflex), and the follower refuses a target that far: a host stall.
+        stall(f"the follower's states stopped for {', '.join(gaps)}, and then: {failed}")
 
 
 def test_leader_renders_the_followers_contact_wrench_on_franky_sim(procs, franky_sims):
