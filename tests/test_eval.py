@@ -205,6 +205,10 @@ def test_the_ablation_cells_are_na_for_a_policy_that_predicts_no_compliance(caps
         (["--table", "--shift", "plate=0.01"], "give it with --task, not --table"),
         (["--task", "pivot", "--shift", "plate=0.01", "--perturb"], "--shift and --perturb are exclusive"),
         (["--task", "erase", "--shift", "height=0.5"], "erase height: "),  # the first episode's scene refuses it
+        (["--task", "erase", "--period", "0"], "--period must be a positive whole number of 1 ms ticks, got 0.0"),
+        (["--task", "erase", "--period", "0.0005"], "--period must be a positive whole number of 1 ms ticks"),
+        (["--task", "erase", "--period", "nan"], "--period must be a positive whole number of 1 ms ticks"),
+        (["--task", "erase", "--period", "150"], "--period 150.0 s is longer than the longest chunk (100 s)"),
     ],
 )
 def test_clear_errors(args, message, capsys):
@@ -386,6 +390,28 @@ def test_a_model_sees_frames_of_the_size_it_was_trained_on(demos):
     backend = Sized(demos)
     EpisodeRunner(backend, f"replay:{demos}", max_seconds=0.5).run("erase", 0)
     assert backend.shapes == {(48, 64, 3)}
+
+
+def test_period_starts_an_inference_every_period_of_sim_time():
+    """`--period 0.3`: the policy is asked at sim times 0, 0.3, 0.6, 0.9 s of a 1 s episode, and the
+    controller goes on along each chunk between two."""
+    from services.cli.eval import EpisodeRunner
+    from services.policy.scripted import ScriptedBackend
+
+    asked: list[int] = []
+
+    class Asked(ScriptedBackend):
+        def infer(self, obs):
+            asked.append(obs.state.stamp_ns)
+            return super().infer(obs)
+
+    backend = Asked()
+    result = EpisodeRunner(backend, "scripted", max_seconds=1.0, period_s=0.3).run("erase", 0)
+    assert np.allclose(np.diff(asked), 300_000_000) and len(asked) == 4, asked
+    every_step = Asked()
+    asked.clear()
+    EpisodeRunner(every_step, "scripted", max_seconds=1.0).run("erase", 0)
+    assert len(asked) == 10 and result.reason.startswith("timeout"), (len(asked), result.reason)
 
 
 def test_an_interrupted_run_resumes_from_its_journal(tmp_path, capsys):

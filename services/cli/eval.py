@@ -7,9 +7,10 @@ One process, sim time only: the MuJoCo scene (services/sim/env.py `SimEnv`), the
 `EdgeController` (GIC + scheduler + safety layer, the code `compvla-controller` runs) stepped
 by its `ControlLoop` in lockstep at 1 kHz of sim time through the in-process sim backend, and
 the policy backend (services/policy: `scripted`, `replay:DATASET`, `compvla:DIR`, `pi0:DIR`)
-called in the same process every chunk period (0.1 s of sim time) with an observation built
-from the sim (RobotState, the camera frames the policy needs, the task's instruction, the
-SceneObjects the sim publishes on …/scene/objects). A
+called in the same process every chunk period (0.1 s of sim time; with `--period S`, as
+`compvla-policy serve --period`, every S s, the controller going on along the last chunk
+between two) with an observation built from the sim (RobotState, the camera frames the policy
+needs, the task's instruction, the SceneObjects the sim publishes on …/scene/objects). A
 chunk is stamped with the sim time of its observation; inference takes no sim time (the
 latency the streaming service adds is not modelled here). An ablation
 (services/policy/ablations.py) rewrites the chunk's k and d as `compvla-policy serve --ablation` does.
@@ -46,8 +47,8 @@ each run's first episode) when matplotlib is installed (`pip install matplotlib`
 `dev` and `all` extras). With `--json` the last stdout line is one JSON object of the figures.
 
 Resuming: with `--out DIR` every finished episode is appended to DIR/episodes.jsonl at once, and
-a run into the same DIR with the same `--perturb` (or `--shift`) and `--max-seconds` takes the episodes recorded
-there (policy spec, task, ablation and seed match) instead of running them again, so an
+a run into the same DIR with the same `--perturb` (or `--shift`), `--period` and `--max-seconds`
+takes the episodes recorded there (policy spec, task, ablation and seed match) instead of running them again, so an
 interrupted grid goes on where it stopped. A line cut off by a crash is dropped with a warning
 (that episode runs again); a journal written with other options is refused.
 """
@@ -225,6 +226,20 @@ def load_policy(spec: str, device: str | None = None, anchor: str = "measured") 
         raise EvalError(str(exc)) from exc
 
 
+def period_ticks(period_s: float) -> int:
+    """`--period` in the loop's 1 ms ticks: positive, a whole number of ticks, and within the
+    longest chunk a message may carry (past the policy's own chunk, 2.5 s for the presets, the
+    controller holds at its end until the next comes)."""
+    from shared.messages import MAX_HORIZON
+
+    ticks = round(period_s * 1000) if math.isfinite(period_s) else 0
+    if not (ticks >= 1 and abs(period_s * 1000 - ticks) < 1e-6):
+        raise EvalError(f"--period must be a positive whole number of 1 ms ticks, got {period_s}")
+    if period_s > MAX_HORIZON * CHUNK_DT_S:
+        raise EvalError(f"--period {period_s} s is longer than the longest chunk ({MAX_HORIZON * CHUNK_DT_S:g} s)")
+    return ticks
+
+
 # --- one episode ------------------------------------------------------------------------------
 
 
@@ -239,11 +254,13 @@ class EpisodeRunner:
         max_seconds: float | None = None,
         perturb: bool = False,
         shift: dict[str, float] | None = None,
+        period_s: float = CHUNK_DT_S,
     ) -> None:
         from services.controller.core import EdgeController
 
         self.backend, self.spec = backend, spec
         self.max_seconds = max_seconds
+        self.period_ticks = period_ticks(period_s)  # an inference every this many 1 kHz ticks
         self.perturb = perturb  # displace each episode's scene within its task's declared uncertainty
         self.shift = dict(shift or {})  # or displace named parameters by fixed amounts (`Task.shift`)
         self.controller = EdgeController()
@@ -303,7 +320,7 @@ class EpisodeRunner:
                 if env.time_s >= limit - 1e-9:
                     reason = f"timeout: eval limit {limit:g} s"
                     break
-                if loop.ticks % CHUNK_PERIOD_TICKS == 0:
+                if loop.ticks % self.period_ticks == 0:
                     state = env.state()
                     if backend.exhausted(state.stamp_ns):
                         reason = "replay ended: the demonstration is over"
@@ -313,7 +330,7 @@ class EpisodeRunner:
                     try:
                         own = backend.infer(obs)
                         if _presses(own):
-                            intent_until = loop.ticks + CHUNK_PERIOD_TICKS
+                            intent_until = loop.ticks + self.period_ticks
                         chunk = to_motion_chunk(
                             ablations.apply(ablation, own),
                             seq=seq,
@@ -741,6 +758,14 @@ def add_arguments(ev) -> None:
         help="displace the task's declared parameter NAME by DELTA (SI units, rad) from every episode's "
         "seed (a replay's: its demonstration's), e.g. box_half_x=-0.02; repeatable; a sweep's --perturb",
     )
+    ev.add_argument(
+        "--period",
+        type=float,
+        default=CHUNK_DT_S,  # a chunk every chunk step, as compvla-policy serve
+        metavar="S",
+        help="start an inference every S s of sim time (default 0.1, a chunk step; as compvla-policy serve "
+        "--period): between two the controller goes on along the last chunk",
+    )
     ev.add_argument("--table", action="store_true", help="run the paper's Table 1 grid and its two ablations")
     ev.add_argument(
         "--out", metavar="DIR", default=None,
@@ -806,6 +831,8 @@ def run_eval(args, out=None, progress=None) -> int:
             raise EvalError(f"--episodes must be at least 1, got {args.episodes}")
         if args.max_seconds is not None and not args.max_seconds > 0:
             raise EvalError(f"--max-seconds must be positive, got {args.max_seconds}")
+        period_s = getattr(args, "period", CHUNK_DT_S)
+        period_ticks(period_s)
         if args.table:
             if args.ablation != "none":
                 raise EvalError("--table runs its own ablations (Tables 2 and 3): leave out --ablation")
@@ -830,6 +857,8 @@ def run_eval(args, out=None, progress=None) -> int:
                 settings["anchor"] = anchor
             if shift:
                 settings["shift"] = shift
+            if period_s != CHUNK_DT_S:
+                settings["period"] = period_s
             journal = EpisodeJournal(Path(args.out), settings, progress=progress)
         runners = {}
         for spec in policies:
@@ -840,7 +869,12 @@ def run_eval(args, out=None, progress=None) -> int:
                 if reason:
                     raise EvalError(f"policy {spec} cannot run task {args.task!r}: {reason}")
             runners[spec] = EpisodeRunner(
-                backend, spec, max_seconds=args.max_seconds, perturb=bool(getattr(args, "perturb", False)), shift=shift
+                backend,
+                spec,
+                max_seconds=args.max_seconds,
+                perturb=bool(getattr(args, "perturb", False)),
+                shift=shift,
+                period_s=period_s,
             )
     except EvalError as exc:
         print(f"compvla eval: {exc}", file=progress)
@@ -871,6 +905,7 @@ def run_eval(args, out=None, progress=None) -> int:
             "max_seconds": args.max_seconds,
             "perturb": bool(getattr(args, "perturb", False)),
             **({"shift": shift} if shift else {}),
+            "period_s": period_s,
             "wall_s": round(time.perf_counter() - t0, 2),
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
