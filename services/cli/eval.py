@@ -832,7 +832,7 @@ def run_eval(args, out=None, progress=None) -> int:
         if args.max_seconds is not None and not args.max_seconds > 0:
             raise EvalError(f"--max-seconds must be positive, got {args.max_seconds}")
         period_s = getattr(args, "period", CHUNK_DT_S)
-        period_ticks(period_s)
+        period_ticks(period_s)  # refused before any checkpoint loads (EpisodeRunner keeps the ticks)
         if args.table:
             if args.ablation != "none":
                 raise EvalError("--table runs its own ablations (Tables 2 and 3): leave out --ablation")
